@@ -1,0 +1,125 @@
+"""Rigid transforms and quaternions.
+
+Conventions: quaternions are ``(x, y, z, w)`` as in ROS messages, unit norm; a transform ``T_a_b`` is a
+``(4, 4) float64`` homogeneous matrix that maps points expressed in frame ``b`` into frame ``a``
+(``p_a = T_a_b @ p_b``), so ``T_map_cam = T_map_base @ T_base_cam``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "invert_transform",
+    "matrix_from_quat",
+    "quat_from_matrix",
+    "quat_from_yaw",
+    "quat_multiply",
+    "slerp",
+    "transform_from_tq",
+    "transform_points",
+    "tq_from_transform",
+    "yaw_from_quat",
+]
+
+Array = NDArray[np.float64]
+
+
+def matrix_from_quat(q_xyzw: Array | list[float] | tuple[float, ...]) -> Array:
+    """Rotation matrix ``(3, 3)`` of a quaternion ``(x, y, z, w)`` (normalised first)."""
+    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64) / np.linalg.norm(q_xyzw)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_from_matrix(R: Array) -> Array:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix ``(3, 3)``."""
+    m = np.asarray(R, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s])
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = np.array([0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s])
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = np.array([(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = np.array([(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s])
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0 else -q
+
+
+def quat_multiply(a: Array, b: Array) -> Array:
+    """Hamilton product ``a * b`` of two ``(x, y, z, w)`` quaternions."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def quat_from_yaw(yaw_rad: float) -> Array:
+    """Quaternion of a rotation by ``yaw_rad`` about +z."""
+    return np.array([0.0, 0.0, np.sin(yaw_rad / 2), np.cos(yaw_rad / 2)])
+
+
+def yaw_from_quat(q_xyzw: Array | list[float]) -> float:
+    """Heading (rotation about +z, radians) of a quaternion."""
+    x, y, z, w = q_xyzw
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def slerp(q0: Array, q1: Array, t: float) -> Array:
+    """Spherical linear interpolation between unit quaternions, ``t`` in [0, 1]."""
+    a = np.asarray(q0, dtype=np.float64) / np.linalg.norm(q0)
+    b = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
+    dot = float(np.dot(a, b))
+    if dot < 0.0:  # take the short way round
+        b, dot = -b, -dot
+    if dot > 0.9995:  # nearly parallel: linear blend is exact to float precision
+        q = a + t * (b - a)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - t) * theta) * a + np.sin(t * theta) * b) / np.sin(theta)
+
+
+def transform_from_tq(t_xyz: Array | list[float], q_xyzw: Array | list[float]) -> Array:
+    """Homogeneous ``(4, 4)`` matrix from a translation and a quaternion."""
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quat(q_xyzw)
+    T[:3, 3] = np.asarray(t_xyz, dtype=np.float64)
+    return T
+
+
+def tq_from_transform(T: Array) -> tuple[Array, Array]:
+    """Translation ``(3,)`` and quaternion ``(4,)`` of a homogeneous matrix."""
+    return np.asarray(T[:3, 3], dtype=np.float64).copy(), quat_from_matrix(T[:3, :3])
+
+
+def invert_transform(T: Array) -> Array:
+    """Inverse of a rigid transform, without a general matrix inverse."""
+    R = T[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def transform_points(T_a_b: Array, points_b: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Map points ``(N, 3)`` from frame ``b`` into frame ``a``."""
+    pts = np.asarray(points_b, dtype=np.float64)
+    return pts @ T_a_b[:3, :3].T + T_a_b[:3, 3]

@@ -1,0 +1,193 @@
+"""Typed records passed between the stages (frozen dataclasses, numpy inside).
+
+Units and conventions live in the field names and docstrings: ``*_ns`` integer nanoseconds, ``*_m``
+metres, ``T_a_b`` maps points of frame ``b`` into frame ``a`` (see :mod:`toolkit.geometry`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "CameraIntrinsics",
+    "Frame",
+    "LaserScan",
+    "OccupancyGrid",
+    "Odometry",
+    "StampedTransform",
+]
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole camera model of one image stream.
+
+    Attributes:
+        width: image width, pixels.
+        height: image height, pixels.
+        K: ``(3, 3) float64`` camera matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+        D: distortion coefficients (plumb_bob order ``k1 k2 t1 t2 k3``); may be empty.
+        distortion_model: ROS name of the model, e.g. ``plumb_bob``.
+        frame_id: optical frame the image is expressed in.
+    """
+
+    width: int
+    height: int
+    K: NDArray[np.float64]
+    D: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    distortion_model: str = "plumb_bob"
+    frame_id: str = ""
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    def scaled(self, width: int, height: int) -> CameraIntrinsics:
+        """The same camera seen at another resolution (pixel-centre convention)."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        return CameraIntrinsics(width, height, K, self.D.copy(), self.distortion_model, self.frame_id)
+
+
+@dataclass(frozen=True)
+class StampedTransform:
+    """One edge of the TF tree: ``T_parent_child`` at ``stamp_ns``."""
+
+    stamp_ns: int
+    parent: str
+    child: str
+    translation: NDArray[np.float64]
+    rotation_xyzw: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LaserScan:
+    """A planar laser scan.
+
+    Attributes:
+        ranges_m: ``(N,) float32`` metres; NaN/inf or values outside the limits are no return.
+    """
+
+    stamp_ns: int
+    frame_id: str
+    angle_min: float
+    angle_increment: float
+    range_min_m: float
+    range_max_m: float
+    ranges_m: NDArray[np.float32]
+
+    @property
+    def angles(self) -> NDArray[np.float64]:
+        """Beam angles, radians, ``(N,)``."""
+        return self.angle_min + self.angle_increment * np.arange(len(self.ranges_m))
+
+    def valid(self) -> NDArray[np.bool_]:
+        """Mask of beams with a return inside ``[range_min_m, range_max_m]``."""
+        r = self.ranges_m
+        return np.isfinite(r) & (r >= self.range_min_m) & (r <= self.range_max_m)
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Pose of ``child_frame`` in ``frame_id`` (nav_msgs/Odometry without the covariances)."""
+
+    stamp_ns: int
+    frame_id: str
+    child_frame: str
+    translation: NDArray[np.float64]
+    rotation_xyzw: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class OccupancyGrid:
+    """A 2-D occupancy grid as ROS publishes it.
+
+    Attributes:
+        data: ``(H, W) int8``, row ``r`` = cell y index, column ``c`` = cell x index; ``-1`` unknown,
+            ``0..100`` occupancy probability in percent.
+        resolution_m: cell side, metres.
+        origin_xy_yaw: pose of cell (0, 0)'s outer corner in ``frame_id``: x, y (m) and yaw (rad).
+        frame_id: frame of the origin (``map``).
+        stamp_ns: time of the map message.
+    """
+
+    data: NDArray[np.int8]
+    resolution_m: float
+    origin_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    frame_id: str = "map"
+    stamp_ns: int = 0
+
+    @property
+    def height(self) -> int:
+        return int(self.data.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.data.shape[1])
+
+    def world_to_cell(self, xy_m: NDArray[np.floating]) -> NDArray[np.int64]:
+        """Cells ``(N, 2)`` as ``(col, row)`` holding world points ``(N, 2)`` (x, y in ``frame_id``).
+
+        Points outside the grid get indices outside ``[0, W) x [0, H)``; see :meth:`contains`.
+        """
+        ox, oy, yaw = self.origin_xy_yaw
+        p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2) - (ox, oy)
+        c, s = np.cos(yaw), np.sin(yaw)
+        local = np.stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]], axis=1)
+        return np.floor(local / self.resolution_m).astype(np.int64)
+
+    def cell_to_world(self, cells_cr: NDArray[np.integer]) -> NDArray[np.float64]:
+        """World points ``(N, 2)`` at the centres of cells ``(N, 2)`` given as ``(col, row)``."""
+        ox, oy, yaw = self.origin_xy_yaw
+        local = (np.asarray(cells_cr, dtype=np.float64).reshape(-1, 2) + 0.5) * self.resolution_m
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.stack([ox + c * local[:, 0] - s * local[:, 1], oy + s * local[:, 0] + c * local[:, 1]], axis=1)
+
+    def contains(self, cells_cr: NDArray[np.integer]) -> NDArray[np.bool_]:
+        """Mask of cells ``(N, 2)`` ``(col, row)`` that lie inside the grid."""
+        cr = np.asarray(cells_cr).reshape(-1, 2)
+        return (cr[:, 0] >= 0) & (cr[:, 0] < self.width) & (cr[:, 1] >= 0) & (cr[:, 1] < self.height)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One synchronised RGB-D frame with its pose and the latest map.
+
+    Attributes:
+        stamp_ns: time of the color image.
+        color: ``(H, W, 3) uint8`` RGB.
+        depth_m: ``(H, W) float32`` metres, registered to ``color``; 0 = invalid.
+        K: ``(3, 3) float64`` intrinsics of ``color`` (and of the registered depth).
+        T_map_cam: ``(4, 4) float64`` color optical frame -> map, or ``None`` when no pose was found.
+        grid: latest occupancy grid at or before ``stamp_ns``, or ``None``.
+        index: position of this frame in the synchronised stream (0-based).
+        depth_stamp_ns: time of the depth image paired with the color image.
+    """
+
+    stamp_ns: int
+    color: NDArray[np.uint8]
+    depth_m: NDArray[np.float32]
+    K: NDArray[np.float64]
+    T_map_cam: NDArray[np.float64] | None
+    grid: OccupancyGrid | None = None
+    index: int = 0
+    depth_stamp_ns: int = 0
