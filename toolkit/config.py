@@ -312,7 +312,7 @@ def config_from_dict(data: dict[str, Any] | None, source: str = "<config>") -> P
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the top level must be a mapping of sections, got {type(data).__name__}")
     hints = typing.get_type_hints(PipelineConfig)
-    fields = {f.name for f in dataclasses.fields(PipelineConfig)}
+    fields = [f.name for f in dataclasses.fields(PipelineConfig)]
     kwargs = {}
     for key, value in data.items():
         if key not in fields:

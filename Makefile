@@ -1,0 +1,44 @@
+# semmap: `make demo` runs the main job on the embedded sample; `make test` runs the whole suite.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SEMMAP_REALDATA ?= $(abspath ../shared/realdata)
+export SEMMAP_REALDATA
+
+.PHONY: install demo test lint typecheck pytest freeze clean
+
+install: $(STAMP)
+
+# System library open3d needs (libusb), installed only when missing; then the venv with pinned versions.
+$(STAMP): setup.cfg constraints.txt pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
+		echo "installing libusb-1.0-0 (needed by open3d)"; \
+		(apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null || \
+		{ echo "could not install libusb-1.0-0: run 'apt-get install -y libusb-1.0-0' as root"; exit 1; }; \
+	fi
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	@touch $(STAMP)
+
+demo: install
+	$(BIN)/semmap demo --out demo_out
+
+lint: install
+	$(BIN)/ruff check toolkit annotate training replay reports tests
+	$(BIN)/ruff format --check toolkit annotate training replay reports tests
+
+typecheck: install
+	$(BIN)/mypy toolkit
+
+pytest: install
+	$(BIN)/python -m pytest -q
+
+test: lint typecheck pytest
+
+freeze: install
+	$(BIN)/python -m pip freeze --exclude-editable | sed -E 's/^(torch|torchvision)==([0-9.]+)\+cu[0-9]+/\1==\2/' > constraints.txt.new
+	@{ echo "# Exact versions CI and 'make install' use (pip -c constraints.txt). Regenerate with 'make freeze'."; cat constraints.txt.new; } > constraints.txt && rm constraints.txt.new
+
+clean:
+	rm -rf $(VENV) demo_out .pytest_cache .mypy_cache .ruff_cache *.egg-info

@@ -1,0 +1,169 @@
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from toolkit.config import config_from_dict
+from toolkit.errors import SessionError, SyncError
+from toolkit.records import CameraIntrinsics
+from toolkit.session import FrameIterator, SessionWriter, inspect_session, open_session
+from toolkit.session.inspect import pair_stamps
+from toolkit.session.intrinsics import load_camera_yaml, write_camera_yaml
+from toolkit.session.register import register_depth
+from toolkit.session.sample import WALL_X_M, camera_pose_in_map
+
+FORMATS = ["ros1", "ros2-sqlite3", "ros2-mcap", "mcap"]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_every_format_reads_back_with_roles_sync_and_pose(make_session: Callable[..., Path], fmt: str) -> None:
+    path = make_session(fmt, frames=6)
+    report = inspect_session(path).as_dict()
+    assert report["format"] == fmt
+    roles = report["roles"]
+    assert roles["color"] == "/camera/color/image_raw" and roles["depth"] == "/camera/depth/image_rect_raw"
+    assert roles["color_info"] == "/camera/color/camera_info" and roles["depth_info"] == "/camera/depth/camera_info"
+    assert (roles["scan"], roles["map"], roles["odom"]) == ("/scan", "/map", "/odom")
+    assert report["tf"]["camera_chain"] == ["map", "odom", "base_link", "camera_color_optical_frame"]
+    assert report["tf"]["connected"]
+    assert report["sync"]["pairs"] == 6 and report["sync"]["pairs_with_pose"] == 6
+    assert [p for p in report["problems"] if p["severity"] == "error"] == []
+    counts = {t["name"]: t["count"] for t in report["topics"]}
+    assert counts["/camera/color/image_raw"] == 6 and counts["/tf_static"] == 1
+    assert report["topics"][1]["header_offset_ms"] == pytest.approx(5.0)  # receive = header + 5 ms
+    with open_session(path) as s:
+        assert sum(1 for _ in s.messages()) == report["message_count"]
+        frames = list(FrameIterator(s))
+    assert len(frames) == 6
+    f = frames[2]
+    assert f.color.shape == (48, 64, 3) and f.depth_m.shape == (48, 64)
+    assert np.allclose(f.T_map_cam, camera_pose_in_map((f.stamp_ns - frames[0].stamp_ns) / 1e9), atol=1e-9)
+    assert f.grid is not None and f.grid.data.max() == 100
+
+
+def _wall_error(frame) -> float:  # noqa: ANN001
+    """Largest error of the registered depth against the analytic wall, over valid pixels."""
+    K, T = frame.K, frame.T_map_cam
+    v, u = np.nonzero(frame.depth_m > 0)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], 1)
+    dx = rays @ T[:3, :3].T[:, 0]
+    z_true = (WALL_X_M - T[0, 3]) / dx
+    return float(np.max(np.abs(frame.depth_m[v, u] - z_true)))
+
+
+def test_unregistered_depth_is_registered_into_color(make_session: Callable[..., Path]) -> None:
+    path = make_session("ros1", frames=3)
+    with open_session(path) as s:
+        frame = list(FrameIterator(s))[1]
+    valid = frame.depth_m > 0
+    assert valid.mean() > 0.8
+    # Registered depth follows the wall as the color camera sees it; the error is the 1 mm
+    # quantisation plus the nearest-pixel step of the 2.5 cm baseline.
+    assert _wall_error(frame) < 0.03
+
+
+@pytest.mark.parametrize("spec", [
+    {"registered": True, "compressed": True, "depth_encoding": "compressedDepth"},
+    {"depth_encoding": "32FC1"},
+])
+def test_variants_of_encoding(make_session: Callable[..., Path], spec: dict) -> None:
+    path = make_session("ros2-mcap", frames=3, **spec)
+    with open_session(path) as s:
+        frames = list(FrameIterator(s))
+    assert len(frames) == 3
+    assert _wall_error(frames[0]) < 0.03
+
+
+def test_missing_camera_info_asks_for_intrinsics_file(make_session: Callable[..., Path], tmp_path: Path) -> None:
+    path = make_session("ros1", frames=3, with_camera_info=False, registered=True)
+    with open_session(path) as s, pytest.raises(SyncError, match=r"no CameraInfo for /camera/color/image_raw: pass --intrinsics FILE"):
+        list(FrameIterator(s))
+    report = inspect_session(path).as_dict()
+    assert any("pass --intrinsics FILE" in p["fix"] for p in report["problems"])
+    cam = CameraIntrinsics(64, 48, np.array([[45.7, 0, 31.5], [0, 45.7, 23.5], [0, 0, 1]]))
+    write_camera_yaml(tmp_path / "cam.yaml", cam)
+    assert np.allclose(load_camera_yaml(tmp_path / "cam.yaml").K, cam.K)
+    cfg = config_from_dict({"session": {"intrinsics_file": str(tmp_path / "cam.yaml")}})
+    with open_session(path) as s:
+        assert len(list(FrameIterator(s, cfg))) == 3
+
+
+def test_camera_extrinsic_from_config_when_tf_lacks_it(make_session: Callable[..., Path]) -> None:
+    path = make_session("ros1", frames=3, with_camera_tf=False, registered=True)
+    with open_session(path) as s:
+        it = FrameIterator(s)
+        frames = list(it)
+    assert len(frames) == 3
+    assert any("configured camera extrinsic" in n for n in it.stats.notes)
+    # The default extrinsic equals the sample's mount, so the pose is still the true one.
+    assert np.allclose(frames[1].T_map_cam, camera_pose_in_map((frames[1].stamp_ns - frames[0].stamp_ns) / 1e9), atol=1e-9)
+
+
+def test_tolerance_drops_pairs_and_counts_why(make_session: Callable[..., Path]) -> None:
+    path = make_session("ros1", frames=4)
+    cfg = config_from_dict({"session": {"time_tolerance_ms": 1.0}})  # depth is 2 ms after color
+    with open_session(path) as s:
+        it = FrameIterator(s, cfg)
+        assert list(it) == []
+    assert it.stats.dropped["no depth within tolerance"] == 4
+    assert it.stats.dropped["depth without color"] == 4
+
+
+def test_pair_stamps_uses_each_depth_once() -> None:
+    pairs = pair_stamps([0, 10, 20], [1, 2, 19], 5)
+    assert pairs == [(0, 0), (2, 2)]
+    assert pair_stamps([0, 1], [0], 5) == [(0, 0)]
+
+
+def test_registration_keeps_the_nearest_point() -> None:
+    cam = CameraIntrinsics(4, 4, np.array([[2.0, 0, 1.5], [0, 2.0, 1.5], [0, 0, 1]]))
+    depth = np.zeros((4, 4), np.float32)
+    depth[1, 1], depth[1, 2] = 2.0, 1.0
+    T = np.eye(4)
+    T[0, 3] = -1.0  # a baseline that puts both points on one color pixel
+    out = register_depth(depth, cam, cam, T)
+    # u' = (x - 1) / z * 2 + 1.5 with x = (u - 1.5) / 2 * z: both points land on u' = 0.
+    assert out[1, 0] == pytest.approx(1.0)
+    assert np.count_nonzero(out) == 1
+
+
+def test_bad_files_are_refused_with_the_cause(tmp_path: Path, make_session: Callable[..., Path]) -> None:
+    with pytest.raises(SessionError, match=r"no such file or folder"):
+        open_session(tmp_path / "missing.bag")
+    (tmp_path / "empty.bag").write_bytes(b"")
+    with pytest.raises(SessionError, match=r"empty\.bag: file is empty"):
+        open_session(tmp_path / "empty.bag")
+    (tmp_path / "junk.bag").write_bytes(b"hello world, not a bag")
+    with pytest.raises(SessionError, match=r"junk\.bag: unknown session format"):
+        open_session(tmp_path / "junk.bag")
+    good = make_session("ros1", frames=3)
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(SessionError, match=r"cut\.bag: cannot open"):
+        open_session(cut)
+    mgood = make_session("mcap", frames=3)
+    mcut = tmp_path / "cut.mcap"
+    mcut.write_bytes(mgood.read_bytes()[: mgood.stat().st_size // 2])
+    try:  # a truncated MCAP is scanned; messages after the cut are reported, never invented
+        with open_session(mcut) as s:
+            assert any("summary" in n for n in s.notes)
+            with pytest.raises(SessionError, match=r"cut\.mcap: unreadable after \d+ messages"):
+                list(s.messages())
+    except SessionError as err:
+        assert "cut.mcap" in str(err)
+
+
+def test_unknown_topic_is_named(make_session: Callable[..., Path]) -> None:
+    with open_session(make_session("ros1", frames=2)) as s, pytest.raises(SessionError, match=r"topic '/nope' is not in this session"):
+        list(s.messages(["/nope"]))
+
+
+def test_writer_leaves_nothing_on_error(tmp_path: Path) -> None:
+    out = tmp_path / "x"
+    with pytest.raises(RuntimeError), SessionWriter(out, "ros2-sqlite3") as w:
+        w.write("/a", 1, w.build("std_msgs/msg/String", data="hi"))
+        raise RuntimeError("boom")
+    assert not out.exists() and list(tmp_path.iterdir()) == []

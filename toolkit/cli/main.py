@@ -1,0 +1,105 @@
+"""The root ``semmap`` command.
+
+Sub-commands come from the ``semmap.commands`` entry-point group (declared in ``setup.cfg``), so this
+module imports nothing from the feature packages; they register themselves. Every
+:class:`~toolkit.errors.SemmapError` becomes a one-line ``Error: ...`` and its exit code (1 for bad
+data, 2 for bad usage); ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from importlib.metadata import entry_points
+from typing import Any
+
+import click
+
+from toolkit import __version__
+from toolkit.errors import SemmapError
+
+__all__ = ["SemmapGroup", "cli", "main"]
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+class SemmapFailure(click.ClickException):
+    """A SemmapError on its way out of the CLI, with the error's exit code."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class PluginGroup(click.Group):
+    """A group whose sub-commands are its own plus those of an entry-point group."""
+
+    def __init__(self, *args: Any, entry_point_group: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.entry_point_group = entry_point_group
+        self._loaded = False
+
+    def _load(self) -> None:
+        if self._loaded or not self.entry_point_group:
+            return
+        self._loaded = True
+        for ep in entry_points(group=self.entry_point_group):
+            if ep.name not in self.commands:
+                cmd = ep.load()
+                self.add_command(cmd, ep.name)
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        self._load()
+        return sorted(self.commands)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        self._load()
+        return self.commands.get(cmd_name)
+
+
+class SemmapGroup(PluginGroup):
+    """The root group: loads plugins and turns library errors into clean exits."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except SemmapError as err:
+            if (ctx.obj or {}).get("debug"):
+                raise
+            raise SemmapFailure(str(err), err.exit_code) from err
+        except (click.ClickException, click.exceptions.Exit, click.Abort, KeyboardInterrupt):
+            raise
+        except Exception as err:
+            if (ctx.obj or {}).get("debug"):
+                raise
+            raise SemmapFailure(f"internal error: {type(err).__name__}: {err} (rerun with --debug for the traceback)", 1) from err
+
+
+@click.group(cls=SemmapGroup, entry_point_group="semmap.commands", context_settings=CONTEXT)
+@click.version_option(__version__, "--version", prog_name="semmap")
+@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug messages).")
+@click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, debug: bool) -> None:
+    """semmap: semantic maps from logged mobile-robot sessions.
+
+    \b
+    Examples:
+      semmap inspect run.bag
+      semmap config init semmap.yaml
+      semmap demo --out demo_out
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+    ctx.obj["verbose"] = verbose
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def main() -> None:
+    """Console entry point."""
+    cli(prog_name="semmap")
+
+
+PLANNED = {**CONTEXT, "ignore_unknown_options": True, "allow_extra_args": True}
+"""Context settings of a command that exists only as an interface: it takes any arguments and refuses."""
