@@ -8,7 +8,6 @@ from toolkit.cli.core import not_built
 from toolkit.cli.main import PLANNED
 
 
-
 @click.command("annotate", context_settings=PLANNED)
 def annotate() -> None:
     """Label robot-view images with a Label Studio server (not built yet).

@@ -8,7 +8,6 @@ from toolkit.cli.core import not_built
 from toolkit.cli.main import PLANNED
 
 
-
 @click.command("report", context_settings=PLANNED)
 def report() -> None:
     """Write an HTML/Markdown report from runs, benchmarks and evaluations (not built yet).

@@ -16,7 +16,9 @@ def test_dumped_defaults_load_back_equal(tmp_path: Path) -> None:
 
 
 def test_changed_values_survive_a_round_trip(tmp_path: Path) -> None:
-    cfg = config_from_dict({"repair": {"window_px": 7, "range_ref": "guide"}, "fusion": {"geometric_given_object": {"free": 0.3}}})
+    cfg = config_from_dict(
+        {"repair": {"window_px": 7, "range_ref": "guide"}, "fusion": {"geometric_given_object": {"free": 0.3}}}
+    )
     p = tmp_path / "x.yaml"
     p.write_text(dump_config_yaml(cfg))
     again = load_config(p)
@@ -28,7 +30,9 @@ def test_changed_values_survive_a_round_trip(tmp_path: Path) -> None:
 def test_unknown_key_names_key_file_and_allowed_keys(tmp_path: Path) -> None:
     p = tmp_path / "bad.yaml"
     p.write_text("repair:\n  windw_px: 9\n")
-    with pytest.raises(ConfigError, match=r"bad\.yaml: repair: unknown key 'windw_px'; allowed keys: enabled, backend, .*window_px"):
+    with pytest.raises(
+        ConfigError, match=r"bad\.yaml: repair: unknown key 'windw_px'; allowed keys: enabled, backend, .*window_px"
+    ):
         load_config(p)
 
 

@@ -46,8 +46,11 @@ def test_color_encodings_come_out_rgb(encoding: str) -> None:
     rgb[0, 0] = (255, 0, 0)  # red
     rgb[1, 2] = (0, 0, 255)  # blue
     src = {
-        "rgb8": rgb, "bgr8": rgb[..., ::-1], "rgba8": np.dstack([rgb, np.full((2, 3), 9, np.uint8)]),
-        "bgra8": np.dstack([rgb[..., ::-1], np.full((2, 3), 9, np.uint8)]), "mono8": rgb[..., 0],
+        "rgb8": rgb,
+        "bgr8": rgb[..., ::-1],
+        "rgba8": np.dstack([rgb, np.full((2, 3), 9, np.uint8)]),
+        "bgra8": np.dstack([rgb[..., ::-1], np.full((2, 3), 9, np.uint8)]),
+        "mono8": rgb[..., 0],
     }[encoding]
     out = dec.decode_color(_img(src, encoding, pad=2))
     assert out.shape == (2, 3, 3) and out.dtype == np.uint8
@@ -59,7 +62,9 @@ def test_color_encodings_come_out_rgb(encoding: str) -> None:
 
 def test_bad_images_are_refused() -> None:
     with pytest.raises(DecodeError, match="unsupported image encoding 'yuv422'"):
-        dec.decode_image_array(SimpleNamespace(encoding="yuv422", height=1, width=1, step=2, is_bigendian=0, data=np.zeros(2, np.uint8)))
+        dec.decode_image_array(
+            SimpleNamespace(encoding="yuv422", height=1, width=1, step=2, is_bigendian=0, data=np.zeros(2, np.uint8))
+        )
     short = _img(np.zeros((4, 4), np.uint16), "16UC1")
     short.data = short.data[:10]
     with pytest.raises(DecodeError, match="10 data bytes, expected 4 rows of step 8"):
@@ -68,9 +73,9 @@ def test_bad_images_are_refused() -> None:
         dec.decode_depth(_img(np.zeros((1, 1, 3), np.uint8), "rgb8"))
 
 
-def test_compressed_depth_and_color_round_trip(tmp_path) -> None:  # noqa: ANN001
+def test_compressed_depth_and_color_round_trip(tmp_path) -> None:
     w = SessionWriter(tmp_path / "x.bag", "ros1")
-    mm = (np.arange(12, dtype=np.uint16).reshape(3, 4) * 300)
+    mm = np.arange(12, dtype=np.uint16).reshape(3, 4) * 300
     msg = w.compressed_depth(5, "cam", mm)
     assert dec.is_compressed_depth(msg)
     assert np.allclose(dec.decode_compressed_depth(msg), mm / 1000.0)
@@ -83,7 +88,7 @@ def test_compressed_depth_and_color_round_trip(tmp_path) -> None:  # noqa: ANN00
     assert not (tmp_path / "x.bag").exists()
 
 
-def test_camera_info_ros1_and_ros2_field_names(tmp_path) -> None:  # noqa: ANN001
+def test_camera_info_ros1_and_ros2_field_names(tmp_path) -> None:
     from toolkit.records import CameraIntrinsics
 
     cam = CameraIntrinsics(512, 424, np.array([[365.0, 0, 256], [0, 366.0, 212], [0, 0, 1]]), np.zeros(5), "plumb_bob", "ir")

@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from toolkit.errors import TFError
-from toolkit.geometry import invert_transform, matrix_from_quat, quat_from_matrix, quat_from_yaw, slerp, transform_from_tq, yaw_from_quat
+from toolkit.geometry import (
+    invert_transform,
+    matrix_from_quat,
+    quat_from_matrix,
+    quat_from_yaw,
+    slerp,
+    transform_from_tq,
+    yaw_from_quat,
+)
 from toolkit.records import OccupancyGrid, StampedTransform
 from toolkit.session.tf import TFBuffer
 

@@ -44,7 +44,7 @@ def test_every_format_reads_back_with_roles_sync_and_pose(make_session: Callable
     assert f.grid is not None and f.grid.data.max() == 100
 
 
-def _wall_error(frame) -> float:  # noqa: ANN001
+def _wall_error(frame) -> float:
     """Largest error of the registered depth against the analytic wall, over valid pixels."""
     K, T = frame.K, frame.T_map_cam
     v, u = np.nonzero(frame.depth_m > 0)
@@ -65,10 +65,13 @@ def test_unregistered_depth_is_registered_into_color(make_session: Callable[...,
     assert _wall_error(frame) < 0.03
 
 
-@pytest.mark.parametrize("spec", [
-    {"registered": True, "compressed": True, "depth_encoding": "compressedDepth"},
-    {"depth_encoding": "32FC1"},
-])
+@pytest.mark.parametrize(
+    "spec",
+    [
+        {"registered": True, "compressed": True, "depth_encoding": "compressedDepth"},
+        {"depth_encoding": "32FC1"},
+    ],
+)
 def test_variants_of_encoding(make_session: Callable[..., Path], spec: dict) -> None:
     path = make_session("ros2-mcap", frames=3, **spec)
     with open_session(path) as s:
@@ -79,7 +82,10 @@ def test_variants_of_encoding(make_session: Callable[..., Path], spec: dict) -> 
 
 def test_missing_camera_info_asks_for_intrinsics_file(make_session: Callable[..., Path], tmp_path: Path) -> None:
     path = make_session("ros1", frames=3, with_camera_info=False, registered=True)
-    with open_session(path) as s, pytest.raises(SyncError, match=r"no CameraInfo for /camera/color/image_raw: pass --intrinsics FILE"):
+    with (
+        open_session(path) as s,
+        pytest.raises(SyncError, match=r"no CameraInfo for /camera/color/image_raw: pass --intrinsics FILE"),
+    ):
         list(FrameIterator(s))
     report = inspect_session(path).as_dict()
     assert any("pass --intrinsics FILE" in p["fix"] for p in report["problems"])
@@ -147,23 +153,22 @@ def test_bad_files_are_refused_with_the_cause(tmp_path: Path, make_session: Call
     mgood = make_session("mcap", frames=3)
     mcut = tmp_path / "cut.mcap"
     mcut.write_bytes(mgood.read_bytes()[: mgood.stat().st_size // 2])
-    try:  # a truncated MCAP is scanned; messages after the cut are reported, never invented
-        with open_session(mcut) as s:
-            assert any("summary" in n for n in s.notes)
-            with pytest.raises(SessionError, match=r"cut\.mcap: unreadable after \d+ messages"):
-                list(s.messages())
-    except SessionError as err:
-        assert "cut.mcap" in str(err)
+    with pytest.raises(SessionError, match=r"cut\.mcap: not a readable MCAP file: truncated"):
+        open_session(mcut)
 
 
 def test_unknown_topic_is_named(make_session: Callable[..., Path]) -> None:
-    with open_session(make_session("ros1", frames=2)) as s, pytest.raises(SessionError, match=r"topic '/nope' is not in this session"):
+    with (
+        open_session(make_session("ros1", frames=2)) as s,
+        pytest.raises(SessionError, match=r"topic '/nope' is not in this session"),
+    ):
         list(s.messages(["/nope"]))
 
 
 def test_writer_leaves_nothing_on_error(tmp_path: Path) -> None:
     out = tmp_path / "x"
-    with pytest.raises(RuntimeError), SessionWriter(out, "ros2-sqlite3") as w:
-        w.write("/a", 1, w.build("std_msgs/msg/String", data="hi"))
+    w = SessionWriter(out, "ros2-sqlite3")
+    w.write("/a", 1, w.build("std_msgs/msg/String", data="hi"))
+    with pytest.raises(RuntimeError), w:
         raise RuntimeError("boom")
     assert not out.exists() and list(tmp_path.iterdir()) == []

@@ -49,10 +49,10 @@ __all__ = [
 
 def param(
     default: Any,
-    help: str,  # noqa: A002 - the natural name for a field's help text
+    help: str,
     *,
-    min: float | None = None,  # noqa: A002
-    max: float | None = None,  # noqa: A002
+    min: float | None = None,
+    max: float | None = None,
     choices: tuple[Any, ...] | None = None,
     odd: bool = False,
     length: int | None = None,
@@ -70,7 +70,8 @@ def param(
     """
     meta = {"help": help, "min": min, "max": max, "choices": choices, "odd": odd, "length": length}
     if isinstance(default, list):
-        return field(default_factory=lambda d=default: list(d), metadata=meta)
+        items = list(default)
+        return field(default_factory=lambda: list(items), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -91,9 +92,7 @@ class SessionConfig:
         "header", "time of a message: its header stamp or the bag's receive time", choices=("header", "receive")
     )
     time_tolerance_ms: float = param(20.0, "max color-depth stamp difference for a pair", min=0.0, max=1000.0)
-    tf_extrapolation_ms: float = param(
-        100.0, "how far beyond the first/last transform a lookup may reach", min=0.0, max=10000.0
-    )
+    tf_extrapolation_ms: float = param(100.0, "how far beyond the first/last transform a lookup may reach", min=0.0, max=10000.0)
     intrinsics_file: str | None = param(None, "camera_calibration YAML for color when the bag has no CameraInfo")
     depth_intrinsics_file: str | None = param(None, "camera_calibration YAML for depth when the bag has none")
     depth_unit_m: float = param(0.001, "metres per unit of integer depth images (0.001 = mm)", min=1e-6, max=1.0)
@@ -125,12 +124,8 @@ class RepairConfig:
     device: str = param("auto", "torch device", choices=("auto", "cpu", "cuda"))
     window_px: int = param(11, "square window side, pixels (the paper: 11)", min=3, max=51, odd=True)
     sigma_space_px: float = param(3.0, "spatial Gaussian sigma, pixels", min=0.1, max=100.0)
-    sigma_range: float = param(
-        0.1, "range-term sigma: metres for range_ref=median, 0-255 units for guide", min=1e-6, max=1000.0
-    )
-    range_ref: str = param(
-        "median", "reference of the range term for an invalid pixel", choices=("median", "guide", "none")
-    )
+    sigma_range: float = param(0.1, "range-term sigma: metres for range_ref=median, 0-255 units for guide", min=1e-6, max=1000.0)
+    range_ref: str = param("median", "reference of the range term for an invalid pixel", choices=("median", "guide", "none"))
     max_gap_px: int = param(0, "extra passes fill holes up to this width; 0 = one pass", min=0, max=512)
     crop_rows: int = param(0, "rows skipped at top and bottom (the paper: 12)", min=0, max=200)
 
@@ -287,9 +282,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in data:
         if key not in fields:
-            raise ConfigError(
-                f"{where}: unknown key {key!r}; allowed keys: {', '.join(fields)}"
-            )
+            raise ConfigError(f"{where}: unknown key {key!r}; allowed keys: {', '.join(fields)}")
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _convert(value, hints[name], f"{where}.{name}" if where else name, dict(fields[name].metadata))
@@ -359,7 +352,11 @@ def config_hash(cfg: PipelineConfig) -> str:
 
 
 def _yaml_scalar(value: Any) -> str:
-    return json.dumps(value) if isinstance(value, str) else yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+    return (
+        json.dumps(value)
+        if isinstance(value, str)
+        else yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+    )
 
 
 def _dump_section(obj: Any, indent: int, lines: list[str]) -> None:

@@ -17,9 +17,9 @@ __all__ = [
     "quat_from_yaw",
     "quat_multiply",
     "slerp",
+    "tq_from_transform",
     "transform_from_tq",
     "transform_points",
-    "tq_from_transform",
     "yaw_from_quat",
 ]
 

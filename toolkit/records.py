@@ -98,7 +98,7 @@ class LaserScan:
     @property
     def angles(self) -> NDArray[np.float64]:
         """Beam angles, radians, ``(N,)``."""
-        return self.angle_min + self.angle_increment * np.arange(len(self.ranges_m))
+        return np.asarray(self.angle_min + self.angle_increment * np.arange(len(self.ranges_m)), dtype=np.float64)
 
     def valid(self) -> NDArray[np.bool_]:
         """Mask of beams with a return inside ``[range_min_m, range_max_m]``."""

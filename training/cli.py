@@ -8,7 +8,6 @@ from toolkit.cli.core import not_built
 from toolkit.cli.main import PLANNED
 
 
-
 @click.command("train", context_settings=PLANNED)
 def train() -> None:
     """Train the Light_L SSD detector on a COCO or VOC dataset (not built yet).

@@ -26,7 +26,14 @@ def not_built(command: str, issue: str) -> None:
 
 def config_option(f: Callable[..., Any]) -> Callable[..., Any]:
     """``--config FILE``: the pipeline config (defaults when omitted)."""
-    return click.option("--config", "-c", "config_path", type=click.Path(dir_okay=False), default=None, help="Pipeline config YAML (see 'semmap config init').")(f)
+    return click.option(
+        "--config",
+        "-c",
+        "config_path",
+        type=click.Path(dir_okay=False),
+        default=None,
+        help="Pipeline config YAML (see 'semmap config init').",
+    )(f)
 
 
 def load_effective_config(config_path: str | None, **session_overrides: Any) -> PipelineConfig:
@@ -94,7 +101,9 @@ def config_show(config_path: str | None, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps({"hash": config_hash(cfg), "config": config_to_dict(cfg)}, indent=2))
     else:
-        click.echo(dump_config_yaml(cfg, header=f"effective config (hash {config_hash(cfg)}) from {config_path or 'defaults'}"), nl=False)
+        click.echo(
+            dump_config_yaml(cfg, header=f"effective config (hash {config_hash(cfg)}) from {config_path or 'defaults'}"), nl=False
+        )
 
 
 # ---------------------------------------------------------------------------------------------- inspect
@@ -102,7 +111,9 @@ def config_show(config_path: str | None, as_json: bool) -> None:
 
 def _print_report(report: dict[str, Any]) -> None:
     echo = click.echo
-    echo(f"{report['path']}  [{report['format']}]  {report['size_bytes'] / 1e6:.1f} MB  {report['duration_s']:.1f} s  {report['message_count']} messages")
+    echo(
+        f"{report['path']}  [{report['format']}]  {report['size_bytes'] / 1e6:.1f} MB  {report['duration_s']:.1f} s  {report['message_count']} messages"
+    )
     echo("")
     echo(f"{'topic':<44} {'type':<36} {'count':>7} {'rate Hz':>8}")
     for t in report["topics"]:
@@ -116,12 +127,16 @@ def _print_report(report: dict[str, Any]) -> None:
         extra = f", {img['depth_unit_m']} m/unit" if "depth_unit_m" in img else ""
         echo(f"{role}: {img.get('encoding')} {img.get('width')}x{img.get('height')} in {img.get('frame_id')}{extra}")
     s = report["sync"]
-    echo(f"sync: {s['pairs']} color-depth pairs of {s['color']} color / {s['depth']} depth within {s['tolerance_ms']} ms ({s['stamp_source']} stamps), {s['pairs_with_pose']} with a pose")
+    echo(
+        f"sync: {s['pairs']} color-depth pairs of {s['color']} color / {s['depth']} depth within {s['tolerance_ms']} ms ({s['stamp_source']} stamps), {s['pairs_with_pose']} with a pose"
+    )
     tf = report["tf"]
     if tf["edges"]:
         echo("tf: " + ", ".join(f"{e['parent']}->{e['child']}{' (static)' if e['static'] else ''}" for e in tf["edges"]))
         if tf["camera_chain"]:
-            echo(f"camera chain: {' -> '.join(tf['camera_chain'])} ({'connected' if tf['connected'] else 'NOT connected'} to the map)")
+            echo(
+                f"camera chain: {' -> '.join(tf['camera_chain'])} ({'connected' if tf['connected'] else 'NOT connected'} to the map)"
+            )
     if report["problems"]:
         echo("")
         echo("problems:")
@@ -136,10 +151,14 @@ def _print_report(report: dict[str, Any]) -> None:
 @click.argument("session", type=click.Path())
 @config_option
 @click.option("--intrinsics", type=click.Path(dir_okay=False), default=None, help="camera_calibration YAML of the color camera.")
-@click.option("--depth-intrinsics", type=click.Path(dir_okay=False), default=None, help="camera_calibration YAML of the depth camera.")
+@click.option(
+    "--depth-intrinsics", type=click.Path(dir_okay=False), default=None, help="camera_calibration YAML of the depth camera."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the stable JSON report (schema in the README).")
 @click.option("--strict", is_flag=True, help="Exit 1 when the report lists an error.")
-def inspect_cmd(session: str, config_path: str | None, intrinsics: str | None, depth_intrinsics: str | None, as_json: bool, strict: bool) -> None:
+def inspect_cmd(
+    session: str, config_path: str | None, intrinsics: str | None, depth_intrinsics: str | None, as_json: bool, strict: bool
+) -> None:
     """The session doctor: topics, roles, encodings, sync, TF, and what to fix.
 
     SESSION is a ROS1 .bag, a ROS2 bag folder (sqlite3 or mcap), a .db3 or an .mcap file.
@@ -185,7 +204,9 @@ def bench_group() -> None:
 @click.option("--all-cores", is_flag=True, help="Do not pin the process to one core.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
-def bench_read_cmd(session: str | None, config_path: str | None, frames: int, repeats: int, all_cores: bool, as_json: bool, out: str | None) -> None:
+def bench_read_cmd(
+    session: str | None, config_path: str | None, frames: int, repeats: int, all_cores: bool, as_json: bool, out: str | None
+) -> None:
     """MB/s of image payload and synchronised frames/s, beside a plain AnyReader loop.
 
     Without SESSION, an uncompressed ROS1 sample session (640x480 rgb8 color, 512x424 16UC1 depth,
@@ -265,4 +286,3 @@ def simulate_dataset() -> None:
       semmap simulate dataset data/ --images 2000
     """
     not_built("simulate dataset", "simulation issue")
-

@@ -55,9 +55,9 @@ def bench_read(path: str | Path, config: PipelineConfig | None = None, repeats: 
     best_frames: dict[str, Any] | None = None
     for _ in range(repeats):
         b = _baseline(p)
-        if b is not None and "error" not in b and (best_base is None or b["seconds"] < best_base["seconds"]):
-            best_base = b
-        elif b is not None and "error" in b:
+        if (b is not None and "error" not in b and (best_base is None or b["seconds"] < best_base["seconds"])) or (
+            b is not None and "error" in b
+        ):
             best_base = b
         with open_session(p) as s:
             roles = detect_roles(s.topics, cfg.session)
@@ -96,7 +96,11 @@ def bench_read(path: str | Path, config: PipelineConfig | None = None, repeats: 
         "benchmark": "read",
         "session": str(p),
         "repeats": repeats,
-        "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(), "python": platform.python_version()},
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+        },
         "baseline_anyreader": best_base,
         "images": best_img,
         "frames": best_frames,

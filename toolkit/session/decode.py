@@ -14,8 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.errors import DecodeError
-from toolkit.records import CameraIntrinsics, LaserScan, OccupancyGrid, Odometry, StampedTransform
 from toolkit.geometry import yaw_from_quat
+from toolkit.records import CameraIntrinsics, LaserScan, OccupancyGrid, Odometry, StampedTransform
 
 __all__ = [
     "COLOR_ENCODINGS",
@@ -119,14 +119,14 @@ def decode_color(msg: Any, where: str = "color") -> NDArray[np.uint8]:
         raise DecodeError(f"{where}: encoding {msg.encoding!r} is not an 8-bit color encoding")
     enc = msg.encoding
     if arr.ndim == 2:
-        return cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
+        return np.asarray(cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB), dtype=np.uint8)
     if enc in ("bgr8", "8UC3"):
-        return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+        return np.asarray(cv2.cvtColor(arr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
     if enc in ("bgra8", "8UC4"):
-        return cv2.cvtColor(arr, cv2.COLOR_BGRA2RGB)
+        return np.asarray(cv2.cvtColor(arr, cv2.COLOR_BGRA2RGB), dtype=np.uint8)
     if enc == "rgba8":
-        return np.ascontiguousarray(arr[:, :, :3])
-    return arr
+        return np.ascontiguousarray(arr[:, :, :3], dtype=np.uint8)
+    return np.asarray(arr, dtype=np.uint8)
 
 
 def decode_compressed_color(msg: Any, where: str = "color") -> NDArray[np.uint8]:
@@ -135,7 +135,7 @@ def decode_compressed_color(msg: Any, where: str = "color") -> NDArray[np.uint8]
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     if img is None:
         raise DecodeError(f"{where}: compressed image (format {msg.format!r}) does not decode")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
 def is_compressed_depth(msg: Any) -> bool:
@@ -163,7 +163,7 @@ def decode_compressed_depth(msg: Any, depth_unit_m: float = 0.001, where: str = 
         raise DecodeError(f"{where}: compressed depth (format {fmt!r}) does not decode as PNG")
     if img.ndim != 2 or img.dtype != np.uint16:
         raise DecodeError(f"{where}: compressed depth decodes to {img.dtype} with shape {img.shape}, expected 16-bit mono")
-    if "32FC1" in fmt and a is not None:
+    if "32FC1" in fmt and a is not None and b is not None:
         v = img.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where(v > 0, float(a) / (v - float(b)), 0.0).astype(np.float32)
@@ -174,7 +174,7 @@ def decode_compressed_depth(msg: Any, depth_unit_m: float = 0.001, where: str = 
 
 def decode_camera_info(msg: Any) -> CameraIntrinsics:
     """Intrinsics from ``sensor_msgs/CameraInfo`` (ROS1 ``K/D`` or ROS2 ``k/d``)."""
-    K = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(3, 3)
+    K: NDArray[np.float64] = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(3, 3)
     D = np.asarray(_field(msg, "d", "D"), dtype=np.float64).ravel()
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         P = np.asarray(_field(msg, "p", "P"), dtype=np.float64).reshape(3, 4)

@@ -115,7 +115,9 @@ def _inspect(session: Session, cfg: PipelineConfig) -> InspectReport:
     tf = TFBuffer(int(s.tf_extrapolation_ms * 1e6))
     decode_failures: dict[str, str] = {}
     stamped_roles = {roles.color: "color", roles.depth: "depth"}
-    header_topics = {t for t in (roles.color, roles.depth, roles.scan, roles.map, roles.odom, roles.color_info, roles.depth_info) if t}
+    header_topics = {
+        t for t in (roles.color, roles.depth, roles.scan, roles.map, roles.odom, roles.color_info, roles.depth_info) if t
+    }
     for msg in session.messages():
         t = msg.topic
         first.setdefault(t, msg.log_time_ns)
@@ -142,16 +144,28 @@ def _inspect(session: Session, cfg: PipelineConfig) -> InspectReport:
     topics = []
     for name, info in sorted(session.topics.items()):
         f, last_t = first.get(name), last.get(name)
-        rate = (info.count - 1) / ((last_t - f) / 1e9) if f is not None and last_t is not None and last_t > f and info.count > 1 else None
-        offs = header_offsets.get(name)
-        topics.append({
-            "name": name, "type": info.msgtype, "count": info.count, "rate_hz": round(rate, 3) if rate else None,
-            "first_ns": f, "last_ns": last_t, "serialization": info.serialization, "decodable": info.decodable and name not in decode_failures,
-            "problem": info.problem or decode_failures.get(name),
-            "header_offset_ms": round(float(np.median(offs)) / 1e6, 3) if offs else None,
-        })
-    starts = [v for v in first.values()]
-    ends = [v for v in last.values()]
+        rate = (
+            (info.count - 1) / ((last_t - f) / 1e9)
+            if f is not None and last_t is not None and last_t > f and info.count > 1
+            else None
+        )
+        topic_offsets = header_offsets.get(name)
+        topics.append(
+            {
+                "name": name,
+                "type": info.msgtype,
+                "count": info.count,
+                "rate_hz": round(rate, 3) if rate else None,
+                "first_ns": f,
+                "last_ns": last_t,
+                "serialization": info.serialization,
+                "decodable": info.decodable and name not in decode_failures,
+                "problem": info.problem or decode_failures.get(name),
+                "header_offset_ms": round(float(np.median(topic_offsets)) / 1e6, 3) if topic_offsets else None,
+            }
+        )
+    starts = list(first.values())
+    ends = list(last.values())
     data: dict[str, Any] = {
         "schema": SCHEMA_VERSION,
         "path": str(session.path),
@@ -177,7 +191,7 @@ def _describe_image(role: str, msgtype: str, obj: Any, unit: float) -> dict[str,
     if msgtype.endswith("CompressedImage"):
         out["encoding"] = str(obj.format)
         try:
-            arr = (dec.decode_compressed_depth(obj, unit) if role == "depth" else dec.decode_compressed_color(obj))
+            arr = dec.decode_compressed_depth(obj, unit) if role == "depth" else dec.decode_compressed_color(obj)
             out["height"], out["width"] = int(arr.shape[0]), int(arr.shape[1])
         except DecodeError as err:
             out["error"] = str(err)
@@ -216,7 +230,9 @@ def _tf_section(tf: TFBuffer, roles: Roles, images: dict[str, Any], cfg: Pipelin
     }
 
 
-def _sync_section(stamps: dict[str, list[int]], roles: Roles, tf: TFBuffer, images: dict[str, Any], cfg: PipelineConfig) -> dict[str, Any]:
+def _sync_section(
+    stamps: dict[str, list[int]], roles: Roles, tf: TFBuffer, images: dict[str, Any], cfg: PipelineConfig
+) -> dict[str, Any]:
     s = cfg.session
     cs = stamps.get(roles.color or "", [])
     ds = stamps.get(roles.depth or "", [])
@@ -233,12 +249,18 @@ def _sync_section(stamps: dict[str, list[int]], roles: Roles, tf: TFBuffer, imag
             except TFError:
                 pass
     return {
-        "color": len(cs), "depth": len(ds), "pairs": len(pairs), "pairs_with_pose": with_pose,
-        "tolerance_ms": s.time_tolerance_ms, "stamp_source": s.stamp_source,
+        "color": len(cs),
+        "depth": len(ds),
+        "pairs": len(pairs),
+        "pairs_with_pose": with_pose,
+        "tolerance_ms": s.time_tolerance_ms,
+        "stamp_source": s.stamp_source,
     }
 
 
-def _diagnose(session: Session, data: dict[str, Any], roles: Roles, failures: dict[str, str], cfg: PipelineConfig) -> list[dict[str, str]]:
+def _diagnose(
+    session: Session, data: dict[str, Any], roles: Roles, failures: dict[str, str], cfg: PipelineConfig
+) -> list[dict[str, str]]:
     s = cfg.session
     out = []
     for note in session.notes:
@@ -253,20 +275,48 @@ def _diagnose(session: Session, data: dict[str, Any], roles: Roles, failures: di
     if roles.depth and roles.depth_info is None and not s.depth_intrinsics_file:
         c, d = img.get("color", {}), img.get("depth", {})
         if c and d and (c.get("width"), c.get("height")) != (d.get("width"), d.get("height")):
-            out.append(_problem("error", f"no CameraInfo for {roles.depth} and its size differs from color", "pass --depth-intrinsics FILE"))
+            out.append(
+                _problem(
+                    "error", f"no CameraInfo for {roles.depth} and its size differs from color", "pass --depth-intrinsics FILE"
+                )
+            )
         else:
             out.append(_problem("info", f"no CameraInfo for {roles.depth}: depth is taken as registered to color", ""))
     tfd = data["tf"]
     if s.map_frame not in tfd["frames"]:
-        out.append(_problem("error", f"no '{s.map_frame}' frame in TF: the session has no SLAM pose", "record the SLAM node's /tf, or set session.map_frame"))
+        out.append(
+            _problem(
+                "error",
+                f"no '{s.map_frame}' frame in TF: the session has no SLAM pose",
+                "record the SLAM node's /tf, or set session.map_frame",
+            )
+        )
     elif tfd["camera_frame"] and not tfd["connected"]:
         if tfd["robot_connected"]:
-            out.append(_problem("warning", f"no TF from {s.robot_frame} to {tfd['camera_frame']}", "the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw) is used; check it"))
+            out.append(
+                _problem(
+                    "warning",
+                    f"no TF from {s.robot_frame} to {tfd['camera_frame']}",
+                    "the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw) is used; check it",
+                )
+            )
         else:
-            out.append(_problem("error", f"{tfd['camera_frame']} is not connected to {s.map_frame} in TF", "record /tf and /tf_static, or set session.robot_frame"))
+            out.append(
+                _problem(
+                    "error",
+                    f"{tfd['camera_frame']} is not connected to {s.map_frame} in TF",
+                    "record /tf and /tf_static, or set session.robot_frame",
+                )
+            )
     for e in tfd["edges"]:
         if not e["static"] and e["max_gap_ms"] > 500:
-            out.append(_problem("warning", f"TF {e['parent']} -> {e['child']} has a gap of {e['max_gap_ms']:.0f} ms", "frames inside the gap get no pose and are skipped"))
+            out.append(
+                _problem(
+                    "warning",
+                    f"TF {e['parent']} -> {e['child']} has a gap of {e['max_gap_ms']:.0f} ms",
+                    "frames inside the gap get no pose and are skipped",
+                )
+            )
     for r in tfd["reparented"]:
         out.append(_problem("warning", f"TF frame changes parent: {r}", "only the latest parent is kept"))
     if roles.map is None:
@@ -275,15 +325,33 @@ def _diagnose(session: Session, data: dict[str, Any], roles: Roles, failures: di
         out.append(_problem("info", "no LaserScan topic", ""))
     sync = data["sync"]
     if roles.color and roles.depth and sync["pairs"] == 0:
-        out.append(_problem("error", f"no color-depth pair within {sync['tolerance_ms']} ms", "raise session.time_tolerance_ms or try session.stamp_source: receive"))
+        out.append(
+            _problem(
+                "error",
+                f"no color-depth pair within {sync['tolerance_ms']} ms",
+                "raise session.time_tolerance_ms or try session.stamp_source: receive",
+            )
+        )
     elif sync["pairs"] and sync["pairs_with_pose"] == 0 and s.map_frame in tfd["frames"]:
         out.append(_problem("error", "no color-depth pair has a pose in TF", "check that TF covers the image times"))
     for t in data["topics"]:
         if t["header_offset_ms"] is not None and abs(t["header_offset_ms"]) > 1000:
-            out.append(_problem("warning", f"{t['name']}: header stamps differ from receive times by {t['header_offset_ms']:.0f} ms", "set session.stamp_source: receive if the header clock is wrong"))
+            out.append(
+                _problem(
+                    "warning",
+                    f"{t['name']}: header stamps differ from receive times by {t['header_offset_ms']:.0f} ms",
+                    "set session.stamp_source: receive if the header clock is wrong",
+                )
+            )
     for name, err in failures.items():
         out.append(_problem("error" if name in (roles.color, roles.depth) else "warning", err, ""))
     undecodable = [t["name"] for t in data["topics"] if not session.topics[t["name"]].decodable]
     if undecodable:
-        out.append(_problem("info", f"{len(undecodable)} topics cannot be decoded (counted only): {', '.join(undecodable[:5])}{' ...' if len(undecodable) > 5 else ''}", ""))
+        out.append(
+            _problem(
+                "info",
+                f"{len(undecodable)} topics cannot be decoded (counted only): {', '.join(undecodable[:5])}{' ...' if len(undecodable) > 5 else ''}",
+                "",
+            )
+        )
     return out

@@ -50,7 +50,7 @@ def load_camera_yaml(path: str | os.PathLike[str], frame_id: str = "") -> Camera
         if key not in data:
             raise ConfigError(f"{p}: missing key {key!r} (camera_calibration format)")
     K = _matrix(data, "camera_matrix", 3, 3, p)
-    D = np.zeros(0)
+    D: np.ndarray = np.zeros(0)
     if "distortion_coefficients" in data:
         D = np.asarray(data["distortion_coefficients"].get("data", []), dtype=np.float64)
     return CameraIntrinsics(

@@ -18,6 +18,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import struct
 import tempfile
@@ -155,8 +156,7 @@ class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
         if not hasattr(self, "repairs"):
             self.repairs = []
         self.repairs.append(
-            f"index record at byte {start} declares data_len {size} but holds {count} entries "
-            f"({count * 12} bytes); read by count"
+            f"index record at byte {start} declares data_len {size} but holds {count} entries ({count * 12} bytes); read by count"
         )
 
 
@@ -255,8 +255,10 @@ class McapSource:
             except Exception as err:  # a damaged summary still leaves the data section readable
                 self.notes.append(f"summary section unreadable ({err}); scanned the data section")
                 summary = None
-            if summary is not None and summary.statistics is not None and (
-                summary.chunk_indexes or summary.statistics.message_count == 0
+            if (
+                summary is not None
+                and summary.statistics is not None
+                and (summary.chunk_indexes or summary.statistics.message_count == 0)
             ):
                 self._summary = summary
                 self._reader = reader
@@ -272,7 +274,10 @@ class McapSource:
             raise
         except Exception as err:
             self._fh.close()
-            raise SessionError(f"{path}: not a readable MCAP file: {type(err).__name__}: {err}") from err
+            cause = f"{type(err).__name__}: {err}"
+            if type(err).__name__ == "EndOfFile":
+                cause = "truncated: the file ends in the middle of a record"
+            raise SessionError(f"{path}: not a readable MCAP file: {cause}") from err
 
     def _add_channel(self, ch: Any, schema: Any, count: int) -> None:
         name = _normalise_type(schema.name) if schema is not None and schema.name else "<no schema>"
@@ -329,10 +334,10 @@ class McapSource:
 
         for rec in self._stream():
             if isinstance(rec, records.Message):
-                ch = self._channels.get(rec.channel_id)
-                if ch is None or (wanted is not None and ch.topic not in wanted):
+                chan: Any = self._channels.get(rec.channel_id)
+                if chan is None or (wanted is not None and chan.topic not in wanted):
                     continue
-                yield ch.topic, self._topics[ch.topic].msgtype, rec.log_time, rec.data
+                yield chan.topic, self._topics[chan.topic].msgtype, rec.log_time, rec.data
 
     def close(self) -> None:
         self._fh.close()
@@ -481,7 +486,9 @@ class Session:
         assert self._store is not None
         try:
             if info.serialization == "ros1":
-                return self._store.deserialize_ros1(bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data, msg.msgtype)
+                return self._store.deserialize_ros1(
+                    bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data, msg.msgtype
+                )
             return self._store.deserialize_cdr(bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data, msg.msgtype)
         except Exception as err:
             raise DecodeError(
@@ -492,10 +499,8 @@ class Session:
     def close(self) -> None:
         """Close every file (idempotent)."""
         for src in self.sources:
-            try:
+            with contextlib.suppress(Exception):  # closing must not mask the error that got us here
                 src.close()
-            except Exception:  # noqa: S110 - closing must not mask the error that got us here
-                pass
         self.sources = []
         if self._tmp is not None:
             self._tmp.cleanup()
@@ -644,7 +649,9 @@ def open_session(path: str | Path) -> Session:
                 prev = merged[name]
                 if prev.msgtype != t.msgtype:
                     session.notes.append(f"topic {name} changes type between files ({prev.msgtype}, {t.msgtype})")
-                merged[name] = _SourceTopic(prev.msgtype, prev.count + t.count, prev.serialization, prev.definition or t.definition)
+                merged[name] = _SourceTopic(
+                    prev.msgtype, prev.count + t.count, prev.serialization, prev.definition or t.definition
+                )
             else:
                 merged[name] = t
     try:

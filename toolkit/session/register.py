@@ -20,7 +20,9 @@ from toolkit.records import CameraIntrinsics
 __all__ = ["needs_registration", "register_depth"]
 
 
-def needs_registration(depth_cam: CameraIntrinsics, color_cam: CameraIntrinsics, T_color_depth: NDArray[np.float64] | None) -> bool:
+def needs_registration(
+    depth_cam: CameraIntrinsics, color_cam: CameraIntrinsics, T_color_depth: NDArray[np.float64] | None
+) -> bool:
     """False when depth is already in the color camera: same size, same K, identity extrinsic."""
     same_size = (depth_cam.width, depth_cam.height) == (color_cam.width, color_cam.height)
     same_k = np.allclose(depth_cam.K, color_cam.K, rtol=1e-4, atol=1e-3)
@@ -51,8 +53,8 @@ def register_depth(
     density = min(1.0, depth_cam.fx / color_cam.fx, depth_cam.fy / color_cam.fy)
     if density > 0.8:
         density = 1.0
-    grid_w = max(1, int(round(color_cam.width * density)))
-    grid_h = max(1, int(round(color_cam.height * density)))
+    grid_w = max(1, round(color_cam.width * density))
+    grid_h = max(1, round(color_cam.height * density))
     target = color_cam if density == 1.0 else color_cam.scaled(grid_w, grid_h)
 
     v, u = np.nonzero(depth_m > 0)
@@ -68,14 +70,14 @@ def register_depth(
     inside = (uc >= 0) & (uc < grid_w) & (vc >= 0) & (vc < grid_h)
     lin = vc[inside] * grid_w + uc[inside]
     zc = zc[inside]
-    out = np.zeros(grid_h * grid_w, dtype=np.float32)
+    flat = np.zeros(grid_h * grid_w, dtype=np.float32)
     if lin.size:
         order = np.lexsort((zc, lin))  # by pixel, nearest first within a pixel
         lin_sorted = lin[order]
         first = np.ones(lin_sorted.size, dtype=bool)
         first[1:] = lin_sorted[1:] != lin_sorted[:-1]
-        out[lin_sorted[first]] = zc[order][first]
-    out = out.reshape(grid_h, grid_w)
+        flat[lin_sorted[first]] = zc[order][first]
+    out: NDArray[np.float32] = flat.reshape(grid_h, grid_w)
     if (grid_w, grid_h) != (color_cam.width, color_cam.height):
-        out = cv2.resize(out, (color_cam.width, color_cam.height), interpolation=cv2.INTER_NEAREST)
+        out = np.asarray(cv2.resize(out, (color_cam.width, color_cam.height), interpolation=cv2.INTER_NEAREST), dtype=np.float32)
     return out

@@ -7,7 +7,6 @@ message type first and the name second; a config value always wins over detectio
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass, field
 
@@ -77,12 +76,20 @@ def _info_for(image_topic: str | None, infos: list[str]) -> str | None:
     """The CameraInfo topic sharing the longest namespace with ``image_topic``."""
     if image_topic is None or not infos:
         return None
-    ns = image_topic.rsplit("/", 1)[0]
-    if ns.endswith("/compressed") or ns.endswith("/compressedDepth"):
-        ns = ns.rsplit("/", 1)[0]
-    best = max(infos, key=lambda t: (len(os.path.commonprefix([t.rsplit("/", 1)[0] + "/", ns + "/"])), -len(t)))
-    common = os.path.commonprefix([best.rsplit("/", 1)[0] + "/", ns + "/"])
-    return best if common.strip("/") else None
+    ns = [p for p in image_topic.split("/")[:-1] if p]
+    if ns and ns[-1] in ("compressed", "compressedDepth"):
+        ns = ns[:-1]
+
+    def shared(info: str) -> int:
+        n = 0
+        for a, b in zip([p for p in info.split("/")[:-1] if p], ns, strict=False):
+            if a != b:
+                break
+            n += 1
+        return n
+
+    best = max(infos, key=lambda t: (shared(t), -len(t)))
+    return best if shared(best) > 0 else None
 
 
 def detect_roles(topics: dict[str, TopicInfo], cfg: SessionConfig | None = None) -> Roles:

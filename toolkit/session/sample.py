@@ -20,7 +20,7 @@ from toolkit.geometry import matrix_from_quat, quat_from_yaw
 from toolkit.records import CameraIntrinsics, OccupancyGrid, StampedTransform
 from toolkit.session.writer import SessionWriter
 
-__all__ = ["SampleSpec", "write_sample_session", "OPTICAL_IN_BASE"]
+__all__ = ["OPTICAL_IN_BASE", "SampleSpec", "write_sample_session"]
 
 OPTICAL_IN_BASE = np.array([-0.5, 0.5, -0.5, 0.5])
 """Rotation base_link -> optical frame (z forward, x right, y down) of a level, forward-looking camera."""
@@ -83,7 +83,11 @@ def write_sample_session(path: str | Path, fmt: str, spec: SampleSpec | None = N
     spec = spec or SampleSpec()
     cam_c = CameraIntrinsics(*spec.color_size, _K(spec.color_size, 70.0), np.zeros(5), "plumb_bob", "camera_color_optical_frame")
     dsize = spec.color_size if spec.registered else spec.depth_size
-    cam_d = cam_c if spec.registered else CameraIntrinsics(*dsize, _K(dsize, 70.6), np.zeros(5), "plumb_bob", "camera_depth_optical_frame")
+    cam_d = (
+        cam_c
+        if spec.registered
+        else CameraIntrinsics(*dsize, _K(dsize, 70.6), np.zeros(5), "plumb_bob", "camera_depth_optical_frame")
+    )
     cam_in_base = np.array([0.1, 0.0, 0.45])
     depth_offset = np.array([0.0, -0.025, 0.0]) if not spec.registered else np.zeros(3)  # depth camera 2.5 cm to the right
     dt = int(1e9 / spec.rate_hz)
@@ -103,17 +107,28 @@ def write_sample_session(path: str | Path, fmt: str, spec: SampleSpec | None = N
             x, y, yaw = robot_pose(ts)
             ox, oy, oyaw = (d * ts for d in odom_drift)  # odometry drifts; map->odom corrects it
             T_odom_base_xy = (x - ox, y - oy)
-            w.write("/tf", t + lag, w.tf([
-                StampedTransform(t, "map", "odom", np.array([ox, oy, 0.0]), quat_from_yaw(oyaw)),
-                StampedTransform(t, "odom", "base_link", np.array([*_rot2(-oyaw, T_odom_base_xy), 0.0]), quat_from_yaw(yaw - oyaw)),
-            ]))
-            w.write("/odom", t + lag, w.odometry(t, "odom", "base_link", np.array([*_rot2(-oyaw, T_odom_base_xy), 0.0]), quat_from_yaw(yaw - oyaw)))
+            w.write(
+                "/tf",
+                t + lag,
+                w.tf(
+                    [
+                        StampedTransform(t, "map", "odom", np.array([ox, oy, 0.0]), quat_from_yaw(oyaw)),
+                        StampedTransform(
+                            t, "odom", "base_link", np.array([*_rot2(-oyaw, T_odom_base_xy), 0.0]), quat_from_yaw(yaw - oyaw)
+                        ),
+                    ]
+                ),
+            )
+            w.write(
+                "/odom",
+                t + lag,
+                w.odometry(t, "odom", "base_link", np.array([*_rot2(-oyaw, T_odom_base_xy), 0.0]), quat_from_yaw(yaw - oyaw)),
+            )
         for i in range(spec.frames):
             t = t0 + i * dt
             ts = (t - t0) / 1e9
             x, y, yaw = robot_pose(ts)
             R = matrix_from_quat(quat_from_yaw(yaw))
-            c_xy = (np.array([x, y, 0]) + R @ cam_in_base)[:2]
             d_xy = (np.array([x, y, 0]) + R @ (cam_in_base + depth_offset))[:2]
             if i % int(spec.rate_hz) == 0:
                 w.write("/map", t + lag, w.occupancy_grid(room_grid(t)))
@@ -137,7 +152,9 @@ def write_sample_session(path: str | Path, fmt: str, spec: SampleSpec | None = N
             dframe = cam_d.frame_id
             td = t + 2_000_000  # depth 2 ms after color
             if spec.depth_encoding == "32FC1":
-                w.write("/camera/depth/image_rect_raw", td + lag, w.image(td, dframe, depth_mm.astype(np.float32) / 1000, "32FC1"))
+                w.write(
+                    "/camera/depth/image_rect_raw", td + lag, w.image(td, dframe, depth_mm.astype(np.float32) / 1000, "32FC1")
+                )
             elif spec.depth_encoding == "compressedDepth":
                 w.write("/camera/depth/image_rect_raw/compressedDepth", td + lag, w.compressed_depth(td, dframe, depth_mm))
             else:
@@ -168,4 +185,3 @@ def camera_pose_in_map(t_s: float) -> np.ndarray:
     x, y, yaw = robot_pose(t_s)
     T_map_base = transform_from_tq([x, y, 0.0], quat_from_yaw(yaw))
     return T_map_base @ transform_from_tq([0.1, 0.0, 0.45], OPTICAL_IN_BASE)
-

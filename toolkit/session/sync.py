@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -97,7 +96,9 @@ class FrameIterator:
         SyncError: (when iteration starts) the session has no color or depth topic, or no intrinsics.
     """
 
-    def __init__(self, session: Session, config: PipelineConfig | None = None, *, require_pose: bool = True, limit: int | None = None) -> None:
+    def __init__(
+        self, session: Session, config: PipelineConfig | None = None, *, require_pose: bool = True, limit: int | None = None
+    ) -> None:
         self.session = session
         self.config = config or PipelineConfig()
         self.require_pose = require_pose
@@ -132,7 +133,9 @@ class FrameIterator:
                     "(camera_calibration YAML) or set session.intrinsics_file"
                 )
             color_cam = cam
-        depth_cam = load_camera_yaml(s.depth_intrinsics_file) if s.depth_intrinsics_file else _first_info(self.session, roles.depth_info)
+        depth_cam = (
+            load_camera_yaml(s.depth_intrinsics_file) if s.depth_intrinsics_file else _first_info(self.session, roles.depth_info)
+        )
         return color_cam, depth_cam
 
     def _stamp(self, msg: RawMessage, obj: Any) -> int:
@@ -235,9 +238,9 @@ class FrameIterator:
             # Decide the oldest color once no later depth can be closer to it.
             while colors:
                 c_stamp, c_msg, c_obj = colors[0]
-                if not final and (not depths or depths[-1][0] < c_stamp + tol):
-                    if len(colors) < _QUEUE_MAX:
-                        return
+                waiting = not depths or depths[-1][0] < c_stamp + tol  # a closer depth may still come
+                if not final and waiting and len(colors) < _QUEUE_MAX:
+                    return
                 colors.popleft()
                 while depths and depths[0][0] < c_stamp - tol:
                     depths.popleft()

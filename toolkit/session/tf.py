@@ -149,8 +149,7 @@ class TFBuffer:
         if common is None:
             known = ", ".join(sorted(self.frames)) or "none"
             raise TFError(
-                f"cannot transform {source} -> {target}: the frames are not connected in the TF tree "
-                f"(known frames: {known})"
+                f"cannot transform {source} -> {target}: the frames are not connected in the TF tree (known frames: {known})"
             )
         T_common_source = np.eye(4)
         for child in up_s[: up_s.index(common)]:  # walk source up to the common frame

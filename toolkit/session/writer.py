@@ -25,8 +25,8 @@ from rosbags.typesys.store import Typestore
 
 from toolkit.errors import UsageError
 from toolkit.files import atomic_output
-from toolkit.records import CameraIntrinsics, OccupancyGrid, StampedTransform
 from toolkit.geometry import quat_from_yaw
+from toolkit.records import CameraIntrinsics, OccupancyGrid, StampedTransform
 from toolkit.session.typestore import ros1_store, ros2_store
 
 __all__ = ["SESSION_FORMATS", "SessionWriter"]
@@ -34,9 +34,20 @@ __all__ = ["SESSION_FORMATS", "SessionWriter"]
 SESSION_FORMATS = ("ros1", "ros2-sqlite3", "ros2-mcap", "mcap")
 _BASE_ZERO: dict[str, Any] = {"string": "", "bool": False, "float32": 0.0, "float64": 0.0}
 _NP_DTYPES = {
-    "uint8": np.uint8, "int8": np.int8, "uint16": np.uint16, "int16": np.int16, "uint32": np.uint32,
-    "int32": np.int32, "uint64": np.uint64, "int64": np.int64, "float32": np.float32, "float64": np.float64,
-    "byte": np.uint8, "char": np.uint8, "octet": np.uint8, "bool": np.bool_,
+    "uint8": np.uint8,
+    "int8": np.int8,
+    "uint16": np.uint16,
+    "int16": np.int16,
+    "uint32": np.uint32,
+    "int32": np.int32,
+    "uint64": np.uint64,
+    "int64": np.int64,
+    "float32": np.float32,
+    "float64": np.float64,
+    "byte": np.uint8,
+    "char": np.uint8,
+    "octet": np.uint8,
+    "bool": np.bool_,
 }
 
 
@@ -66,16 +77,16 @@ class SessionWriter:
         self._types: dict[str, str] = {}
         self._closed = False
         if fmt == "ros1":
-            from rosbags.rosbag1 import Writer as W1
+            from rosbags.rosbag1 import Writer as Ros1Writer
 
-            self._w: Any = W1(self._tmp)
+            self._w: Any = Ros1Writer(self._tmp)
             self._w.open()
         elif fmt.startswith("ros2"):
             from rosbags.rosbag2 import StoragePlugin
-            from rosbags.rosbag2 import Writer as W2
+            from rosbags.rosbag2 import Writer as Ros2Writer
 
             plugin = StoragePlugin.SQLITE3 if fmt == "ros2-sqlite3" else StoragePlugin.MCAP
-            self._w = W2(self._tmp, version=9, storage_plugin=plugin)
+            self._w = Ros2Writer(self._tmp, version=9, storage_plugin=plugin)
             self._w.open()
         else:
             from mcap.writer import Writer as McapWriter
@@ -186,8 +197,14 @@ class SessionWriter:
         h, w = arr.shape[:2]
         step = arr.strides[0]
         return self.build(
-            "sensor_msgs/msg/Image", header=self.header(stamp_ns, frame_id), height=h, width=w,
-            encoding=encoding, is_bigendian=0, step=step, data=arr.view(np.uint8).reshape(-1),
+            "sensor_msgs/msg/Image",
+            header=self.header(stamp_ns, frame_id),
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=step,
+            data=arr.view(np.uint8).reshape(-1),
         )
 
     def compressed_image(self, stamp_ns: int, frame_id: str, rgb: NDArray[np.uint8], fmt: str = "jpeg", quality: int = 90) -> Any:
@@ -197,7 +214,12 @@ class SessionWriter:
         ok, buf = cv2.imencode(ext, bgr, params)
         if not ok:
             raise UsageError(f"cannot encode image as {fmt}")
-        return self.build("sensor_msgs/msg/CompressedImage", header=self.header(stamp_ns, frame_id), format=f"bgr8; {fmt} compressed bgr8", data=buf.reshape(-1))
+        return self.build(
+            "sensor_msgs/msg/CompressedImage",
+            header=self.header(stamp_ns, frame_id),
+            format=f"bgr8; {fmt} compressed bgr8",
+            data=buf.reshape(-1),
+        )
 
     def compressed_depth(self, stamp_ns: int, frame_id: str, depth_mm: NDArray[np.uint16]) -> Any:
         """``compressedDepth`` CompressedImage (12-byte header + 16-bit PNG) of millimetre depth."""
@@ -206,7 +228,12 @@ class SessionWriter:
             raise UsageError("cannot encode depth as PNG")
         header = np.zeros(3, dtype="<u4").tobytes()  # format enum (INV_DEPTH) + two unused floats for 16UC1
         data = np.frombuffer(header + buf.tobytes(), dtype=np.uint8)
-        return self.build("sensor_msgs/msg/CompressedImage", header=self.header(stamp_ns, frame_id), format="16UC1; compressedDepth png", data=data)
+        return self.build(
+            "sensor_msgs/msg/CompressedImage",
+            header=self.header(stamp_ns, frame_id),
+            format="16UC1; compressedDepth png",
+            data=data,
+        )
 
     def camera_info(self, stamp_ns: int, cam: CameraIntrinsics) -> Any:
         """``sensor_msgs/CameraInfo`` of ``cam``."""
@@ -214,15 +241,23 @@ class SessionWriter:
         P[:, :3] = cam.K
         D = cam.D if cam.D.size else np.zeros(5)
         return self.build(
-            "sensor_msgs/msg/CameraInfo", header=self.header(stamp_ns, cam.frame_id), height=cam.height, width=cam.width,
-            distortion_model=cam.distortion_model, d=np.asarray(D, np.float64), k=cam.K.astype(np.float64).ravel(),
-            r=np.eye(3).ravel(), p=P.ravel(),
+            "sensor_msgs/msg/CameraInfo",
+            header=self.header(stamp_ns, cam.frame_id),
+            height=cam.height,
+            width=cam.width,
+            distortion_model=cam.distortion_model,
+            d=np.asarray(D, np.float64),
+            k=cam.K.astype(np.float64).ravel(),
+            r=np.eye(3).ravel(),
+            p=P.ravel(),
         )
 
     def _transform_stamped(self, tf: StampedTransform) -> Any:
         t, q = tf.translation, tf.rotation_xyzw
         return self.build(
-            "geometry_msgs/msg/TransformStamped", header=self.header(tf.stamp_ns, tf.parent), child_frame_id=tf.child,
+            "geometry_msgs/msg/TransformStamped",
+            header=self.header(tf.stamp_ns, tf.parent),
+            child_frame_id=tf.child,
             transform=self.build(
                 "geometry_msgs/msg/Transform",
                 translation=self.build("geometry_msgs/msg/Vector3", x=float(t[0]), y=float(t[1]), z=float(t[2])),
@@ -234,13 +269,28 @@ class SessionWriter:
         """``tf2_msgs/TFMessage`` holding ``transforms``."""
         return self.build("tf2_msgs/msg/TFMessage", transforms=[self._transform_stamped(t) for t in transforms])
 
-    def laser_scan(self, stamp_ns: int, frame_id: str, angle_min: float, angle_increment: float, range_min: float, range_max: float, ranges: NDArray[np.floating]) -> Any:
+    def laser_scan(
+        self,
+        stamp_ns: int,
+        frame_id: str,
+        angle_min: float,
+        angle_increment: float,
+        range_min: float,
+        range_max: float,
+        ranges: NDArray[np.floating],
+    ) -> Any:
         """``sensor_msgs/LaserScan``."""
         r = np.asarray(ranges, dtype=np.float32)
         return self.build(
-            "sensor_msgs/msg/LaserScan", header=self.header(stamp_ns, frame_id), angle_min=angle_min,
-            angle_max=angle_min + angle_increment * (len(r) - 1), angle_increment=angle_increment,
-            range_min=range_min, range_max=range_max, ranges=r, intensities=np.zeros(0, np.float32),
+            "sensor_msgs/msg/LaserScan",
+            header=self.header(stamp_ns, frame_id),
+            angle_min=angle_min,
+            angle_max=angle_min + angle_increment * (len(r) - 1),
+            angle_increment=angle_increment,
+            range_min=range_min,
+            range_max=range_max,
+            ranges=r,
+            intensities=np.zeros(0, np.float32),
         )
 
     def occupancy_grid(self, grid: OccupancyGrid) -> Any:
@@ -248,23 +298,43 @@ class SessionWriter:
         ox, oy, yaw = grid.origin_xy_yaw
         q = quat_from_yaw(yaw)
         origin = self.build(
-            "geometry_msgs/msg/Pose", position=self.build("geometry_msgs/msg/Point", x=ox, y=oy, z=0.0),
+            "geometry_msgs/msg/Pose",
+            position=self.build("geometry_msgs/msg/Point", x=ox, y=oy, z=0.0),
             orientation=self.build("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]),
         )
         info = self.build(
-            "nav_msgs/msg/MapMetaData", map_load_time=self.header(grid.stamp_ns, "").stamp, resolution=grid.resolution_m,
-            width=grid.width, height=grid.height, origin=origin,
+            "nav_msgs/msg/MapMetaData",
+            map_load_time=self.header(grid.stamp_ns, "").stamp,
+            resolution=grid.resolution_m,
+            width=grid.width,
+            height=grid.height,
+            origin=origin,
         )
-        return self.build("nav_msgs/msg/OccupancyGrid", header=self.header(grid.stamp_ns, grid.frame_id), info=info, data=grid.data.astype(np.int8).ravel())
+        return self.build(
+            "nav_msgs/msg/OccupancyGrid",
+            header=self.header(grid.stamp_ns, grid.frame_id),
+            info=info,
+            data=grid.data.astype(np.int8).ravel(),
+        )
 
-    def odometry(self, stamp_ns: int, frame_id: str, child_frame: str, translation: NDArray[np.floating], rotation_xyzw: NDArray[np.floating]) -> Any:
+    def odometry(
+        self,
+        stamp_ns: int,
+        frame_id: str,
+        child_frame: str,
+        translation: NDArray[np.floating],
+        rotation_xyzw: NDArray[np.floating],
+    ) -> Any:
         """``nav_msgs/Odometry`` pose (covariances and twist zero)."""
         t, q = translation, rotation_xyzw
         pose = self.build(
-            "geometry_msgs/msg/Pose", position=self.build("geometry_msgs/msg/Point", x=float(t[0]), y=float(t[1]), z=float(t[2])),
+            "geometry_msgs/msg/Pose",
+            position=self.build("geometry_msgs/msg/Point", x=float(t[0]), y=float(t[1]), z=float(t[2])),
             orientation=self.build("geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
         )
         return self.build(
-            "nav_msgs/msg/Odometry", header=self.header(stamp_ns, frame_id), child_frame_id=child_frame,
+            "nav_msgs/msg/Odometry",
+            header=self.header(stamp_ns, frame_id),
+            child_frame_id=child_frame,
             pose=self.build("geometry_msgs/msg/PoseWithCovariance", pose=pose),
         )
