@@ -58,25 +58,23 @@ def register_depth(
     target = color_cam if density == 1.0 else color_cam.scaled(grid_w, grid_h)
 
     v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u].astype(np.float64)
-    x = (u - depth_cam.cx) / depth_cam.fx * z
-    y = (v - depth_cam.cy) / depth_cam.fy * z
-    pts = np.stack([x, y, z], axis=1) @ T_color_depth[:3, :3].T + T_color_depth[:3, 3]
-    zc = pts[:, 2]
+    z = depth_m[v, u]
+    x = ((u - depth_cam.cx) / depth_cam.fx).astype(np.float32) * z
+    y = ((v - depth_cam.cy) / depth_cam.fy).astype(np.float32) * z
+    R = T_color_depth[:3, :3].astype(np.float32)
+    t = T_color_depth[:3, 3].astype(np.float32)
+    xc = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+    yc = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+    zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
     front = zc > 1e-6
-    pts, zc = pts[front], zc[front]
-    uc = np.rint(pts[:, 0] / zc * target.fx + target.cx).astype(np.int64)
-    vc = np.rint(pts[:, 1] / zc * target.fy + target.cy).astype(np.int64)
+    xc, yc, zc = xc[front], yc[front], zc[front]
+    uc = np.rint(xc / zc * target.fx + target.cx).astype(np.int64)
+    vc = np.rint(yc / zc * target.fy + target.cy).astype(np.int64)
     inside = (uc >= 0) & (uc < grid_w) & (vc >= 0) & (vc < grid_h)
-    lin = vc[inside] * grid_w + uc[inside]
-    zc = zc[inside]
-    flat = np.zeros(grid_h * grid_w, dtype=np.float32)
-    if lin.size:
-        order = np.lexsort((zc, lin))  # by pixel, nearest first within a pixel
-        lin_sorted = lin[order]
-        first = np.ones(lin_sorted.size, dtype=bool)
-        first[1:] = lin_sorted[1:] != lin_sorted[:-1]
-        flat[lin_sorted[first]] = zc[order][first]
+    # z-buffer: the nearest point wins where several land on one pixel.
+    flat = np.full(grid_h * grid_w, np.inf, dtype=np.float32)
+    np.minimum.at(flat, vc[inside] * grid_w + uc[inside], zc[inside])
+    flat[np.isinf(flat)] = 0.0
     out: NDArray[np.float32] = flat.reshape(grid_h, grid_w)
     if (grid_w, grid_h) != (color_cam.width, color_cam.height):
         out = np.asarray(cv2.resize(out, (color_cam.width, color_cam.height), interpolation=cv2.INTER_NEAREST), dtype=np.float32)
