@@ -172,3 +172,25 @@ def test_writer_leaves_nothing_on_error(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError), w:
         raise RuntimeError("boom")
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("mode", ["FILE", "MESSAGE"])
+@pytest.mark.parametrize("storage", ["SQLITE3", "MCAP"])
+def test_zstd_compressed_ros2_bags(tmp_path: Path, mode: str, storage: str) -> None:
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    from toolkit.session.typestore import ros2_store
+
+    store = ros2_store()
+    out = tmp_path / "zbag"
+    writer = Writer(out, version=9, storage_plugin=getattr(StoragePlugin, storage))
+    writer.set_compression(getattr(CompressionMode, mode), CompressionFormat.ZSTD)
+    with writer:
+        conn = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
+        for i in range(5):
+            msg = store.types["std_msgs/msg/String"](data=f"hello {i}")
+            writer.write(conn, 1000 + i, store.serialize_cdr(msg, "std_msgs/msg/String"))
+    with open_session(out) as s:
+        assert s.topics["/chatter"].count == 5
+        texts = [s.decode(m).data for m in s.messages()]
+    assert texts == [f"hello {i}" for i in range(5)]
