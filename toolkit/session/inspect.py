@@ -238,8 +238,7 @@ def _sync_section(
     ds = stamps.get(roles.depth or "", [])
     pairs = pair_stamps(cs, ds, int(s.time_tolerance_ms * 1e6))
     with_pose = 0
-    cam = (images.get(roles.color or "", {}) or {}).get("frame_id")
-    cam = cfg.camera.frame_id or cam
+    cam = cfg.camera.frame_id or (images.get(roles.color or "", {}) or {}).get("frame_id")
     if cam:
         lookup_frame = cam if tf.can_transform(s.map_frame, cam) else s.robot_frame
         for ci, _ in pairs:

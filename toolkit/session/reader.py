@@ -160,7 +160,25 @@ class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
         )
 
 
-class Ros1Source:
+class _RosbagsSource:
+    """What the ROS1 and sqlite3 sources share: message iteration and closing through a rosbags reader."""
+
+    path: Path
+    notes: list[str]
+    _reader: Any
+
+    def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
+        conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
+        if not conns:
+            return
+        for conn, t, data in self._reader.messages(connections=conns):
+            yield conn.topic, _normalise_type(conn.msgtype), t, data
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+class Ros1Source(_RosbagsSource):
     """A ROS1 bag v2.0 (uncompressed, bz2 or lz4 chunks) read with rosbags."""
 
     def __init__(self, path: Path) -> None:
@@ -179,21 +197,11 @@ class Ros1Source:
             out[conn.topic] = _SourceTopic(_normalise_type(conn.msgtype), count, "ros1", d)
         return out
 
-    def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
-        conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
-        if not conns:
-            return
-        for conn, t, data in self._reader.messages(connections=conns):
-            yield conn.topic, _normalise_type(conn.msgtype), t, data
-
-    def close(self) -> None:
-        self._reader.close()
-
 
 # ------------------------------------------------------------------------------------------- sqlite3
 
 
-class Sqlite3Source:
+class Sqlite3Source(_RosbagsSource):
     """One ROS2 sqlite3 storage file, read directly (topic ids come from the file itself)."""
 
     def __init__(self, path: Path) -> None:
@@ -216,16 +224,6 @@ class Sqlite3Source:
             count = conn.msgcount + (prev.count if prev else 0)
             out[conn.topic] = _SourceTopic(_normalise_type(conn.msgtype), count, ser, d)
         return out
-
-    def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
-        conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
-        if not conns:
-            return
-        for conn, t, data in self._reader.messages(connections=conns):
-            yield conn.topic, _normalise_type(conn.msgtype), t, data
-
-    def close(self) -> None:
-        self._reader.close()
 
 
 # ------------------------------------------------------------------------------------------- MCAP
@@ -484,12 +482,10 @@ class Session:
         if not info.decodable:
             raise DecodeError(f"{self.path}: topic {msg.topic!r} ({info.msgtype}) cannot be decoded: {info.problem}")
         assert self._store is not None
+        data = bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data
+        deserialize = self._store.deserialize_ros1 if info.serialization == "ros1" else self._store.deserialize_cdr
         try:
-            if info.serialization == "ros1":
-                return self._store.deserialize_ros1(
-                    bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data, msg.msgtype
-                )
-            return self._store.deserialize_cdr(bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data, msg.msgtype)
+            return deserialize(data, msg.msgtype)
         except Exception as err:
             raise DecodeError(
                 f"{self.path}: topic {msg.topic!r}: message at {msg.log_time_ns} ns does not decode as "

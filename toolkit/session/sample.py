@@ -106,23 +106,22 @@ def write_sample_session(path: str | Path, fmt: str, spec: SampleSpec | None = N
             ts = (t - t0) / 1e9
             x, y, yaw = robot_pose(ts)
             ox, oy, oyaw = (d * ts for d in odom_drift)  # odometry drifts; map->odom corrects it
-            T_odom_base_xy = (x - ox, y - oy)
+            base_in_odom = np.array([*_rot2(-oyaw, (x - ox, y - oy)), 0.0])
+            yaw_in_odom = quat_from_yaw(yaw - oyaw)
             w.write(
                 "/tf",
                 t + lag,
                 w.tf(
                     [
                         StampedTransform(t, "map", "odom", np.array([ox, oy, 0.0]), quat_from_yaw(oyaw)),
-                        StampedTransform(
-                            t, "odom", "base_link", np.array([*_rot2(-oyaw, T_odom_base_xy), 0.0]), quat_from_yaw(yaw - oyaw)
-                        ),
+                        StampedTransform(t, "odom", "base_link", base_in_odom, yaw_in_odom),
                     ]
                 ),
             )
             w.write(
                 "/odom",
                 t + lag,
-                w.odometry(t, "odom", "base_link", np.array([*_rot2(-oyaw, T_odom_base_xy), 0.0]), quat_from_yaw(yaw - oyaw)),
+                w.odometry(t, "odom", "base_link", base_in_odom, yaw_in_odom),
             )
         for i in range(spec.frames):
             t = t0 + i * dt
