@@ -7,6 +7,8 @@ Conventions: quaternions are ``(x, y, z, w)`` as in ROS messages, unit norm; a t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -26,7 +28,7 @@ __all__ = [
 Array = NDArray[np.float64]
 
 
-def matrix_from_quat(q_xyzw: Array | list[float] | tuple[float, ...]) -> Array:
+def matrix_from_quat(q_xyzw: Array | Sequence[float]) -> Array:
     """Rotation matrix ``(3, 3)`` of a quaternion ``(x, y, z, w)`` (normalised first)."""
     x, y, z, w = np.asarray(q_xyzw, dtype=np.float64) / np.linalg.norm(q_xyzw)
     return np.array(
@@ -97,7 +99,7 @@ def slerp(q0: Array, q1: Array, t: float) -> Array:
     return (np.sin((1 - t) * theta) * a + np.sin(t * theta) * b) / np.sin(theta)
 
 
-def transform_from_tq(t_xyz: Array | list[float], q_xyzw: Array | list[float]) -> Array:
+def transform_from_tq(t_xyz: Array | Sequence[float], q_xyzw: Array | Sequence[float]) -> Array:
     """Homogeneous ``(4, 4)`` matrix from a translation and a quaternion."""
     T = np.eye(4)
     T[:3, :3] = matrix_from_quat(q_xyzw)
