@@ -34,8 +34,17 @@ def query() -> None:
 @click.command("demo", context_settings=CONTEXT)
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="demo_out", show_default=True, help="Output folder.")
 @config_option
-def demo(out_dir: str, config_path: str | None) -> None:
-    """Run the main job on the embedded sample session and say where the results are.
+@click.option(
+    "--frames",
+    default=240,
+    show_default=True,
+    type=click.IntRange(min=10),
+    help="Frames of the simulated session generated on the first run (cached in --out).",
+)
+def demo(out_dir: str, config_path: str | None, frames: int) -> None:
+    """Run the main job on the embedded default input (a simulated session) and say where the results are.
+
+    The session is simulated on the first run (about a minute) and reused afterwards.
 
     \b
     Example:
@@ -43,9 +52,10 @@ def demo(out_dir: str, config_path: str | None) -> None:
     """
     from replay.demo import run_demo
 
-    result = run_demo(out_dir, load_config(config_path))
+    result = run_demo(out_dir, load_config(config_path), frames)
     dropped = ", ".join(f"{k}: {v}" for k, v in result.dropped.items()) or "none"
-    click.echo(f"sample session:  {result.session}")
+    how = "simulated now" if result.generated else "cached"
+    click.echo(f"session:         {result.session} ({how}; ground truth beside it)")
     click.echo(f"frames read:     {result.frames} synchronised color+depth frames with a pose (dropped: {dropped})")
     click.echo(f"session report:  {result.inspect_json} ({result.problems} problems listed)")
     click.echo(f"picture:         {result.picture}")

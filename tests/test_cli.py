@@ -27,7 +27,7 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED = ["annotate", "train", "eval", "export", "replay", "query", "report", "repair", "simulate session", "simulate dataset"]
+PLANNED = ["annotate", "train", "eval", "export", "replay", "query", "report", "repair"]
 
 
 def run(*args: str) -> object:
@@ -107,12 +107,15 @@ def test_config_init_show_and_bad_key(tmp_path: Path) -> None:
 
 
 def test_demo_writes_picture_and_report(tmp_path: Path) -> None:
-    r = run("demo", "--out", str(tmp_path / "d"))
+    r = run("demo", "--out", str(tmp_path / "d"), "--frames", "12")
     assert r.exit_code == 0, r.output
-    png = tmp_path / "d" / "sample_overview.png"
+    png = tmp_path / "d" / "demo_overview.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "90 synchronised color+depth frames" in r.output
-    assert json.loads((tmp_path / "d" / "inspect.json").read_text())["sync"]["pairs"] == 90
+    assert "12 synchronised color+depth frames" in r.output
+    assert "(simulated now;" in r.output
+    assert json.loads((tmp_path / "d" / "inspect.json").read_text())["sync"]["pairs"] == 12
+    again = run("demo", "--out", str(tmp_path / "d"), "--frames", "12")
+    assert "(cached;" in again.output
 
 
 def test_bench_read_writes_json(tmp_path: Path) -> None:

@@ -262,7 +262,8 @@ def _assemble(
     for split in SPLITS:
         recs = [r for r in records if r["split"] == split]
         atomic_write_text(root / "ImageSets" / "Main" / f"{split}.txt", "".join(r["name"] + "\n" for r in recs))
-        coco_images, coco_anns = [], []
+        coco_images: list[dict[str, Any]] = []
+        coco_anns: list[dict[str, Any]] = []
         for img_id, r in enumerate(recs, 1):
             coco_images.append({"id": img_id, "file_name": f"{r['name']}.jpg", "width": w, "height": h, "world": r["world"]})
             for a in r["objects"]:

@@ -1,8 +1,8 @@
 """A laser occupancy-grid mapper, as a 2D SLAM stack (gmapping, slam_toolbox) publishes its ``/map``.
 
 Each scan is integrated at the SLAM pose of the laser with log-odds updates: the cells a beam
-crosses become freer, the cell it ends in more occupied; a beam with no return clears up to
-``free_range_m``. The published grid covers the cells observed so far, grown in whole-metre steps
+crosses become freer, the cell it ends in more occupied; a beam with nothing in range (``inf``)
+clears up to ``free_range_m``, a failed reading (``NaN``) is skipped. The published grid covers the cells observed so far, grown in whole-metre steps
 as the robot explores (never shrinking), with ``-1`` unknown, ``0`` free and ``100`` occupied and
 its origin at the lower-left corner of cell ``(0, 0)``, as ``map_server`` defines it.
 """
@@ -49,6 +49,8 @@ class GridMapper:
         """Add one scan taken from the laser pose ``T_map_laser`` (4x4)."""
         a = angles + math.atan2(T_map_laser[1, 0], T_map_laser[0, 0])
         px, py = T_map_laser[0, 3], T_map_laser[1, 3]
+        good = ~np.isnan(ranges)  # NaN: a failed reading, says nothing
+        a, ranges = a[good], ranges[good]
         hit = np.isfinite(ranges) & (ranges < range_max)
         reach = np.where(hit, ranges, self.free_range).astype(np.float64)
         step = self.res / 2

@@ -415,12 +415,12 @@ class LaserModel:
         return self.angle_min + self.angle_increment * np.arange(self.beams)
 
     def scan(self, renderer: Renderer, T_map_laser: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Ranges (float32, ``inf`` = no return) of one scan from ``T_map_laser``."""
+        """Ranges (float32; ``inf`` = nothing in range, ``NaN`` = a failed reading) of one scan from ``T_map_laser``."""
         a = self.angles()
         local = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
         dirs = local @ T_map_laser[:3, :3].T
         r = renderer.cast_distance(T_map_laser[:3, 3], dirs).astype(np.float64)
         r = r + rng.standard_normal(r.shape) * self.noise_m * np.maximum(1.0, r * 0.5)
-        r[(r > self.range_max) | (r < self.range_min) | ~np.isfinite(r)] = np.inf
-        r[rng.random(r.shape) < self.dropout] = np.inf
+        r[(r > self.range_max) | (r < self.range_min) | ~np.isfinite(r)] = np.inf  # REP 117: +inf = nothing in range
+        r[rng.random(r.shape) < self.dropout] = np.nan  # REP 117: NaN = an erroneous reading
         return r.astype(np.float32)

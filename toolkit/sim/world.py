@@ -188,7 +188,7 @@ class World:
             "walls": [
                 {"centre": [round(v, 4) for v in w.centre[:2]], "size": [round(v, 4) for v in w.size[:2]]}
                 for w in self.walls
-                if w.centre[2] < WALL_HEIGHT
+                if w.size[2] == WALL_HEIGHT and w.material == 0  # walls, not lintels, floor or ceiling
             ],
             "objects": [o.as_dict() for o in self.objects],
         }
