@@ -120,11 +120,12 @@ class RepairConfig:
     """Bilateral-style fill of invalid depth pixels (the paper's repair)."""
 
     enabled: bool = param(True, "repair depth before localisation")
-    backend: str = param("numpy", "implementation", choices=("numpy", "torch"))
+    backend: str = param("numba", "implementation: numba (CPU, compiled) or torch (CPU or CUDA, batched)", choices=("numba", "torch"))
     device: str = param("auto", "torch device", choices=("auto", "cpu", "cuda"))
     window_px: int = param(11, "square window side, pixels (the paper: 11)", min=3, max=51, odd=True)
     sigma_space_px: float = param(3.0, "spatial Gaussian sigma, pixels", min=0.1, max=100.0)
-    sigma_range: float = param(0.1, "range-term sigma: metres for range_ref=median, 0-255 units for guide", min=1e-6, max=1000.0)
+    sigma_range: float = param(0.1, "range-term sigma for range_ref=median, metres", min=1e-6, max=100.0)
+    sigma_guide: float = param(12.0, "range-term sigma for range_ref=guide, guide units (0-255)", min=1e-3, max=1000.0)
     range_ref: str = param("median", "reference of the range term for an invalid pixel", choices=("median", "guide", "none"))
     max_gap_px: int = param(0, "extra passes fill holes up to this width; 0 = one pass", min=0, max=512)
     crop_rows: int = param(0, "rows skipped at top and bottom (the paper: 12)", min=0, max=200)

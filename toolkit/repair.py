@@ -1,0 +1,293 @@
+"""Depth repair: the paper's bilateral-style fill of invalid depth pixels, on CPU (numba) and torch (CPU/CUDA).
+
+For every invalid pixel ``p = (x, y)`` (depth 0) and the **valid** pixels ``q = (i, j)`` of its
+``window_px`` x ``window_px`` window::
+
+    D(p) = sum_q w(q) D(q) / sum_q w(q),
+    w(q) = exp(-((i - x)^2 + (j - y)^2) / (2 sigma_space^2)) * exp(-(R(q) - R_ref(p))^2 / (2 sigma_range^2))
+
+Valid pixels are never changed. The range term needs a reference for a pixel that has no depth; the
+paper leaves it undefined, so ``range_ref`` chooses:
+
+- ``median``: ``R = D`` and ``R_ref(p)`` = the median of the window's valid depths (metres): the
+  window's dominant surface wins, so a hole on a depth edge is filled from one side, not blurred
+  across it;
+- ``guide``: a joint bilateral filter, ``R`` = a registered guide image (gray color or IR, 0-255)
+  and ``R_ref(p)`` = the guide at ``p`` itself;
+- ``none``: spatial weights only (plain normalised convolution).
+
+A pixel with no valid neighbour stays 0. With ``max_gap_px`` > 0 further passes (each using the
+previous pass's fills) reach invalid pixels up to ``max_gap_px / 2`` (chessboard distance) from the
+nearest valid pixel; what is still unreached stays 0 and is reported in the ``unfilled`` mask, never
+invented. ``crop_rows`` leaves that many rows at the top and bottom untouched (the paper skips 12).
+
+Backends: :func:`repair_reference` is the literal formula in plain Python (slow; the tests' yardstick);
+``numba`` runs the same arithmetic compiled and parallel over the invalid pixels; ``torch`` gathers the
+windows of all invalid pixels of a batch ``(N, H, W)`` at once on CPU or CUDA.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from toolkit.config import RepairConfig
+from toolkit.errors import UsageError
+
+__all__ = ["RepairResult", "repair_depth", "repair_reference", "spatial_kernel"]
+
+Depth = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class RepairResult:
+    """A repaired depth image or batch.
+
+    Attributes:
+        depth: repaired depth, metres, same shape as the input; 0 where still invalid.
+        filled: pixels that were invalid and got a value.
+        unfilled: pixels that were invalid and still are (no valid pixel close enough).
+    """
+
+    depth: Depth
+    filled: NDArray[np.bool_]
+    unfilled: NDArray[np.bool_]
+
+    @property
+    def fill_fraction(self) -> float:
+        n = int(self.filled.sum() + self.unfilled.sum())
+        return float(self.filled.sum() / n) if n else 1.0
+
+
+def spatial_kernel(window_px: int, sigma_px: float) -> NDArray[np.float32]:
+    """``(window, window)`` spatial Gaussian weights (not normalised: the fill divides by the weight sum)."""
+    r = window_px // 2
+    d = np.arange(-r, r + 1, dtype=np.float64)
+    return np.exp(-(d[:, None] ** 2 + d[None, :] ** 2) / (2 * sigma_px**2)).astype(np.float32)
+
+
+def _check(depth: np.ndarray, guide: np.ndarray | None, cfg: RepairConfig) -> None:
+    if depth.ndim not in (2, 3):
+        raise UsageError(f"depth must be (H, W) or (N, H, W), got shape {depth.shape}")
+    if cfg.range_ref == "guide":
+        if guide is None:
+            raise UsageError("repair range_ref = guide needs a guide image (registered gray color or IR)")
+        if guide.shape != depth.shape:
+            raise UsageError(f"guide shape {guide.shape} differs from depth shape {depth.shape}")
+
+
+def _sigma_r(cfg: RepairConfig) -> float:
+    """The range sigma of the configured reference (metres for median, guide units for guide)."""
+    return cfg.sigma_guide if cfg.range_ref == "guide" else cfg.sigma_range
+
+
+def _passes(cfg: RepairConfig) -> int:
+    half = cfg.window_px // 2
+    return 1 if cfg.max_gap_px <= 0 else max(1, math.ceil((cfg.max_gap_px / 2) / half))
+
+
+def _reach_limit(cfg: RepairConfig) -> int:
+    """Largest chessboard distance to a valid pixel that may be filled."""
+    return cfg.window_px // 2 if cfg.max_gap_px <= 0 else max(cfg.window_px // 2, cfg.max_gap_px // 2)
+
+
+def _eligible(valid: np.ndarray, cfg: RepairConfig) -> np.ndarray:
+    """Invalid pixels within reach of a valid one, outside the cropped rows."""
+    import cv2
+
+    lim = _reach_limit(cfg)
+    k = np.ones((2 * lim + 1, 2 * lim + 1), np.uint8)
+    near = cv2.dilate(valid.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    out = near & ~valid
+    if cfg.crop_rows:
+        out[: cfg.crop_rows] = False
+        out[out.shape[0] - cfg.crop_rows :] = False
+    return out
+
+
+# --------------------------------------------------------------------------------------------- reference
+def repair_reference(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.ndarray | None = None) -> RepairResult:
+    """The formula, pixel by pixel in plain Python (for tests on small images; about 10 µs per neighbour)."""
+    cfg = cfg or RepairConfig()
+    _check(depth_m, guide, cfg)
+    if depth_m.ndim == 3:
+        parts = [repair_reference(d, cfg, None if guide is None else guide[k]) for k, d in enumerate(depth_m)]
+        return RepairResult(np.stack([p.depth for p in parts]), np.stack([p.filled for p in parts]), np.stack([p.unfilled for p in parts]))
+    src = depth_m.astype(np.float64)
+    h, w = src.shape
+    r = cfg.window_px // 2
+    s2 = 2 * cfg.sigma_space_px**2
+    g2 = 2 * _sigma_r(cfg) ** 2
+    g = None if guide is None else guide.astype(np.float64)
+    orig_invalid = src == 0
+    elig_all = _eligible(src > 0, cfg)
+    for _ in range(_passes(cfg)):
+        out = src.copy()
+        for y in range(h):
+            for x in range(w):
+                if src[y, x] != 0 or not elig_all[y, x]:
+                    continue
+                vals, wsp, refs = [], [], []
+                for j in range(max(0, y - r), min(h, y + r + 1)):
+                    for i in range(max(0, x - r), min(w, x + r + 1)):
+                        if src[j, i] > 0:
+                            vals.append(src[j, i])
+                            wsp.append(math.exp(-((i - x) ** 2 + (j - y) ** 2) / s2))
+                            refs.append(g[j, i] if g is not None else src[j, i])
+                if not vals:
+                    continue
+                if cfg.range_ref == "median":
+                    ref = float(np.median(vals))
+                elif cfg.range_ref == "guide":
+                    assert g is not None
+                    ref = float(g[y, x])
+                num = den = 0.0
+                for v, ws, rv in zip(vals, wsp, refs, strict=True):
+                    wr = 1.0 if cfg.range_ref == "none" else math.exp(-((rv - ref) ** 2) / g2)
+                    num += ws * wr * v
+                    den += ws * wr
+                if den > 0:
+                    out[y, x] = num / den
+        src = out
+    res = src.astype(np.float32)
+    filled = orig_invalid & (res > 0)
+    return RepairResult(res, filled, orig_invalid & ~filled)
+
+
+# --------------------------------------------------------------------------------------------- numba
+def _numba_kernel() -> Any:
+    """The compiled per-pixel fill (numba compiles it on first use and caches it on disk)."""
+    from toolkit import _repair_kernel
+
+    return _repair_kernel.fill
+
+
+_MODES = {"none": 0, "median": 1, "guide": 2}
+
+
+def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> Depth:
+    kernel = _numba_kernel()
+    ws = spatial_kernel(cfg.window_px, cfg.sigma_space_px)
+    g = np.ascontiguousarray(guide, dtype=np.float32) if guide is not None else np.zeros((1, 1), np.float32)
+    inv_g2 = 1.0 / (2 * _sigma_r(cfg) ** 2)
+    src = np.ascontiguousarray(depth, dtype=np.float32)
+    elig = _eligible(src > 0, cfg)
+    for _ in range(_passes(cfg)):
+        rows, cols = np.nonzero(elig & (src == 0))
+        if rows.size == 0:
+            break
+        out = src.copy()
+        kernel(src, g, rows.astype(np.int32), cols.astype(np.int32), ws, _MODES[cfg.range_ref], inv_g2, out)
+        src = out
+    return src
+
+
+# --------------------------------------------------------------------------------------------- torch
+def _torch_device(cfg: RepairConfig) -> Any:
+    import torch
+
+    if cfg.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("repair device = cuda, but torch sees no CUDA device")
+    return torch.device(cfg.device)
+
+
+def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 1 << 20) -> Any:
+    """Repair a torch tensor ``(N, H, W)`` or ``(H, W)`` (metres) on its own device; returns a tensor.
+
+    The windows of all invalid pixels of the batch are gathered at once (in chunks of ``chunk``
+    pixels), so this is the batched GPU path. Same arithmetic as the other backends.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    squeeze = depth.dim() == 2
+    d = depth[None] if squeeze else depth
+    gd = None if guide is None else (guide[None] if squeeze else guide).to(d.device, torch.float32)
+    d = d.to(torch.float32)
+    n, h, w = d.shape
+    win = cfg.window_px
+    r = win // 2
+    ws = torch.from_numpy(spatial_kernel(win, cfg.sigma_space_px)).to(d.device).reshape(-1)
+    dy, dx = torch.meshgrid(torch.arange(-r, r + 1, device=d.device), torch.arange(-r, r + 1, device=d.device), indexing="ij")
+    dy, dx = dy.reshape(-1), dx.reshape(-1)
+    inv_g2 = 1.0 / (2 * _sigma_r(cfg) ** 2)
+    lim = _reach_limit(cfg)
+    valid0 = d > 0
+    near = F.max_pool2d(valid0[:, None].float(), 2 * lim + 1, stride=1, padding=lim)[:, 0] > 0
+    elig = near & ~valid0
+    if cfg.crop_rows:
+        elig[:, : cfg.crop_rows] = False
+        elig[:, h - cfg.crop_rows :] = False
+    src = d
+    for _ in range(_passes(cfg)):
+        idx = torch.nonzero(elig & (src == 0), as_tuple=False)
+        if idx.shape[0] == 0:
+            break
+        padded = F.pad(src, (r, r, r, r))
+        gpad = F.pad(gd, (r, r, r, r)) if gd is not None else None
+        out = src.clone()
+        for start in range(0, idx.shape[0], chunk):
+            b, y, x = idx[start : start + chunk].unbind(1)
+            yy = (y[:, None] + r + dy[None, :]).reshape(-1)
+            xx = (x[:, None] + r + dx[None, :]).reshape(-1)
+            bb = b[:, None].expand(-1, win * win).reshape(-1)
+            vals = padded[bb, yy, xx].reshape(-1, win * win)
+            valid = vals > 0
+            wt = ws[None, :] * valid
+            if cfg.range_ref == "median":  # the mean of the two middle values for an even count, as numpy
+                srt = torch.sort(torch.where(valid, vals, torch.full_like(vals, float("inf"))), dim=1).values
+                m = valid.sum(1)
+                lo = srt.gather(1, ((m - 1).clamp(min=0) // 2)[:, None])[:, 0]
+                hi = srt.gather(1, (m // 2).clamp(max=win * win - 1)[:, None])[:, 0]
+                ref = torch.where(m > 0, (lo + hi) / 2, torch.zeros_like(lo))
+                diff = torch.where(valid, vals - ref[:, None], torch.zeros_like(vals))
+                wt = wt * torch.exp(-diff * diff * inv_g2)
+            elif cfg.range_ref == "guide":
+                assert gpad is not None
+                gv = gpad[bb, yy, xx].reshape(-1, win * win)
+                gref = gd[b, y, x]  # type: ignore[index]
+                diff = gv - gref[:, None]
+                wt = wt * torch.exp(-diff * diff * inv_g2)
+            den = wt.sum(1)
+            num = (wt * vals).sum(1)
+            fill = torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))
+            out[b, y, x] = fill
+        src = out
+    return src[0] if squeeze else src
+
+
+# --------------------------------------------------------------------------------------------- entry
+def repair_depth(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.ndarray | None = None) -> RepairResult:
+    """Repair ``(H, W)`` or ``(N, H, W)`` float32 metres (0 = invalid) with ``cfg.backend``.
+
+    Args:
+        depth_m: depth in metres; 0 marks invalid pixels.
+        cfg: window, sigmas, range reference, passes, cropped rows, backend and device.
+        guide: for ``range_ref = guide``, a registered gray image (0-255) of the same shape.
+
+    Raises:
+        UsageError: bad shapes, a missing guide, or CUDA asked for and absent.
+    """
+    cfg = cfg or RepairConfig()
+    depth_m = np.asarray(depth_m, dtype=np.float32)
+    _check(depth_m, guide, cfg)
+    invalid = depth_m == 0
+    if cfg.backend == "torch":
+        import torch
+
+        dev = _torch_device(cfg)
+        t = torch.from_numpy(np.ascontiguousarray(depth_m)).to(dev)
+        gt = None if guide is None else torch.from_numpy(np.ascontiguousarray(guide, dtype=np.float32)).to(dev)
+        out = repair_torch(t, cfg, gt).cpu().numpy()
+    elif depth_m.ndim == 3:
+        out = np.stack([_repair_numba(d, None if guide is None else guide[k], cfg) for k, d in enumerate(depth_m)])
+    else:
+        out = _repair_numba(depth_m, guide, cfg)
+    filled = invalid & (out > 0)
+    return RepairResult(out.astype(np.float32, copy=False), filled, invalid & ~filled)
