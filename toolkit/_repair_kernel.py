@@ -42,7 +42,7 @@ def _select(buf, m, k):  # type: ignore[no-untyped-def]  # pragma: no cover - co
 def fill(src, guide, rows, cols, ws, mode, inv_g2, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """Fill ``out[rows[k], cols[k]]`` from the valid pixels of ``src`` around it (see :mod:`toolkit.repair`).
 
-    ``mode``: 0 spatial only, 1 range term against the window's median depth, 2 against ``guide``.
+    ``mode``: 0 spatial only, 1 range term against the window's lower median depth, 2 against ``guide``.
     Work is split into chunks so that each chunk allocates its scratch buffer once.
     """
     h, w = src.shape
@@ -68,12 +68,7 @@ def fill(src, guide, rows, cols, ws, mode, inv_g2, out):  # type: ignore[no-unty
                             m += 1
                 if m == 0:
                     continue
-                if m % 2 == 1:
-                    ref = _select(buf, m, m // 2)
-                else:
-                    a = _select(buf, m, m // 2 - 1)
-                    b = _select(buf, m, m // 2)
-                    ref = 0.5 * (a + b)
+                ref = _select(buf, m, (m - 1) // 2)  # the lower median
             elif mode == 2:
                 ref = guide[y, x]
             num = 0.0

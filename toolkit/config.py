@@ -120,7 +120,9 @@ class RepairConfig:
     """Bilateral-style fill of invalid depth pixels (the paper's repair)."""
 
     enabled: bool = param(True, "repair depth before localisation")
-    backend: str = param("numba", "implementation: numba (CPU, compiled) or torch (CPU or CUDA, batched)", choices=("numba", "torch"))
+    backend: str = param(
+        "numba", "implementation: numba (CPU, compiled) or torch (CPU or CUDA, batched)", choices=("numba", "torch")
+    )
     device: str = param("auto", "torch device", choices=("auto", "cpu", "cuda"))
     window_px: int = param(11, "square window side, pixels (the paper: 11)", min=3, max=51, odd=True)
     sigma_space_px: float = param(3.0, "spatial Gaussian sigma, pixels", min=0.1, max=100.0)

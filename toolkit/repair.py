@@ -9,9 +9,9 @@ For every invalid pixel ``p = (x, y)`` (depth 0) and the **valid** pixels ``q = 
 Valid pixels are never changed. The range term needs a reference for a pixel that has no depth; the
 paper leaves it undefined, so ``range_ref`` chooses:
 
-- ``median``: ``R = D`` and ``R_ref(p)`` = the median of the window's valid depths (metres): the
-  window's dominant surface wins, so a hole on a depth edge is filled from one side, not blurred
-  across it;
+- ``median``: ``R = D`` and ``R_ref(p)`` = the (lower) median of the window's valid depths (metres),
+  always one of the observed depths: the window's dominant surface wins, so a hole on a depth edge
+  is filled from one side, not blurred across it;
 - ``guide``: a joint bilateral filter, ``R`` = a registered guide image (gray color or IR, 0-255)
   and ``R_ref(p)`` = the guide at ``p`` itself;
 - ``none``: spatial weights only (plain normalised convolution).
@@ -116,7 +116,9 @@ def repair_reference(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.
     _check(depth_m, guide, cfg)
     if depth_m.ndim == 3:
         parts = [repair_reference(d, cfg, None if guide is None else guide[k]) for k, d in enumerate(depth_m)]
-        return RepairResult(np.stack([p.depth for p in parts]), np.stack([p.filled for p in parts]), np.stack([p.unfilled for p in parts]))
+        return RepairResult(
+            np.stack([p.depth for p in parts]), np.stack([p.filled for p in parts]), np.stack([p.unfilled for p in parts])
+        )
     src = depth_m.astype(np.float64)
     h, w = src.shape
     r = cfg.window_px // 2
@@ -141,7 +143,7 @@ def repair_reference(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.
                 if not vals:
                     continue
                 if cfg.range_ref == "median":
-                    ref = float(np.median(vals))
+                    ref = float(sorted(vals)[(len(vals) - 1) // 2])
                 elif cfg.range_ref == "guide":
                     assert g is not None
                     ref = float(g[y, x])
@@ -197,6 +199,17 @@ def _torch_device(cfg: RepairConfig) -> Any:
     return torch.device(cfg.device)
 
 
+def _stable_weights(ws: Any, valid: Any, expo: Any) -> Any:
+    """``ws * exp(-expo)`` over the valid entries, scaled by a per-row constant so that float32 never
+    underflows to an all-zero row (the fill is a ratio, so the scale cancels)."""
+    import torch
+
+    logw = torch.where(valid, torch.log(ws)[None, :] - expo, torch.full_like(expo, float("-inf")))
+    top = logw.max(1, keepdim=True).values
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    return torch.exp(logw - top)
+
+
 def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 1 << 20) -> Any:
     """Repair a torch tensor ``(N, H, W)`` or ``(H, W)`` (metres) on its own device; returns a tensor.
 
@@ -204,13 +217,13 @@ def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 
     pixels), so this is the batched GPU path. Same arithmetic as the other backends.
     """
     import torch
-    import torch.nn.functional as F
+    import torch.nn.functional as F  # noqa: N812 - the usual alias
 
     squeeze = depth.dim() == 2
     d = depth[None] if squeeze else depth
     gd = None if guide is None else (guide[None] if squeeze else guide).to(d.device, torch.float32)
     d = d.to(torch.float32)
-    n, h, w = d.shape
+    _n, h, _w = d.shape
     win = cfg.window_px
     r = win // 2
     ws = torch.from_numpy(spatial_kernel(win, cfg.sigma_space_px)).to(d.device).reshape(-1)
@@ -240,20 +253,18 @@ def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 
             vals = padded[bb, yy, xx].reshape(-1, win * win)
             valid = vals > 0
             wt = ws[None, :] * valid
-            if cfg.range_ref == "median":  # the mean of the two middle values for an even count, as numpy
+            if cfg.range_ref == "median":  # the lower median: always one of the observed depths
                 srt = torch.sort(torch.where(valid, vals, torch.full_like(vals, float("inf"))), dim=1).values
                 m = valid.sum(1)
-                lo = srt.gather(1, ((m - 1).clamp(min=0) // 2)[:, None])[:, 0]
-                hi = srt.gather(1, (m // 2).clamp(max=win * win - 1)[:, None])[:, 0]
-                ref = torch.where(m > 0, (lo + hi) / 2, torch.zeros_like(lo))
+                ref = srt.gather(1, ((m - 1).clamp(min=0) // 2)[:, None])[:, 0]
                 diff = torch.where(valid, vals - ref[:, None], torch.zeros_like(vals))
-                wt = wt * torch.exp(-diff * diff * inv_g2)
+                wt = _stable_weights(ws, valid, diff * diff * inv_g2)
             elif cfg.range_ref == "guide":
                 assert gpad is not None
                 gv = gpad[bb, yy, xx].reshape(-1, win * win)
                 gref = gd[b, y, x]  # type: ignore[index]
                 diff = gv - gref[:, None]
-                wt = wt * torch.exp(-diff * diff * inv_g2)
+                wt = _stable_weights(ws, valid, diff * diff * inv_g2)
             den = wt.sum(1)
             num = (wt * vals).sum(1)
             fill = torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))

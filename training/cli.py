@@ -1,4 +1,4 @@
-"""``semmap train``, ``semmap eval``, ``semmap export`` (the detector issue builds them)."""
+"""``semmap train``, ``semmap eval detect``, ``semmap export`` (the detector issue builds them)."""
 
 from __future__ import annotations
 
@@ -19,16 +19,15 @@ def train() -> None:
     not_built("train", "detector issue")
 
 
-@click.command("eval", context_settings=PLANNED)
+@click.command("detect", context_settings=PLANNED)
 def eval_cmd() -> None:
-    """Evaluate a detector (VOC and COCO mAP) or the depth repair (not built yet).
+    """Evaluate a detector: VOC and COCO mAP (not built yet).
 
     \b
-    Examples (once built):
-      semmap eval --weights best.pt --data dataset/ --split test --json
-      semmap eval repair --json
+    Example (once built):
+      semmap eval detect --weights best.pt --data dataset/ --split test --json
     """
-    not_built("eval", "detector and depth repair issues")
+    not_built("eval detect", "detector issue")
 
 
 @click.command("export", context_settings=PLANNED)

@@ -11,7 +11,7 @@ from typing import Any
 
 import click
 
-from toolkit.cli.main import CONTEXT, PLANNED, PluginGroup
+from toolkit.cli.main import CONTEXT, PluginGroup
 from toolkit.config import PipelineConfig, dump_config_yaml, load_config, write_config_file
 from toolkit.errors import NotBuiltError
 from toolkit.files import atomic_write_text
@@ -19,8 +19,11 @@ from toolkit.files import atomic_write_text
 __all__ = [
     "bench_group",
     "bench_read_cmd",
+    "bench_repair_cmd",
     "bench_simulate_cmd",
     "config_group",
+    "eval_group",
+    "eval_repair_cmd",
     "inspect_cmd",
     "not_built",
     "repair_cmd",
@@ -272,6 +275,31 @@ def bench_simulate_cmd(frames: int, formats: tuple[str, ...], world: str, jpeg: 
     write_json_or_echo(bench_simulate(frames, formats or SESSION_FORMATS, spec), out)
 
 
+@bench_group.command("repair", context_settings=CONTEXT)
+@config_option
+@click.option("--batch", default=16, show_default=True, type=click.IntRange(min=1), help="Frames per batched call.")
+@click.option("--min-seconds", default=1.0, show_default=True, type=float, help="Time each case for at least this long.")
+@click.option("--no-reference", is_flag=True, help="Skip the (slow) plain-Python reference.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+def bench_repair_cmd(
+    config_path: str | None, batch: int, min_seconds: float, no_reference: bool, as_json: bool, out: str | None
+) -> None:
+    """Frames/s of the repair per backend and device, batch 1 and batched, beside cv2.inpaint Telea (r5).
+
+    Frames are simulated 512x424 Kinect depth with 15-25 % invalid pixels; the window is the
+    config's (11 px by default). CUDA runs when torch sees a GPU; GPU timings synchronise the
+    device and are reported with and without host-device copies.
+
+    \b
+    Example:
+      semmap bench repair --out bench_repair.json
+    """
+    from toolkit.repair_eval import bench_repair
+
+    write_json_or_echo(bench_repair(load_config(config_path).repair, batch, min_seconds, not no_reference), out)
+
+
 def _bench_sample(folder: Path, frames: int) -> Path:
     from toolkit.session.sample import SampleSpec, write_sample_session
 
@@ -282,16 +310,118 @@ def _bench_sample(folder: Path, frames: int) -> Path:
 # ---------------------------------------------------------------------------------------------- planned
 
 
-@click.command("repair", context_settings=PLANNED)
-@click.pass_context
-def repair_cmd(ctx: click.Context) -> None:
-    """Fill invalid depth pixels with the paper's bilateral repair (not built yet).
+def _repair_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    for opt in reversed(
+        [
+            click.option(
+                "--range-ref", type=click.Choice(["median", "guide", "none"]), default=None, help="Override repair.range_ref."
+            ),
+            click.option("--backend", type=click.Choice(["numba", "torch"]), default=None, help="Override repair.backend."),
+            click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Override repair.device."),
+        ]
+    ):
+        f = opt(f)
+    return f
+
+
+def _repair_cfg(config_path: str | None, **over: Any) -> Any:
+    import dataclasses
+
+    cfg = load_config(config_path).repair
+    return dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
+
+
+@click.command("repair", context_settings=CONTEXT)
+@click.argument("input_path", metavar="INPUT", type=click.Path(exists=True))
+@click.argument("out", type=click.Path())
+@config_option
+@_repair_options
+@click.option("--depth-scale", type=float, default=None, help="Units per metre of integer depth (default 1000 = mm; TUM: 5000).")
+@click.option(
+    "--guide",
+    "guide_path",
+    type=click.Path(exists=True),
+    default=None,
+    help="Registered gray/color image or folder (range_ref=guide).",
+)
+@click.option("--topic", default=None, help="Depth topic of a session INPUT (default: the detected depth role).")
+@click.option("--limit", type=int, default=None, help="Repair at most this many images/messages.")
+@click.option("--preview", is_flag=True, help="Also write a colour-mapped before/after picture per image (<name>_preview.png).")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+def repair_cmd(
+    input_path: str,
+    out: str,
+    config_path: str | None,
+    range_ref: str | None,
+    backend: str | None,
+    device: str | None,
+    depth_scale: float | None,
+    guide_path: str | None,
+    topic: str | None,
+    limit: int | None,
+    preview: bool,
+    force: bool,
+) -> None:
+    """Fill invalid depth pixels with the paper's bilateral repair (window 11, range term).
+
+    INPUT is a depth image (16-bit PNG/PGM, float TIFF/EXR in metres, .npy), a folder of them, or a
+    session (bag, ROS2 folder, MCAP) whose depth topic is repaired. OUT is a 16-bit PNG in mm for one
+    image, else a folder (one PNG per image or message, named by the image or the header stamp).
 
     \b
-    Example (once built):
-      semmap repair depth/ repaired/ --preview
+    Examples:
+      semmap repair frame_depth.png repaired.png --preview
+      semmap repair tum/depth/ repaired/ --depth-scale 5000
+      semmap repair sim.bag repaired/ --limit 100
     """
-    not_built("repair", "depth repair issue")
+    from toolkit.cli.repair import run_repair
+
+    cfg = _repair_cfg(config_path, range_ref=range_ref, backend=backend, device=device)
+    run_repair(input_path, out, cfg, load_config(config_path), depth_scale, guide_path, topic, limit, preview, force)
+
+
+@click.group("eval", cls=PluginGroup, entry_point_group="semmap.eval", context_settings=CONTEXT)
+def eval_group() -> None:
+    """Quality evaluations (JSON): the depth repair here, the detector from the training package.
+
+    \b
+    Examples:
+      semmap eval repair --json
+      semmap eval detect --weights best.pt --data dataset/ --split test
+    """
+
+
+@eval_group.command("repair", context_settings=CONTEXT)
+@config_option
+@click.option("--json", "as_json", is_flag=True, help="Print the whole report as JSON.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
+def eval_repair_cmd(config_path: str | None, as_json: bool, out: str | None) -> None:
+    """Repair quality on real Matterport holes, masked real frames and simulated Kinect frames.
+
+    Every range reference of the bilateral fill and the baselines (cv2.inpaint Telea and
+    Navier-Stokes, radius 5; nearest valid; normalised convolution) run on the same pixels. Reads
+    $SEMMAP_REALDATA for the real sources; without it only the simulated source is scored.
+
+    \b
+    Example:
+      semmap eval repair --out eval_repair.json
+    """
+    from toolkit.repair_eval import evaluate_repair
+
+    root = os.environ.get("SEMMAP_REALDATA", "../shared/realdata")
+    rep = evaluate_repair(root if Path(root).exists() else None, load_config(config_path).repair)
+    if as_json or out:
+        write_json_or_echo(rep, out)
+        if not out:
+            return
+    for src, d in rep["sources"].items():
+        click.echo(f"{src}: {d['scored_pixels']} scored pixels ({d['common_pixels']} filled by every method)")
+        click.echo(f"  {'method':20s} {'RMSE m':>8s} {'MAE m':>8s} {'REL':>7s} {'d<1.25':>7s} {'filled':>7s} | common RMSE")
+        for m, v in d["methods"].items():
+            o, c = v["own"], v["common"]
+            click.echo(
+                f"  {m:20s} {o['rmse_m']:8.4f} {o['mae_m']:8.4f} {o['rel']:7.4f} {o['delta_1.25']:7.3f} {o['filled']:7.3f} | {c['rmse_m']:.4f}"
+            )
 
 
 @click.group("simulate", context_settings=CONTEXT)

@@ -1,0 +1,191 @@
+"""Depth repair: every backend agrees with the literal formula; valid pixels are never touched; holes out of
+reach stay 0 and are reported; the commands repair images, folders and sessions and evaluate quality."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from toolkit.cli.main import cli
+from toolkit.config import RepairConfig
+from toolkit.repair import repair_depth, repair_reference
+from toolkit.repair_eval import load_depth, metrics, nearest_fill, normalized_convolution, save_depth_png
+
+
+def _scene(seed: int = 0, h: int = 36, w: int = 44) -> tuple[np.ndarray, np.ndarray]:
+    """Two planes (1 m left, 2.5 m right) with noise, random holes, a big hole and a dead top band."""
+    rng = np.random.default_rng(seed)
+    d = np.where(np.arange(w)[None, :] < w // 2, 1.0, 2.5) * np.ones((h, 1))
+    d = (d + rng.normal(0, 0.004, (h, w))).astype(np.float32)
+    guide = np.where(np.arange(w)[None, :] < w // 2, 60.0, 170.0) * np.ones((h, 1)) + rng.normal(0, 2, (h, w))
+    d[rng.random((h, w)) < 0.2] = 0
+    d[12:22, 16:30] = 0
+    d[:3] = 0
+    return d, guide.astype(np.float32)
+
+
+CASES = [
+    RepairConfig(range_ref="median"),
+    RepairConfig(range_ref="guide"),
+    RepairConfig(range_ref="none"),
+    RepairConfig(range_ref="median", window_px=5, sigma_space_px=1.5, sigma_range=0.05),
+    RepairConfig(range_ref="median", max_gap_px=16),
+    RepairConfig(range_ref="none", crop_rows=4),
+]
+
+
+@pytest.mark.parametrize("cfg", CASES, ids=lambda c: f"{c.range_ref}-w{c.window_px}-gap{c.max_gap_px}-crop{c.crop_rows}")
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_backends_match_the_reference_within_a_millimetre(cfg: RepairConfig, backend: str) -> None:
+    d, g = _scene()
+    guide = g if cfg.range_ref == "guide" else None
+    ref = repair_reference(d, cfg, guide)
+    got = repair_depth(d, dataclasses.replace(cfg, backend=backend, device="cpu"), guide)
+    assert np.array_equal(got.filled, ref.filled)
+    assert np.abs(got.depth - ref.depth).max() < 1e-3
+    assert ref.filled.sum() > 100
+
+
+def test_torch_batch_equals_frame_by_frame() -> None:
+    frames = np.stack([_scene(s)[0] for s in range(3)])
+    cfg = RepairConfig(range_ref="median", backend="torch", device="cpu")
+    batch = repair_depth(frames, cfg).depth
+    for k in range(3):
+        assert np.abs(batch[k] - repair_reference(frames[k], cfg).depth).max() < 1e-3
+
+
+def test_valid_pixels_are_untouched_and_out_of_reach_stays_zero() -> None:
+    d, _ = _scene()
+    d[:, :] = np.where(d > 0, d, 0)
+    d[20:36, 0:20] = 0  # a hole 16 rows deep at the bottom-left corner
+    res = repair_depth(d, RepairConfig(range_ref="median"))
+    valid = d > 0
+    assert np.array_equal(res.depth[valid], d[valid])
+    assert not res.filled[valid].any()
+    assert np.array_equal(res.filled | res.unfilled, ~valid)
+    # One pass reaches 5 px from a valid pixel; the corner of the hole is farther and stays invalid.
+    assert res.depth[35, 0] == 0 and res.unfilled[35, 0]
+    more = repair_depth(d, RepairConfig(range_ref="median", max_gap_px=40))
+    assert more.depth[35, 0] > 0
+    assert more.unfilled.sum() < res.unfilled.sum()
+
+
+def test_median_reference_fills_from_one_side_of_an_edge() -> None:
+    d, _ = _scene()
+    med = repair_depth(d, RepairConfig(range_ref="median", sigma_range=0.05)).depth
+    plain = repair_depth(d, RepairConfig(range_ref="none")).depth
+    edge = (slice(12, 22), slice(21, 23))  # hole pixels right at the 1 m / 2.5 m edge
+    # The spatial mean puts points between the two surfaces; the median-referenced fill does not.
+    between = lambda z: ((z > 1.15) & (z < 2.35)).mean()  # noqa: E731
+    assert between(med[edge]) < between(plain[edge])
+    assert between(med[edge]) < 0.2
+
+
+def test_guide_is_required_and_checked() -> None:
+    d, g = _scene()
+    with pytest.raises(Exception, match="needs a guide"):
+        repair_depth(d, RepairConfig(range_ref="guide"))
+    with pytest.raises(Exception, match="guide shape"):
+        repair_depth(d, RepairConfig(range_ref="guide"), g[:-1])
+
+
+def test_baselines_and_metrics() -> None:
+    d, _ = _scene()
+    truth = np.where(np.arange(d.shape[1])[None, :] < d.shape[1] // 2, 1.0, 2.5) * np.ones((d.shape[0], 1))
+    score = d == 0
+    near = nearest_fill(d)
+    assert (near[score] > 0).all()
+    nc = normalized_convolution(d)
+    ours = repair_depth(d, RepairConfig(range_ref="none")).depth
+    assert np.abs(nc - ours).max() < 1e-4  # the OpenCV two-blur form equals our spatial-only fill
+    m = metrics(ours, truth.astype(np.float32), score)
+    assert 0.9 < m["filled"] <= 1
+    assert m["rmse_m"] >= m["mae_m"] > 0
+    exact = metrics(truth.astype(np.float32), truth.astype(np.float32), score)
+    assert exact["rmse_m"] == 0 and exact["delta_1.25"] == 1.0
+
+
+def test_depth_io_round_trip_and_scales(tmp_path: Path) -> None:
+    d, _ = _scene()
+    p = tmp_path / "d.png"
+    save_depth_png(p, d)
+    back = load_depth(p)
+    assert np.abs(back - d).max() <= 0.0005 + 1e-6
+    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(tmp_path / "tum.png"), (raw.astype(np.uint32) * 5).astype(np.uint16))
+    assert np.abs(load_depth(tmp_path / "tum.png", 5000.0) - back).max() < 1e-6
+    np.save(tmp_path / "m.npy", d)
+    assert np.array_equal(load_depth(tmp_path / "m.npy"), d)
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    r = CliRunner().invoke(cli, ["repair", str(tmp_path / "bad.png"), str(tmp_path / "o.png")])
+    assert r.exit_code == 2 and "bad.png: cannot read as an image" in r.output
+
+
+def test_cli_repairs_an_image_a_folder_and_a_session(tmp_path: Path) -> None:
+    from toolkit.sim.session import KinectRig, SimSpec, simulate_session
+
+    d, _ = _scene()
+    src = tmp_path / "in"
+    src.mkdir()
+    for k in range(2):
+        save_depth_png(src / f"f{k}.png", d)
+    run = CliRunner().invoke
+    r = run(cli, ["repair", str(src / "f0.png"), str(tmp_path / "one.png"), "--preview"])
+    assert r.exit_code == 0, r.output
+    assert (load_depth(tmp_path / "one.png") > 0).sum() > (d > 0).sum()
+    assert (tmp_path / "one_preview.png").read_bytes()[:4] == b"\x89PNG"
+    again = run(cli, ["repair", str(src / "f0.png"), str(tmp_path / "one.png")])
+    assert again.exit_code == 2 and "already exists" in again.output
+    r = run(cli, ["repair", str(src), str(tmp_path / "outdir"), "--range-ref", "none"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (tmp_path / "outdir").iterdir()) == ["f0.png", "f1.png"]
+    bag = simulate_session(tmp_path / "s.bag", "ros1", SimSpec(frames=3, rig=KinectRig(color_size=(160, 90)))).session
+    r = run(cli, ["repair", str(bag), str(tmp_path / "sess")])
+    assert r.exit_code == 0, r.output
+    outs = sorted((tmp_path / "sess").iterdir())
+    assert len(outs) == 3
+    rep = load_depth(outs[0])
+    assert rep.shape == (424, 512)
+    truth = json.loads((tmp_path / "s.bag.truth.json").read_text())
+    assert outs[0].stem == str(truth["frames"][0]["depth_stamp_ns"])
+    assert (rep == 0).mean() < truth["frames"][0]["invalid_depth_fraction"]
+    g = run(cli, ["repair", str(src / "f0.png"), str(tmp_path / "g.png"), "--range-ref", "guide"])
+    assert g.exit_code == 2 and "needs --guide" in g.output
+
+
+@pytest.mark.realdata
+def test_eval_repair_reports_every_method_on_every_source(
+    realdata: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("SEMMAP_REALDATA", str(realdata))
+    out = tmp_path / "eval.json"
+    r = CliRunner().invoke(cli, ["eval", "repair", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert set(rep["sources"]) == {"matterport", "masked_real", "simulated"}
+    for src in rep["sources"].values():
+        methods = src["methods"]
+        assert {"bilateral_median", "bilateral_guide", "bilateral_none", "telea_r5", "navier_stokes_r5", "nearest"} <= set(
+            methods
+        )
+        assert methods["telea_r5"]["own"]["filled"] > 0.99
+        assert 0 < methods["bilateral_median"]["own"]["filled"] <= 1
+        assert src["common_pixels"] > 1000
+    mp = rep["sources"]["matterport"]["methods"]
+    assert mp["bilateral_median"]["common"]["rmse_m"] < mp["telea_r5"]["common"]["rmse_m"]
+
+
+def test_bench_repair_writes_json(tmp_path: Path) -> None:
+    out = tmp_path / "b.json"
+    r = CliRunner().invoke(cli, ["bench", "repair", "--batch", "2", "--min-seconds", "0.01", "--no-reference", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    data = json.loads(out.read_text())
+    assert all(0.15 <= f <= 0.25 for f in data["invalid_fraction"])
+    assert data["results"]["numba_median_batch1"]["frames_per_s"] > 0
+    assert "torch_cpu_median" in data["results"]

@@ -1,0 +1,156 @@
+"""``semmap repair``: depth images, folders of them, or a session's depth topic, through the bilateral fill."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from toolkit.config import PipelineConfig, RepairConfig
+from toolkit.errors import UsageError
+from toolkit.repair import RepairResult, repair_depth
+from toolkit.repair_eval import load_depth, save_depth_png
+
+__all__ = ["run_repair"]
+
+IMAGE_EXT = {".png", ".pgm", ".tif", ".tiff", ".exr", ".pfm", ".npy"}
+
+
+def _preview(path: Path, before: np.ndarray, res: RepairResult) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from toolkit.files import atomic_output
+
+    valid = before[before > 0]
+    vmin, vmax = (float(np.percentile(valid, 1)), float(np.percentile(valid, 99))) if valid.size else (0.0, 1.0)
+    cmap = plt.get_cmap("turbo").with_extremes(bad="black")
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax[0].imshow(np.ma.masked_equal(before, 0), cmap=cmap, vmin=vmin, vmax=vmax)
+    ax[0].set_title(f"before: {(before == 0).mean():.1%} invalid (black)")
+    im = ax[1].imshow(np.ma.masked_equal(res.depth, 0), cmap=cmap, vmin=vmin, vmax=vmax)
+    ax[1].set_title(f"after: {res.fill_fraction:.1%} of the invalid pixels filled")
+    fig.colorbar(im, ax=ax[:2], label="m", fraction=0.03)
+    state = np.zeros((*before.shape, 3))
+    state[before > 0] = (0.75, 0.75, 0.75)
+    state[res.filled] = (0.1, 0.6, 1.0)
+    state[res.unfilled] = (0.9, 0.1, 0.1)
+    ax[2].imshow(state)
+    ax[2].set_title("grey valid, blue filled, red left unfilled")
+    for a in ax:
+        a.set_xticks([])
+        a.set_yticks([])
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    plt.close(fig)
+
+
+def _guide_for(guide_path: str | None, name: str, shape: tuple[int, ...], folder: bool) -> np.ndarray | None:
+    if guide_path is None:
+        return None
+    import cv2
+
+    p = Path(guide_path)
+    if folder:
+        cands = list(p.glob(Path(name).stem + ".*"))
+        if not cands:
+            raise UsageError(f"{p}: no guide image named {Path(name).stem}.* for {name}")
+        p = cands[0]
+    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise UsageError(f"{p}: cannot read the guide image")
+    if img.shape != shape:
+        raise UsageError(f"{p}: guide is {img.shape[1]}x{img.shape[0]}, depth is {shape[1]}x{shape[0]}; register it first")
+    return img.astype(np.float32)
+
+
+def _one(src: np.ndarray, cfg: RepairConfig, guide: np.ndarray | None, out: Path, preview: bool) -> RepairResult:
+    res = repair_depth(src, cfg, guide)
+    save_depth_png(out, res.depth)
+    if preview:
+        _preview(out.with_name(out.stem + "_preview.png"), src, res)
+    return res
+
+
+def run_repair(
+    input_path: str,
+    out: str,
+    cfg: RepairConfig,
+    pipeline: PipelineConfig,
+    depth_scale: float | None,
+    guide_path: str | None,
+    topic: str | None,
+    limit: int | None,
+    preview: bool,
+    force: bool,
+) -> None:
+    """Repair INPUT into OUT (see ``semmap repair --help``)."""
+    from tqdm import tqdm
+
+    src = Path(input_path)
+    dst = Path(out)
+    if cfg.range_ref == "guide" and guide_path is None:
+        raise UsageError("range_ref = guide needs --guide (a registered gray or color image, or a folder of them)")
+    is_image = src.is_file() and src.suffix.lower() in IMAGE_EXT
+    if is_image:
+        if dst.exists() and not force:
+            raise UsageError(f"{dst}: already exists; pass --force to overwrite")
+        d = load_depth(src, depth_scale)
+        res = _one(d, cfg, _guide_for(guide_path, src.name, d.shape, False), dst, preview)
+        click.echo(
+            f"wrote {dst}: {res.filled.sum()} pixels filled, {res.unfilled.sum()} left invalid ({res.fill_fraction:.1%} filled)"
+        )
+        return
+    jobs: list[tuple[str, Any]] = []
+    if src.is_dir() and not _is_session_dir(src):
+        files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_EXT)
+        if not files:
+            raise UsageError(f"{src}: no depth images ({', '.join(sorted(IMAGE_EXT))})")
+        jobs = [(p.stem + ".png", p) for p in files[:limit]]
+    dst.mkdir(parents=True, exist_ok=True)
+    filled = unfilled = n = 0
+    if jobs:
+        for name, p in tqdm(jobs, desc="repair", unit="img", leave=False):
+            target = dst / name
+            if target.exists() and not force:
+                continue  # resume: finished images are kept
+            d = load_depth(p, depth_scale)
+            res = _one(d, cfg, _guide_for(guide_path, p.name, d.shape, True), target, preview)
+            filled += int(res.filled.sum())
+            unfilled += int(res.unfilled.sum())
+            n += 1
+    else:
+        from toolkit.session.decode import decode_depth, header_stamp_ns
+        from toolkit.session.reader import open_session
+        from toolkit.session.roles import detect_roles
+
+        if guide_path is not None:
+            raise UsageError("--guide is for image inputs; a session's depth is repaired with range_ref median or none")
+        with open_session(src) as s:
+            t = topic or detect_roles(s.topics, pipeline.session).depth
+            if t is None or t not in s.topics:
+                raise UsageError(f"{src}: no depth topic {'(' + t + ')' if t else 'detected'}; pass --topic")
+            total = s.topics[t].count if limit is None else min(limit, s.topics[t].count)
+            for msg in tqdm(s.messages([t]), total=total, desc="repair", unit="msg", leave=False):
+                if n >= total:
+                    break
+                obj = s.decode(msg)
+                target = dst / f"{header_stamp_ns(obj)}.png"
+                n += 1
+                if target.exists() and not force:
+                    continue
+                d = decode_depth(obj, pipeline.session.depth_unit_m, where=f"{src}: {t}")
+                res = _one(d, cfg, None, target, preview)
+                filled += int(res.filled.sum())
+                unfilled += int(res.unfilled.sum())
+    total_inv = filled + unfilled
+    share = f"{filled / total_inv:.1%}" if total_inv else "n/a"
+    click.echo(f"wrote {n} repaired depth images to {dst}: {filled} pixels filled, {unfilled} left invalid ({share} filled)")
+
+
+def _is_session_dir(p: Path) -> bool:
+    return (p / "metadata.yaml").exists() or any(p.glob("*.db3")) or any(p.glob("*.mcap"))

@@ -1,0 +1,385 @@
+"""Depth repair I/O, quality evaluation against baselines, and the speed benchmark.
+
+Quality (``semmap eval repair``) is scored on three sources, every method in the same run:
+
+- ``matterport``: real structured-light depth with holes against depth rendered from the
+  reconstructed mesh (``$SEMMAP_REALDATA/depth/matterport_depthcompletion_samples``, 0.25 mm units);
+  scored on pixels invalid in the raw depth and valid in the mesh depth;
+- ``masked_real``: real frames (TUM, slambook, Open3D) with valid pixels hidden under hole-shaped
+  masks (dilated depth edges, blobs, border bands), scored on the hidden pixels;
+- ``simulated``: Kinect v2 frames of the simulator, scored against the exact rendered depth on the
+  pixels the sensor model invalidated inside the 0.5-4.5 m range.
+
+Metrics over the pixels each method filled: RMSE and MAE (m), REL (mean |e| / truth), δ<1.25 (share
+with max(pred/truth, truth/pred) < 1.25), and the fraction filled; and the same on the pixels every
+method filled (``common``), so methods that fill less are not flattered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from toolkit.config import RepairConfig
+from toolkit.errors import UsageError
+from toolkit.files import atomic_output
+from toolkit.repair import repair_depth, repair_reference, spatial_kernel
+
+__all__ = ["BASELINES", "bench_repair", "evaluate_repair", "load_depth", "save_depth_png"]
+
+Method = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
+
+
+# ------------------------------------------------------------------------------------------------ I/O
+def load_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray:
+    """Depth in metres (float32, 0 = invalid) from a 16-bit PNG/PGM (units per metre ``depth_scale``,
+    default 1000 = mm; TUM uses 5000), a 32-bit float TIFF/EXR/PFM in metres, or a ``.npy``."""
+    p = Path(path)
+    arr = np.load(p) if p.suffix.lower() == ".npy" else cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise UsageError(f"{p}: cannot read as an image")
+    if arr.ndim != 2:
+        raise UsageError(f"{p}: depth must be single-channel, got shape {arr.shape}")
+    if arr.dtype == np.uint16:
+        return (arr.astype(np.float32) / float(depth_scale or 1000.0)).astype(np.float32)
+    if arr.dtype in (np.float32, np.float64):
+        out = np.nan_to_num(arr.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        out[out < 0] = 0
+        return out / float(depth_scale or 1.0)
+    raise UsageError(f"{p}: unsupported depth type {arr.dtype} (want uint16 or float32)")
+
+
+def save_depth_png(path: str | Path, depth_m: np.ndarray) -> None:
+    """16-bit PNG in millimetres, written atomically."""
+    mm = np.clip(np.rint(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", mm)
+    if not ok:
+        raise UsageError(f"{path}: cannot encode PNG")
+    with atomic_output(Path(path)) as tmp:
+        tmp.write_bytes(buf.tobytes())
+
+
+# ------------------------------------------------------------------------------------------------ baselines
+def _inpaint(flag: int) -> Method:
+    def run(depth: np.ndarray, _guide: np.ndarray | None) -> np.ndarray:
+        mm = np.clip(np.rint(depth * 1000), 0, 65535).astype(np.uint16)
+        mask = (mm == 0).astype(np.uint8)
+        return cv2.inpaint(mm, mask, 5, flag).astype(np.float32) / 1000.0
+
+    return run
+
+
+def nearest_fill(depth: np.ndarray, _guide: np.ndarray | None = None) -> np.ndarray:
+    """Every invalid pixel takes the value of the nearest valid one."""
+    invalid = (depth == 0).astype(np.uint8)
+    if invalid.all():
+        return depth.copy()
+    _, labels = cv2.distanceTransformWithLabels(invalid, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(invalid == 0)
+    lut = np.zeros(labels.max() + 1, np.float32)
+    lut[labels[ys, xs]] = depth[ys, xs]
+    out = lut[labels]
+    out[invalid == 0] = depth[invalid == 0]
+    return out
+
+
+def normalized_convolution(
+    depth: np.ndarray, _guide: np.ndarray | None = None, window: int = 11, sigma: float = 3.0
+) -> np.ndarray:
+    """Two Gaussian blurs (masked depth, mask): the spatial-only fill written with OpenCV filters."""
+    k = spatial_kernel(window, sigma)
+    valid = (depth > 0).astype(np.float32)
+    num = cv2.filter2D(depth * valid, -1, k, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.filter2D(valid, -1, k, borderType=cv2.BORDER_CONSTANT)
+    out = np.where(den > 1e-6, num / np.maximum(den, 1e-6), 0).astype(np.float32)
+    return np.where(depth > 0, depth, out)
+
+
+BASELINES: dict[str, Method] = {
+    "telea_r5": _inpaint(cv2.INPAINT_TELEA),
+    "navier_stokes_r5": _inpaint(cv2.INPAINT_NS),
+    "nearest": nearest_fill,
+    "normalized_conv": normalized_convolution,
+}
+
+
+def _ours(cfg: RepairConfig) -> Method:
+    def run(depth: np.ndarray, guide: np.ndarray | None) -> np.ndarray:
+        return repair_depth(depth, cfg, guide if cfg.range_ref == "guide" else None).depth
+
+    return run
+
+
+# ------------------------------------------------------------------------------------------------ metrics
+def metrics(pred: np.ndarray, truth: np.ndarray, score: np.ndarray) -> dict[str, float]:
+    """RMSE, MAE, REL, δ<1.25 over ``score & pred > 0`` and the share of ``score`` filled."""
+    filled = score & (pred > 0)
+    n = int(score.sum())
+    if not filled.any():
+        return {
+            "rmse_m": float("nan"),
+            "mae_m": float("nan"),
+            "rel": float("nan"),
+            "delta_1.25": float("nan"),
+            "filled": 0.0,
+            "pixels": n,
+        }
+    p, t = pred[filled].astype(np.float64), truth[filled].astype(np.float64)
+    e = p - t
+    ratio = np.maximum(p / t, t / p)
+    return {
+        "rmse_m": float(np.sqrt(np.mean(e * e))),
+        "mae_m": float(np.mean(np.abs(e))),
+        "rel": float(np.mean(np.abs(e) / t)),
+        "delta_1.25": float(np.mean(ratio < 1.25)),
+        "filled": float(filled.sum() / n) if n else 0.0,
+        "pixels": n,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ samples
+Sample = tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]  # name, input, truth, score mask, guide
+
+
+def _gray(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        return None
+    if img.shape != shape:
+        img = cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return img.astype(np.float32)
+
+
+def matterport_samples(root: Path) -> list[Sample]:
+    out: list[Sample] = []
+    base = root / "depth" / "matterport_depthcompletion_samples"
+    for raw in sorted(base.glob("*/undistorted_depth_images/*.png")):
+        scene = raw.parent.parent
+        ref = scene / "render_depth" / (raw.stem + "_mesh_depth.png")
+        if not ref.exists():
+            continue
+        d = load_depth(raw, 4000.0)
+        t = load_depth(ref, 4000.0)
+        color = scene / "undistorted_color_images" / (raw.stem.replace("_d1_", "_i1_") + ".jpg")
+        out.append((f"{scene.name}/{raw.stem}", d, t, (d == 0) & (t > 0), _gray(color, d.shape)))
+    return out
+
+
+def _hole_mask(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Hole-shaped masks over valid pixels: dilated depth edges, blobs, a border band."""
+    h, w = depth.shape
+    valid = depth > 0
+    d = np.where(valid, depth, 0).astype(np.float32)
+    gx, gy = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
+    edges = (np.hypot(gx, gy) > 0.25 * np.maximum(d, 0.3)) & valid
+    edges = cv2.dilate(edges.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    noise = cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), 6)
+    blobs = noise > float(np.quantile(np.asarray(noise, np.float64), 0.94))
+    band = np.zeros((h, w), bool)
+    side = int(rng.integers(4))
+    width = max(3, w // 60)
+    if side == 0:
+        band[:, width : 2 * width] = True
+    elif side == 1:
+        band[:, w - 2 * width : w - width] = True
+    elif side == 2:
+        band[width : 2 * width, :] = True
+    else:
+        band[h - 2 * width : h - width, :] = True
+    return (edges | blobs | band) & valid
+
+
+def masked_real_samples(root: Path, seed: int = 0) -> list[Sample]:
+    files: list[tuple[Path, float, Path | None]] = []
+    d = root / "depth"
+    for k in (1, 2):
+        files.append((d / "slambook_ch7_tum" / f"{k}_depth.png", 5000.0, d / "slambook_ch7_tum" / f"{k}.png"))
+    for k in range(1, 6):
+        files.append((d / "slambook_joinmap" / "depth" / f"{k}.pgm", 1000.0, d / "slambook_joinmap" / "color" / f"{k}.png"))
+    files.append((d / "open3d_testdata" / "depth.png", 1000.0, None))
+    out: list[Sample] = []
+    rng = np.random.default_rng(seed)
+    for path, scale, color in files:
+        if not path.exists():
+            continue
+        truth = load_depth(path, scale)
+        hide = _hole_mask(truth, rng)
+        inp = truth.copy()
+        inp[hide] = 0
+        guide = _gray(color, truth.shape) if color is not None and color.exists() else None
+        out.append((str(path.relative_to(root)), inp, truth, hide, guide))
+    return out
+
+
+def simulated_samples(n: int = 6, seed: int = 0) -> list[Sample]:
+    from toolkit.geometry import quat_from_yaw, transform_from_tq
+    from toolkit.sim.render import Renderer, kinect_defects
+    from toolkit.sim.robot import drive_route
+    from toolkit.sim.session import KinectRig
+    from toolkit.sim.world import make_world
+
+    out: list[Sample] = []
+    rig = KinectRig()
+    cam = rig.depth_camera()
+    for k, name in enumerate(("apartment", "lab", "random")):
+        world = make_world(name, seed + k)
+        r = Renderer(world)
+        traj = drive_route(world, 40.0, seed + k)
+        for i in range(max(1, n // 3)):
+            x, y, yaw = traj.pose(3.0 + i * 12.0)
+            T = transform_from_tq([x, y, 0.0], quat_from_yaw(yaw)) @ rig.T_base_color() @ rig.T_color_ir()
+            view = r.view(cam, T)
+            depth = kinect_defects(view, cam, T, r, np.random.default_rng([seed, k, i])).astype(np.float32) / 1000.0
+            exact = np.where(np.isfinite(view.depth), view.depth, 0).astype(np.float32)
+            score = (depth == 0) & (exact >= 0.5) & (exact <= 4.5)
+            gray = r.shade(view, np.random.default_rng(i)).mean(2).astype(np.float32)  # the IR-like intensity guide
+            out.append((f"{world.name}/{i}", depth, exact, score, gray))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ evaluation
+def evaluate_repair(root: str | Path | None, cfg: RepairConfig | None = None, seed: int = 0) -> dict[str, Any]:
+    """Quality of every range reference and every baseline on each source (see the module doc)."""
+    base = cfg or RepairConfig()
+    methods: dict[str, Method] = {}
+    for ref in ("median", "guide", "none"):
+        methods[f"bilateral_{ref}"] = _ours(dataclasses.replace(base, range_ref=ref))
+    methods.update(BASELINES)
+    sources: dict[str, list[Sample]] = {}
+    if root is not None and Path(root).exists():
+        sources["matterport"] = matterport_samples(Path(root))
+        sources["masked_real"] = masked_real_samples(Path(root), seed)
+    sources["simulated"] = simulated_samples(seed=seed)
+    report: dict[str, Any] = {"config": dataclasses.asdict(base), "sources": {}}
+    for src, samples in sources.items():
+        if not samples:
+            continue
+        preds: dict[str, list[np.ndarray]] = {m: [] for m in methods}
+        for _, inp, _, _, guide in samples:
+            for m, fn in methods.items():
+                g = guide if guide is not None else np.full(inp.shape, 128.0, np.float32)
+                preds[m].append(fn(inp, g))
+        truth = np.concatenate([s[2].ravel() for s in samples])
+        score = np.concatenate([s[3].ravel() for s in samples])
+        flat = {m: np.concatenate([p.ravel() for p in ps]) for m, ps in preds.items()}
+        common = score.copy()
+        for p in flat.values():
+            common &= p > 0
+        report["sources"][src] = {
+            "samples": [s[0] for s in samples],
+            "scored_pixels": int(score.sum()),
+            "common_pixels": int(common.sum()),
+            "guide": "registered gray color" if src != "simulated" else "rendered gray intensity",
+            "methods": {m: {"own": metrics(p, truth, score), "common": metrics(p, truth, common)} for m, p in flat.items()},
+        }
+    return report
+
+
+# ------------------------------------------------------------------------------------------------ benchmark
+def _bench_frames(n: int, seed: int = 0) -> np.ndarray:
+    """``n`` simulated 512x424 Kinect frames with 15-25 % invalid pixels (extra blob holes added as needed)."""
+    frames = [s[1] for s in simulated_samples(n=max(3, n), seed=seed)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        d = frames[k % len(frames)].copy()
+        while (d == 0).mean() < 0.15:
+            noise = cv2.GaussianBlur(rng.standard_normal(d.shape).astype(np.float32), (0, 0), 4)
+            d[noise > np.quantile(noise, 0.97)] = 0
+        if (d == 0).mean() > 0.25:
+            continue
+        out.append(d)
+    if not out:
+        raise UsageError("could not draw benchmark frames with 15-25 % invalid pixels")
+    while len(out) < n:
+        out.append(out[len(out) % len(out)])
+    return np.stack(out[:n])
+
+
+def _time(fn: Callable[[], Any], min_s: float = 1.0, sync: Callable[[], None] | None = None) -> float:
+    """Seconds per call (after one warm-up call), repeated for at least ``min_s``."""
+    fn()
+    if sync:
+        sync()
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        if sync:
+            sync()
+        n += 1
+        dt = time.perf_counter() - t0
+        if dt >= min_s:
+            return dt / n
+
+
+def bench_repair(cfg: RepairConfig | None = None, batch: int = 16, min_s: float = 1.0, reference: bool = True) -> dict[str, Any]:
+    """Frames/s per backend and device, batch 1 and batched, beside cv2.inpaint (Telea r5) and the reference."""
+    import torch
+
+    base = cfg or RepairConfig()
+    frames = _bench_frames(batch)
+    one = frames[0]
+    res: dict[str, Any] = {
+        "benchmark": "repair",
+        "frame": f"{one.shape[1]}x{one.shape[0]}",
+        "invalid_fraction": [round(float((f == 0).mean()), 3) for f in frames],
+        "window_px": base.window_px,
+        "range_ref": base.range_ref,
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        },
+        "torch": torch.__version__,
+        "results": {},
+    }
+    r = res["results"]
+    mm = np.rint(one * 1000).astype(np.uint16)
+    mask = (mm == 0).astype(np.uint8)
+    t_telea = _time(lambda: cv2.inpaint(mm, mask, 5, cv2.INPAINT_TELEA), min_s)
+    r["cv2_inpaint_telea_r5"] = {"frames_per_s": round(1 / t_telea, 2)}
+    for ref in ("median", "guide", "none"):
+        c = dataclasses.replace(base, range_ref=ref, backend="numba")
+        g = np.full(one.shape, 128.0, np.float32) if ref == "guide" else None
+        t1 = _time(functools.partial(repair_depth, one, c, g), min_s)
+        r[f"numba_{ref}_batch1"] = {"frames_per_s": round(1 / t1, 1), "vs_telea": round(t_telea / t1, 1)}
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for dev in devices:
+        sync = torch.cuda.synchronize if dev == "cuda" else None
+        for ref in ("median", "guide", "none"):
+            c = dataclasses.replace(base, range_ref=ref, backend="torch", device=dev)
+            from toolkit.repair import repair_torch
+
+            tb = torch.from_numpy(frames).to(dev)
+            t1d = tb[:1]
+            gb = torch.full_like(tb, 128.0) if ref == "guide" else None
+            g1 = gb[:1] if gb is not None else None
+            on_dev_1 = _time(functools.partial(repair_torch, t1d, c, g1), min_s, sync)
+            on_dev_b = _time(functools.partial(repair_torch, tb, c, gb), min_s, sync) / batch
+
+            def with_copies(c: RepairConfig = c, dev: str = dev, g: Any = g1) -> Any:
+                t = torch.from_numpy(one[None]).to(dev)
+                return repair_torch(t, c, g).cpu()
+
+            copy_1 = _time(with_copies, min_s, sync)
+            r[f"torch_{dev}_{ref}"] = {
+                "batch1_on_device_fps": round(1 / on_dev_1, 1),
+                f"batch{batch}_on_device_fps": round(1 / on_dev_b, 1),
+                "batch1_with_copies_fps": round(1 / copy_1, 1),
+            }
+    if reference:
+        small = dataclasses.replace(base, range_ref=base.range_ref)
+        t0 = time.perf_counter()
+        repair_reference(one, small, np.full(one.shape, 128.0, np.float32) if base.range_ref == "guide" else None)
+        r["reference_python"] = {"frames_per_s": round(1 / (time.perf_counter() - t0), 4)}
+    res["cuda"] = torch.cuda.is_available()
+    res["note"] = "GPU timings synchronise the device; 'with_copies' includes host->device and device->host transfers"
+    return res
