@@ -39,16 +39,18 @@ def _select(buf, m, k):  # type: ignore[no-untyped-def]  # pragma: no cover - co
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def fill(src, guide, rows, cols, ws, mode, inv_g2, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+def fill(src, guide, rows, cols, ws, mode, lut, lut_scale, inv_2s2, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """Fill ``out[rows[k], cols[k]]`` from the valid pixels of ``src`` around it (see :mod:`toolkit.repair`).
 
-    ``mode``: 0 spatial only, 1 range term against the window's lower median depth, 2 against ``guide``.
-    Work is split into chunks so that each chunk allocates its scratch buffer once.
+    ``mode``: 0 spatial only, 1 range term against the window's lattice median depth, 2 against
+    ``guide``. The range weight ``exp(-d^2 / 2 sigma^2)`` is read from ``lut`` at ``|d| * lut_scale``
+    (computed exactly beyond its end). Work is split into chunks that allocate their scratch buffer once.
     """
     h, w = src.shape
     win = ws.shape[0]
     r = win // 2
     n = rows.shape[0]
+    n_lut = lut.shape[0]
     n_chunks = min(n, 64)
     for c in nb.prange(n_chunks):
         buf = np.empty(win * win, np.float32)
@@ -59,16 +61,29 @@ def fill(src, guide, rows, cols, ws, mode, inv_g2, out):  # type: ignore[no-unty
             i0, i1 = max(0, x - r), min(w, x + r + 1)
             ref = 0.0
             if mode == 1:
+                # Lower median over the lattice of odd offsets (every second row and column), or over
+                # the whole window when the lattice holds no valid pixel.
                 m = 0
-                for j in range(j0, j1):
-                    for i in range(i0, i1):
+                for j in range(y - r + ((r + 1) % 2), y + r + 1, 2):
+                    if j < 0 or j >= h:
+                        continue
+                    for i in range(x - r + ((r + 1) % 2), x + r + 1, 2):
+                        if i < 0 or i >= w:
+                            continue
                         v = src[j, i]
                         if v > 0:
                             buf[m] = v
                             m += 1
                 if m == 0:
+                    for j in range(j0, j1):
+                        for i in range(i0, i1):
+                            v = src[j, i]
+                            if v > 0:
+                                buf[m] = v
+                                m += 1
+                if m == 0:
                     continue
-                ref = _select(buf, m, (m - 1) // 2)  # the lower median
+                ref = _select(buf, m, (m - 1) // 2)
             elif mode == 2:
                 ref = guide[y, x]
             num = 0.0
@@ -79,12 +94,10 @@ def fill(src, guide, rows, cols, ws, mode, inv_g2, out):  # type: ignore[no-unty
                     v = src[j, i]
                     if v > 0:
                         wt = ws[wrow, i - x + r]
-                        if mode == 1:
-                            d = v - ref
-                            wt *= math.exp(-d * d * inv_g2)
-                        elif mode == 2:
-                            d = guide[j, i] - ref
-                            wt *= math.exp(-d * d * inv_g2)
+                        if mode != 0:
+                            d = (v - ref) if mode == 1 else (guide[j, i] - ref)
+                            q = int(abs(d) * lut_scale + 0.5)
+                            wt = wt * lut[q] if q < n_lut else wt * math.exp(-d * d * inv_2s2)
                         num += wt * v
                         den += wt
             if den > 0:

@@ -9,9 +9,12 @@ For every invalid pixel ``p = (x, y)`` (depth 0) and the **valid** pixels ``q = 
 Valid pixels are never changed. The range term needs a reference for a pixel that has no depth; the
 paper leaves it undefined, so ``range_ref`` chooses:
 
-- ``median``: ``R = D`` and ``R_ref(p)`` = the (lower) median of the window's valid depths (metres),
-  always one of the observed depths: the window's dominant surface wins, so a hole on a depth edge
-  is filled from one side, not blurred across it;
+- ``median``: ``R = D`` and ``R_ref(p)`` = the lower median of the valid depths (metres) on the
+  window's lattice of odd offsets (every second row and column: 36 of the 121 pixels of an 11-px
+  window; the whole window if none of them is valid). It is always one of the observed depths, so
+  the window's dominant surface wins and a hole on a depth edge is filled from one side instead of
+  being blurred across it; the lattice makes the median about four times cheaper than over the
+  whole window;
 - ``guide``: a joint bilateral filter, ``R`` = a registered guide image (gray color or IR, 0-255)
   and ``R_ref(p)`` = the guide at ``p`` itself;
 - ``none``: spatial weights only (plain normalised convolution).
@@ -110,6 +113,13 @@ def _eligible(valid: np.ndarray, cfg: RepairConfig) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------- reference
+def _lattice(c: int, r: int, n: int) -> range:
+    """Window positions at odd offsets from ``c`` (every second row or column), clipped to ``[0, n)``."""
+    start = c - r + ((r + 1) % 2)
+    lo = start if start >= 0 else start + 2 * ((-start + 1) // 2)
+    return range(lo, min(n, c + r + 1), 2)
+
+
 def repair_reference(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.ndarray | None = None) -> RepairResult:
     """The formula, pixel by pixel in plain Python (for tests on small images; about 10 µs per neighbour)."""
     cfg = cfg or RepairConfig()
@@ -143,7 +153,8 @@ def repair_reference(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.
                 if not vals:
                     continue
                 if cfg.range_ref == "median":
-                    ref = float(sorted(vals)[(len(vals) - 1) // 2])
+                    lattice = [src[j, i] for j in _lattice(y, r, h) for i in _lattice(x, r, w) if src[j, i] > 0] or vals
+                    ref = float(sorted(lattice)[(len(lattice) - 1) // 2])
                 elif cfg.range_ref == "guide":
                     assert g is not None
                     ref = float(g[y, x])
@@ -168,6 +179,13 @@ def _numba_kernel() -> Any:
     return _repair_kernel.fill
 
 
+def _range_lut(sigma: float, steps_per_sigma: int = 2000, extent: float = 9.0) -> tuple[NDArray[np.float32], float]:
+    """``exp(-d^2 / 2 sigma^2)`` tabulated at ``sigma / steps_per_sigma`` steps out to ``extent`` sigmas
+    (the kernel computes the rare weights beyond it exactly)."""
+    q = np.arange(int(extent * steps_per_sigma) + 1, dtype=np.float64) / steps_per_sigma
+    return np.exp(-0.5 * q * q).astype(np.float32), steps_per_sigma / sigma
+
+
 _MODES = {"none": 0, "median": 1, "guide": 2}
 
 
@@ -175,7 +193,7 @@ def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> 
     kernel = _numba_kernel()
     ws = spatial_kernel(cfg.window_px, cfg.sigma_space_px)
     g = np.ascontiguousarray(guide, dtype=np.float32) if guide is not None else np.zeros((1, 1), np.float32)
-    inv_g2 = 1.0 / (2 * _sigma_r(cfg) ** 2)
+    lut, lut_scale = _range_lut(_sigma_r(cfg))
     src = np.ascontiguousarray(depth, dtype=np.float32)
     elig = _eligible(src > 0, cfg)
     for _ in range(_passes(cfg)):
@@ -183,7 +201,8 @@ def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> 
         if rows.size == 0:
             break
         out = src.copy()
-        kernel(src, g, rows.astype(np.int32), cols.astype(np.int32), ws, _MODES[cfg.range_ref], inv_g2, out)
+        inv_2s2 = 1.0 / (2 * _sigma_r(cfg) ** 2)
+        kernel(src, g, rows.astype(np.int32), cols.astype(np.int32), ws, _MODES[cfg.range_ref], lut, lut_scale, inv_2s2, out)
         src = out
     return src
 
@@ -210,16 +229,19 @@ def _stable_weights(ws: Any, valid: Any, expo: Any) -> Any:
     return torch.exp(logw - top)
 
 
-def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 1 << 20) -> Any:
+def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int | None = None) -> Any:
     """Repair a torch tensor ``(N, H, W)`` or ``(H, W)`` (metres) on its own device; returns a tensor.
 
     The windows of all invalid pixels of the batch are gathered at once (in chunks of ``chunk``
-    pixels), so this is the batched GPU path. Same arithmetic as the other backends.
+    pixels: 2^20 on CUDA, 2^14 on the CPU where smaller blocks stay in cache), so this is the batched
+    GPU path. Same arithmetic as the other backends.
     """
     import torch
     import torch.nn.functional as F  # noqa: N812 - the usual alias
 
     squeeze = depth.dim() == 2
+    if chunk is None:
+        chunk = 1 << 20 if depth.device.type == "cuda" else 1 << 14
     d = depth[None] if squeeze else depth
     gd = None if guide is None else (guide[None] if squeeze else guide).to(d.device, torch.float32)
     d = d.to(torch.float32)
@@ -229,6 +251,7 @@ def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 
     ws = torch.from_numpy(spatial_kernel(win, cfg.sigma_space_px)).to(d.device).reshape(-1)
     dy, dx = torch.meshgrid(torch.arange(-r, r + 1, device=d.device), torch.arange(-r, r + 1, device=d.device), indexing="ij")
     dy, dx = dy.reshape(-1), dx.reshape(-1)
+    lattice = (dy.abs() % 2 == 1) & (dx.abs() % 2 == 1)  # odd offsets: the median's sample lattice
     inv_g2 = 1.0 / (2 * _sigma_r(cfg) ** 2)
     lim = _reach_limit(cfg)
     valid0 = d > 0
@@ -253,9 +276,11 @@ def repair_torch(depth: Any, cfg: RepairConfig, guide: Any = None, chunk: int = 
             vals = padded[bb, yy, xx].reshape(-1, win * win)
             valid = vals > 0
             wt = ws[None, :] * valid
-            if cfg.range_ref == "median":  # the lower median: always one of the observed depths
-                srt = torch.sort(torch.where(valid, vals, torch.full_like(vals, float("inf"))), dim=1).values
-                m = valid.sum(1)
+            if cfg.range_ref == "median":  # lower median over the odd-offset lattice, else the whole window
+                lat = valid & lattice[None, :]
+                use = torch.where(lat.any(1, keepdim=True), lat, valid)
+                srt = torch.sort(torch.where(use, vals, torch.full_like(vals, float("inf"))), dim=1).values
+                m = use.sum(1)
                 ref = srt.gather(1, ((m - 1).clamp(min=0) // 2)[:, None])[:, 0]
                 diff = torch.where(valid, vals - ref[:, None], torch.zeros_like(vals))
                 wt = _stable_weights(ws, valid, diff * diff * inv_g2)

@@ -10,8 +10,9 @@ Quality (``semmap eval repair``) is scored on three sources, every method in the
 - ``simulated``: Kinect v2 frames of the simulator, scored against the exact rendered depth on the
   pixels the sensor model invalidated inside the 0.5-4.5 m range.
 
-Metrics over the pixels each method filled: RMSE and MAE (m), REL (mean |e| / truth), δ<1.25 (share
-with max(pred/truth, truth/pred) < 1.25), and the fraction filled; and the same on the pixels every
+Metrics over the pixels each method filled: RMSE and MAE (m), REL (mean |e| / truth), δ<1.25 and
+δ<1.05 (shares with max(pred/truth, truth/pred) under 1.25 and 1.05: the tight one counts the
+fills that land on a surface rather than between two), and the fraction filled; and the same on the pixels every
 method filled (``common``), so methods that fill less are not flattered.
 """
 
@@ -141,6 +142,7 @@ def metrics(pred: np.ndarray, truth: np.ndarray, score: np.ndarray) -> dict[str,
         "mae_m": float(np.mean(np.abs(e))),
         "rel": float(np.mean(np.abs(e) / t)),
         "delta_1.25": float(np.mean(ratio < 1.25)),
+        "delta_1.05": float(np.mean(ratio < 1.05)),
         "filled": float(filled.sum() / n) if n else 0.0,
         "pixels": n,
     }
