@@ -27,7 +27,7 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED = ["annotate", "train", "eval", "export", "replay", "query", "report", "repair"]
+PLANNED = ["annotate", "train", "eval detect", "export", "replay", "query", "report"]
 
 
 def run(*args: str) -> object:

@@ -49,7 +49,7 @@ def test_unknown_section(tmp_path: Path) -> None:
         ({"repair": {"window_px": 10}}, r"repair\.window_px: 10 must be odd"),
         ({"repair": {"window_px": 1}}, r"below the minimum 3"),
         ({"repair": {"window_px": "11"}}, r"expected an integer"),
-        ({"repair": {"backend": "cupy"}}, r"'cupy' is not one of numpy, torch"),
+        ({"repair": {"backend": "cupy"}}, r"'cupy' is not one of numba, torch"),
         ({"fusion": {"threshold": 1.5}}, r"above the maximum 1\.0"),
         ({"camera": {"translation_m": [0, 0]}}, r"expected 3 values, got 2"),
         ({"repair": {"enabled": "yes"}}, r"expected true or false"),
