@@ -1,33 +1,107 @@
-"""``semmap train``, ``semmap eval detect``, ``semmap export`` (the detector issue builds them)."""
+"""``semmap train``, ``semmap eval detect``, ``semmap export``."""
 
 from __future__ import annotations
 
+import sys
+
 import click
 
-from toolkit.cli.core import not_built
-from toolkit.cli.main import PLANNED
+from toolkit.cli.core import not_built, write_json_or_echo
+from toolkit.cli.main import CONTEXT, PLANNED
 
 
-@click.command("train", context_settings=PLANNED)
-def train() -> None:
-    """Train the Light_L SSD detector on a COCO or VOC dataset (not built yet).
+@click.command("train", context_settings=CONTEXT)
+@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder.")
+@click.option("--out", default="runs/train/light_l", show_default=True, type=click.Path(file_okay=False), help="Run folder.")
+@click.option("--base-net", type=click.Choice(["light_l", "vgg16"]), default="light_l", show_default=True)
+@click.option("--epochs", default=120, show_default=True, type=click.IntRange(min=1))
+@click.option("--batch", default=16, show_default=True, type=click.IntRange(min=1), help="Batch size (the paper: 16).")
+@click.option(
+    "--lr",
+    default=0.001,
+    show_default=True,
+    type=click.FloatRange(min=0, min_open=True),
+    help="Base learning rate (the paper: 0.001).",
+)
+@click.option("--warmup-iters", default=500, show_default=True, type=click.IntRange(min=0), help="Linear warm-up iterations.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="Data-loading processes.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--limit", default=None, type=click.IntRange(min=1), help="Use only the first N training images (smoke runs).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
+def train(
+    data: str,
+    out: str,
+    base_net: str,
+    epochs: int,
+    batch: int,
+    lr: float,
+    warmup_iters: int,
+    device: str,
+    workers: int,
+    seed: int,
+    limit: int | None,
+    resume: bool,
+) -> None:
+    """Train the SSD detector (Light_L base, or the VGG16 baseline) on a COCO or VOC dataset.
+
+    SGD with momentum 0.9 and weight decay 0.0005; warm-up, then x0.1 at 2/3 and 5/6 of the
+    epochs; SSD augmentation. Writes metrics.csv, last.pt (resumable) and best.pt (best val mAP).
 
     \b
-    Example (once built):
-      semmap train --data dataset/ --base-net light_l --epochs 120 --out runs/train/lab
+    Examples:
+      semmap train --data data/sim --epochs 120 --out runs/train/sim
+      semmap train --data data/sim --out runs/train/sim --resume
+      semmap train --data data/sim --base-net vgg16 --epochs 30 --out runs/train/vgg
     """
-    not_built("train", "detector issue")
+    from training.train import TrainSpec
+    from training.train import train as run
+
+    spec = TrainSpec(
+        data=data, out=out, base_net=base_net, epochs=epochs, batch=batch, lr=lr, warmup_iters=warmup_iters,
+        device=device, workers=workers, seed=seed, limit=limit,
+    )  # fmt: skip
+    summary = run(spec, resume=resume, progress=lambda m: click.echo(m, err=True), command=" ".join(["semmap", *sys.argv[1:]]))
+    click.echo(f"best val VOC mAP@0.5 {summary['best_val_voc_map']:.3f}; checkpoints in {summary['out']} (best.pt, last.pt)")
 
 
-@click.command("detect", context_settings=PLANNED)
-def eval_cmd() -> None:
-    """Evaluate a detector: VOC and COCO mAP (not built yet).
+@click.command("detect", context_settings=CONTEXT)
+@click.option("--weights", default=None, type=click.Path(dir_okay=False), help="Checkpoint (default: the bundled model).")
+@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder.")
+@click.option("--split", default="test", show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
+def eval_cmd(weights: str | None, data: str, split: str, device: str, as_json: bool, out: str | None) -> None:
+    """Evaluate a detector: VOC mAP@0.5 (all-point and VOC07 11-point) per class and COCO mAP@[.5:.95].
 
     \b
-    Example (once built):
-      semmap eval detect --weights best.pt --data dataset/ --split test --json
+    Example:
+      semmap eval detect --weights runs/train/sim/best.pt --data data/sim --split test --json
     """
-    not_built("eval detect", "detector issue")
+    import torch
+
+    from toolkit.detector import BUNDLED_WEIGHTS, load_checkpoint
+    from toolkit.errors import UsageError
+    from training.data import load_split
+    from training.train import evaluate_model, predict_split
+
+    path = weights or str(BUNDLED_WEIGHTS)
+    model, meta, _ = load_checkpoint(path)
+    classes, samples, fingerprint = load_split(data, split)
+    if classes != list(meta["classes"]):
+        raise UsageError(f"{data}: classes {classes} differ from the checkpoint's {meta['classes']}")
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    rep = evaluate_model(predict_split(model.to(dev), samples, int(meta["input_size"]), dev), classes)
+    rep.update({"weights": path, "data": data, "split": split, "images": len(samples), "dataset_fingerprint": fingerprint})
+    if as_json or out:
+        write_json_or_echo(rep, out)
+        return
+    click.echo(f"{path} on {data} [{split}, {len(samples)} images]")
+    click.echo(f"  {'class':10s} {'AP@0.5':>7s} {'AP07':>7s} {'GT':>6s}")
+    for name, v in rep["per_class"].items():
+        click.echo(f"  {name:10s} {v['ap']:7.3f} {v['ap_07']:7.3f} {v['positives']:6d}")
+    click.echo(f"  VOC mAP@0.5 {rep['voc_map']:.3f}  VOC07 {rep['voc07_map']:.3f}  COCO mAP@[.5:.95] {rep['coco_map']:.3f}")
 
 
 @click.command("export", context_settings=PLANNED)

@@ -1,0 +1,189 @@
+"""The detector: Light_L's size and outputs, checkpoints, the evaluator against pycocotools, training."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from toolkit.cli.main import cli
+from toolkit.detector import build_model, load_checkpoint, model_stats, save_checkpoint
+from toolkit.errors import UsageError
+from training.data import load_split
+from training.evaluate import DetectionSet, coco_map, iou_matrix, pr_curve, voc_ap
+
+
+def test_light_l_has_the_papers_size_and_ssd300_maps() -> None:
+    model = build_model(6, "light_l")
+    st = model_stats(model)
+    assert 1.2e6 <= st["params_base"] <= 1.8e6
+    assert st["params_total"] < 4e6
+    with torch.no_grad():
+        feats = model.eval().backbone(torch.zeros(1, 3, 300, 300))
+    assert [f.shape[-1] for f in feats.values()] == [38, 19, 10, 5, 3, 1]
+    assert model.anchor_generator.num_anchors_per_location() == [4, 6, 6, 6, 4, 4]
+    vgg = model_stats(build_model(6, "vgg16"))
+    assert vgg["params_total"] > 8 * st["params_total"]
+    assert vgg["gflops"] > 20 * st["gflops"]
+
+
+def test_inference_returns_boxes_in_input_pixels() -> None:
+    model = build_model(3, "light_l", score_thresh=0.0).eval()
+    with torch.inference_mode():
+        out = model([torch.rand(3, 180, 320)])[0]
+    assert out["boxes"].shape[1] == 4
+    assert (out["boxes"][:, 2] <= 320 + 1e-3).all() and (out["boxes"][:, 3] <= 180 + 1e-3).all()
+    assert set(out["labels"].tolist()) <= {1, 2, 3}
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path: Path) -> None:
+    model = build_model(6, "light_l")
+    meta = {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"}
+    save_checkpoint(tmp_path / "m.pt", model, meta)
+    back, m2, _ = load_checkpoint(tmp_path / "m.pt")
+    assert m2["classes"] == list("abcdef") and m2["semmap"]
+    for (k, a), (_, b) in zip(model.state_dict().items(), back.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    torch.load(tmp_path / "m.pt", weights_only=True)  # loadable without unpickling code
+    save_checkpoint(tmp_path / "bad.pt", model, {**meta, "classes": list("abc")})
+    with pytest.raises(UsageError, match="weights do not match a light_l model with 3 classes"):
+        load_checkpoint(tmp_path / "bad.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(UsageError, match=r"junk\.pt: not a loadable checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def _random_set(seed: int, n_img: int = 25, n_cls: int = 3) -> DetectionSet:
+    rng = np.random.default_rng(seed)
+    gts, dets = [], []
+    for _ in range(n_img):
+        g = rng.integers(0, 6)
+        xy = rng.uniform(0, 400, (g, 2))
+        wh = rng.uniform(10, 150, (g, 2))
+        gb = np.concatenate([xy, xy + wh], 1)
+        gl = rng.integers(1, n_cls + 1, g)
+        db, dl, ds = [], [], []
+        for b, lab in zip(gb, gl, strict=True):
+            if rng.random() < 0.8:  # detected, with jitter
+                db.append(b + rng.normal(0, 0.08, 4) * np.r_[wh[0], wh[0]].mean())
+                dl.append(lab if rng.random() < 0.9 else rng.integers(1, n_cls + 1))
+                ds.append(rng.uniform(0.3, 1.0))
+        for _ in range(rng.integers(0, 4)):  # false positives
+            p = rng.uniform(0, 400, 2)
+            db.append(np.r_[p, p + rng.uniform(10, 100, 2)])
+            dl.append(rng.integers(1, n_cls + 1))
+            ds.append(rng.uniform(0.0, 0.7))
+        gts.append((gb.reshape(-1, 4), gl, np.zeros(g, bool)))
+        dets.append((np.array(db).reshape(-1, 4), np.array(dl, int), np.array(ds)))
+    return DetectionSet(gts, dets)
+
+
+def _pycocotools(ds: DetectionSet, n_cls: int) -> np.ndarray:
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    images, anns, res = [], [], []
+    for i, ((gb, gl, _), (db, dl, dsc)) in enumerate(zip(ds.gt, ds.det, strict=True), 1):
+        images.append({"id": i, "width": 600, "height": 600})
+        for b, lab in zip(gb, gl, strict=True):
+            w, h = b[2] - b[0], b[3] - b[1]
+            anns.append(
+                {
+                    "id": len(anns) + 1,
+                    "image_id": i,
+                    "category_id": int(lab),
+                    "bbox": [b[0], b[1], w, h],
+                    "area": w * h,
+                    "iscrowd": 0,
+                }
+            )
+        for b, lab, s in zip(db, dl, dsc, strict=True):
+            res.append(
+                {"image_id": i, "category_id": int(lab), "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "score": float(s)}
+            )
+    gt = COCO()
+    gt.dataset = {"images": images, "annotations": anns, "categories": [{"id": k} for k in range(1, n_cls + 1)]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt.createIndex()
+        dt = gt.loadRes(res)
+        ev = COCOeval(gt, dt, "bbox")
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    return ev.stats
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_coco_map_agrees_with_pycocotools(seed: int) -> None:
+    ds = _random_set(seed)
+    ours = coco_map(ds, [1, 2, 3])
+    ref = _pycocotools(ds, 3)
+    assert abs(ours["map"] - ref[0]) < 1e-3
+    assert abs(ours["ap50"] - ref[1]) < 1e-3
+    assert abs(ours["ap75"] - ref[2]) < 1e-3
+    assert 0.05 < ours["map"] < 0.95  # a non-trivial case
+
+
+def test_voc_ap_by_hand() -> None:
+    g = np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50.0]])
+    d = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [20, 20, 30, 31.0], [40, 40, 50, 50.0]])
+    ds = DetectionSet(
+        [(g, np.ones(3, int), np.array([False, False, True]))], [(d, np.ones(4, int), np.array([0.9, 0.8, 0.7, 0.6]))]
+    )
+    rec, prec, npos = pr_curve(ds, 1)
+    assert npos == 2  # the difficult box does not count
+    # Order: TP, FP, TP, (difficult match: ignored) -> recall 0.5, 0.5, 1; precision 1, 0.5, 2/3.
+    assert np.allclose(rec, [0.5, 0.5, 1.0, 1.0]) and np.allclose(prec[:3], [1.0, 0.5, 2 / 3])
+    assert voc_ap(rec, prec) == pytest.approx(0.5 * 1.0 + 0.5 * 2 / 3)
+    assert voc_ap(rec, prec, use_07=True) == pytest.approx((6 * 1.0 + 5 * 2 / 3) / 11)
+    assert iou_matrix(g[:1], d[2:3])[0, 0] == 0.0
+
+
+def test_dataset_reader_reads_coco_and_voc_alike(tmp_path: Path) -> None:
+    from toolkit.sim.dataset import DatasetSpec, simulate_dataset
+
+    root = simulate_dataset(tmp_path / "ds", DatasetSpec(images=9, per_world=3, size=(160, 90))).root
+    classes, coco, fp = load_split(root, "train")
+    import shutil
+
+    shutil.rmtree(root / "coco")  # now only the VOC layout is left
+    classes_v, voc, fp_v = load_split(root, "train")
+    assert classes == classes_v
+    assert fp != fp_v
+    assert [s.image.name for s in coco] == [s.image.name for s in voc]
+    for a, b in zip(coco, voc, strict=True):
+        assert np.array_equal(a.labels, b.labels)
+        assert np.abs(a.boxes - b.boxes).max() <= 1.0  # VOC stores whole pixels
+        assert np.array_equal(a.difficult, b.difficult)
+    with pytest.raises(UsageError, match="neither COCO"):
+        load_split(tmp_path, "train")
+
+
+def test_train_resume_and_eval_from_the_cli(tmp_path: Path) -> None:
+    from toolkit.sim.dataset import DatasetSpec, simulate_dataset
+
+    root = simulate_dataset(tmp_path / "ds", DatasetSpec(images=12, per_world=4, size=(160, 90))).root
+    run = CliRunner().invoke
+    base = ["train", "--data", str(root), "--out", str(tmp_path / "run"), "--batch", "4", "--workers", "0", "--warmup-iters", "2"]
+    r = run(cli, [*base, "--epochs", "1"])
+    assert r.exit_code == 0, r.output
+    again = run(cli, [*base, "--epochs", "1"])
+    assert again.exit_code == 2 and "--resume" in again.output
+    r = run(cli, [*base, "--epochs", "2", "--resume"])
+    assert r.exit_code == 0, r.output
+    rows = (tmp_path / "run" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("epoch,")
+    assert [int(x.split(",")[0]) for x in rows[1:]] == [1, 2]
+    r = run(
+        cli, ["eval", "detect", "--weights", str(tmp_path / "run" / "last.pt"), "--data", str(root), "--split", "test", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert set(rep["per_class"]) == {"sofa", "chair", "desk", "cabinet", "bed", "tv"}
+    assert 0.0 <= rep["voc_map"] <= 1.0

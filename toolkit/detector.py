@@ -1,0 +1,273 @@
+"""The detector: SSD300 with the paper's Light_L base net (or torchvision's VGG16 baseline), and its checkpoints.
+
+Light_L replaces SSD's VGG16 base with a plain conv-pool stack (3x3 convolutions with batch norm and
+ReLU, 2x2 max-pools) of about 1.5 M parameters that yields SSD300's two base source maps, 38x38 and
+19x19. SSD's auxiliary layers follow (1x1 reduce, 3x3 stride 2, down to 1x1), at half VGG-SSD's
+widths, giving the six source maps with 4/6/6/6/4/4 default boxes per cell (8,732 boxes) as in
+SSD300. Everything else is torchvision's SSD: default boxes, matching, the smooth-L1 + softmax loss
+with 3:1 hard negatives, and batched NMS.
+
+A checkpoint (``torch.save`` of a plain dict, loadable with ``weights_only=True``) holds the weights
+and the metadata needed to rebuild and use the model: classes, input size, mean/std, base net, the
+training command, the dataset fingerprint and the semmap version.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
+from torchvision.models.detection.ssd import SSD, SSDHead
+
+from toolkit import __version__
+from toolkit.errors import UsageError
+
+__all__ = [
+    "BASE_NETS",
+    "BUNDLED_WEIGHTS",
+    "Detections",
+    "Detector",
+    "LightLBackbone",
+    "build_model",
+    "load_checkpoint",
+    "model_stats",
+    "save_checkpoint",
+]
+
+BASE_NETS = ("light_l", "vgg16")
+IMAGE_MEAN = [0.485, 0.456, 0.406]
+IMAGE_STD = [0.229, 0.224, 0.225]
+BUNDLED_WEIGHTS = Path(__file__).parent / "data" / "light_l_sim.pt"
+CHECKPOINT_FORMAT = 1
+
+
+def _conv(cin: int, cout: int, k: int = 3, stride: int = 1, pad: int | None = None) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride, k // 2 if pad is None else pad, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+    )
+
+
+class LightLBackbone(nn.Module):
+    """Light_L base net plus SSD's auxiliary layers; returns the six source maps.
+
+    Base (300x300 input; 3x3 convs unless noted): 8 - pool - 16 - pool - 32 - pool - 64, 1x1 128
+    [38x38 source] - pool - 192, 256, 288 [19x19 source]: 1.36 M parameters, most of them at 19x19
+    where a parameter costs the fewest operations. Extras: (1x1 128, 3x3/2 256) 10x10,
+    (1x1 64, 3x3/2 128) 5x5, (1x1 64, 3x3 valid 128) 3x3, (1x1 64, 3x3 valid 128) 1x1.
+    """
+
+    out_channels: ClassVar[tuple[int, ...]] = (128, 288, 256, 128, 128, 128)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.base1 = nn.Sequential(
+            _conv(3, 8),
+            nn.MaxPool2d(2),  # 150
+            _conv(8, 16),
+            nn.MaxPool2d(2),  # 75
+            _conv(16, 32),
+            nn.MaxPool2d(2, ceil_mode=True),  # 38
+            _conv(32, 64),
+            _conv(64, 128, 1),
+        )
+        self.base2 = nn.Sequential(nn.MaxPool2d(2), _conv(128, 192), _conv(192, 256), _conv(256, 288))  # 19
+        self.extras = nn.ModuleList(
+            [
+                nn.Sequential(_conv(288, 128, 1), _conv(128, 256, 3, 2)),  # 10
+                nn.Sequential(_conv(256, 64, 1), _conv(64, 128, 3, 2)),  # 5
+                nn.Sequential(_conv(128, 64, 1), _conv(64, 128, 3, 1, 0)),  # 3
+                nn.Sequential(_conv(128, 64, 1), _conv(64, 128, 3, 1, 0)),  # 1
+            ]
+        )
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        feats = OrderedDict()
+        x = self.base1(x)
+        feats["0"] = x
+        x = self.base2(x)
+        feats["1"] = x
+        for k, layer in enumerate(self.extras):
+            x = layer(x)
+            feats[str(k + 2)] = x
+        return feats
+
+
+def _anchors() -> DefaultBoxGenerator:
+    return DefaultBoxGenerator(
+        [[2], [2, 3], [2, 3], [2, 3], [2], [2]],
+        scales=[0.07, 0.15, 0.33, 0.51, 0.69, 0.87, 1.05],
+        steps=[8, 16, 32, 64, 100, 300],
+    )
+
+
+def build_model(
+    num_classes: int,
+    base_net: str = "light_l",
+    size: int = 300,
+    score_thresh: float = 0.01,
+    nms_thresh: float = 0.45,
+    detections_per_img: int = 200,
+) -> SSD:
+    """An untrained SSD300 with ``num_classes`` classes plus the background.
+
+    Raises:
+        UsageError: unknown base net.
+    """
+    if base_net == "light_l":
+        backbone = LightLBackbone()
+        anchors = _anchors()
+        head = SSDHead(list(backbone.out_channels), anchors.num_anchors_per_location(), num_classes + 1)
+        model = SSD(
+            backbone,
+            anchors,
+            (size, size),
+            num_classes + 1,
+            image_mean=IMAGE_MEAN,
+            image_std=IMAGE_STD,
+            head=head,
+            score_thresh=score_thresh,
+            nms_thresh=nms_thresh,
+            detections_per_img=detections_per_img,
+            topk_candidates=200,
+        )
+        for m in model.modules():
+            if isinstance(m, nn.Conv2d) and m.bias is None:
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        return model
+    if base_net == "vgg16":
+        from torchvision.models.detection import ssd300_vgg16
+
+        model = ssd300_vgg16(
+            weights=None,
+            weights_backbone=None,
+            num_classes=num_classes + 1,
+            score_thresh=score_thresh,
+            nms_thresh=nms_thresh,
+            detections_per_img=detections_per_img,
+            topk_candidates=200,
+        )
+        model.transform.min_size = (size,)
+        model.transform.max_size = size
+        return model
+    raise UsageError(f"unknown base net {base_net!r}; choose one of {', '.join(BASE_NETS)}")
+
+
+def model_stats(model: SSD, size: int = 300) -> dict[str, Any]:
+    """Parameter counts (base, extras, head, total) and GFLOPs of one ``size`` x ``size`` forward pass."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    def n(m: nn.Module) -> int:
+        return sum(p.numel() for p in m.parameters())
+
+    bb = model.backbone
+    if isinstance(bb, LightLBackbone):
+        base = n(bb.base1) + n(bb.base2)
+        extras = n(bb.extras)
+    else:  # torchvision's SSDFeatureExtractorVGG
+        extras = n(bb.extra)
+        base = n(bb) - extras
+    head = n(model.head)
+    was = model.training
+    model.eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        feats = bb(torch.zeros(1, 3, size, size))
+        model.head(list(feats.values()))
+    model.train(was)
+    return {
+        "params_base": base,
+        "params_extras": extras,
+        "params_head": head,
+        "params_total": n(model),
+        "gflops": fc.get_total_flops() / 1e9,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ checkpoints
+def save_checkpoint(path: str | Path, model: SSD, meta: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+    """Write ``{format, meta, state_dict, ...extra}`` atomically (loads with ``weights_only=True``)."""
+    from toolkit.files import atomic_output
+
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "meta": {**meta, "semmap": __version__},
+        "state_dict": model.state_dict(),
+        **(extra or {}),
+    }
+    with atomic_output(Path(path)) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[SSD, dict[str, Any], dict[str, Any]]:
+    """Rebuild the model of a checkpoint; returns ``(model, meta, payload)``.
+
+    Raises:
+        UsageError: missing file, not a semmap checkpoint, or weights that do not fit the model.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise UsageError(f"{p}: no such checkpoint")
+    try:
+        payload = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise UsageError(f"{p}: not a loadable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(payload, dict) or "meta" not in payload or "state_dict" not in payload:
+        raise UsageError(f"{p}: not a semmap detector checkpoint (no meta/state_dict)")
+    meta = payload["meta"]
+    try:
+        model = build_model(len(meta["classes"]), meta["base_net"], int(meta["input_size"]))
+    except KeyError as e:
+        raise UsageError(f"{p}: checkpoint metadata lacks {e}") from None
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise UsageError(
+            f"{p}: weights do not match a {meta['base_net']} model with {len(meta['classes'])} classes: {first}"
+        ) from None
+    return model, meta, payload
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Boxes ``(N, 4)`` ``[x0, y0, x1, y1]`` in input-image pixels, class names, scores."""
+
+    boxes: np.ndarray
+    labels: list[str]
+    scores: np.ndarray
+
+
+class Detector:
+    """A loaded model for inference on RGB ``uint8`` images of any size."""
+
+    def __init__(self, weights: str | Path | None = None, device: str = "auto", score_threshold: float = 0.5) -> None:
+        dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+        path = Path(weights) if weights else BUNDLED_WEIGHTS
+        if weights is None and not path.exists():
+            raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")
+        model, meta, _ = load_checkpoint(path, dev)
+        self.model = model.to(dev).eval()
+        self.meta = meta
+        self.classes: list[str] = list(meta["classes"])
+        self.device = torch.device(dev)
+        self.score_threshold = score_threshold
+
+    @torch.inference_mode()
+    def __call__(self, images: list[np.ndarray]) -> list[Detections]:
+        batch = [torch.from_numpy(np.ascontiguousarray(im)).to(self.device).permute(2, 0, 1).float().div_(255) for im in images]
+        out = []
+        for r in self.model(batch):
+            keep = r["scores"] >= self.score_threshold
+            out.append(
+                Detections(
+                    r["boxes"][keep].cpu().numpy(),
+                    [self.classes[int(k) - 1] for k in r["labels"][keep].cpu()],
+                    r["scores"][keep].cpu().numpy(),
+                )
+            )
+        return out

@@ -1,0 +1,217 @@
+"""Detection datasets in COCO or Pascal VOC layout (what ``semmap simulate dataset`` and
+``semmap annotate pull`` write), with SSD's training augmentation from torchvision ``transforms.v2``.
+
+``DIR`` is recognised as:
+- COCO: ``DIR/coco/instances_<split>.json`` (or ``DIR/annotations/instances_<split>.json``), images
+  under ``DIR/JPEGImages`` or ``DIR/images`` or ``DIR/<split>``;
+- VOC: ``DIR/Annotations/*.xml`` with ``DIR/ImageSets/Main/<split>.txt`` and ``DIR/JPEGImages``.
+Class names come from the COCO categories (in id order) or, for VOC, from ``dataset.json`` when it
+lists them, else the sorted names found in the annotations.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torchvision import tv_tensors
+from torchvision.transforms import v2
+
+from toolkit.errors import UsageError
+
+__all__ = ["DetectionDataset", "Sample", "collate", "eval_transform", "load_split", "ssd_train_transform"]
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One image's annotations: boxes ``(N, 4)`` XYXY pixels, 1-based labels, difficult flags."""
+
+    image: Path
+    boxes: np.ndarray
+    labels: np.ndarray
+    difficult: np.ndarray
+    width: int
+    height: int
+
+
+def _coco_json(root: Path, split: str) -> Path | None:
+    for c in (root / "coco" / f"instances_{split}.json", root / "annotations" / f"instances_{split}.json"):
+        if c.exists():
+            return c
+    return None
+
+
+def _image_dir(root: Path, split: str) -> Path:
+    for c in (root / "JPEGImages", root / "images", root / split):
+        if c.is_dir():
+            return c
+    raise UsageError(f"{root}: no image folder (JPEGImages/, images/ or {split}/)")
+
+
+def _load_coco(root: Path, path: Path, split: str) -> tuple[list[str], list[Sample], list[Path]]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UsageError(f"{path}: not a COCO json ({e})") from None
+    cats = sorted(data.get("categories", []), key=lambda c: c["id"])
+    if not cats:
+        raise UsageError(f"{path}: no categories")
+    classes = [c["name"] for c in cats]
+    to_label = {c["id"]: k + 1 for k, c in enumerate(cats)}
+    by_img: dict[int, list[dict[str, Any]]] = {}
+    for a in data.get("annotations", []):
+        by_img.setdefault(a["image_id"], []).append(a)
+    img_dir = _image_dir(root, split)
+    samples = []
+    for im in data["images"]:
+        anns = by_img.get(im["id"], [])
+        boxes = np.array(
+            [[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]] for a in anns], np.float32
+        )
+        samples.append(
+            Sample(
+                img_dir / im["file_name"],
+                boxes.reshape(-1, 4),
+                np.array([to_label[a["category_id"]] for a in anns], np.int64),
+                np.array([bool(a.get("ignore", 0) or a.get("iscrowd", 0)) for a in anns], bool),
+                int(im["width"]),
+                int(im["height"]),
+            )
+        )
+    return classes, samples, [path]
+
+
+def _load_voc(root: Path, split: str) -> tuple[list[str], list[Sample], list[Path]]:
+    ids_file = root / "ImageSets" / "Main" / f"{split}.txt"
+    if not ids_file.exists():
+        raise UsageError(f"{root}: VOC layout without ImageSets/Main/{split}.txt")
+    ids = ids_file.read_text().split()
+    parsed = []
+    names: set[str] = set()
+    files = [ids_file]
+    for i in ids:
+        xml = root / "Annotations" / f"{i}.xml"
+        try:
+            tree = ET.parse(xml).getroot()  # noqa: S314 - the user's own annotation files
+        except (OSError, ET.ParseError) as e:
+            raise UsageError(f"{xml}: cannot read VOC annotation ({e})") from None
+        files.append(xml)
+        objs = []
+        for o in tree.findall("object"):
+            bb = o.find("bndbox")
+            if bb is None:
+                raise UsageError(f"{xml}: object without bndbox")
+            name = (o.findtext("name") or "").strip()
+            names.add(name)
+            # VOC boxes are 1-based inclusive: pixel-edge coordinates are (xmin - 1, ymin - 1, xmax, ymax).
+            box = [float(bb.findtext(k) or 0) for k in ("xmin", "ymin", "xmax", "ymax")]
+            objs.append((name, [box[0] - 1, box[1] - 1, box[2], box[3]], int(o.findtext("difficult") or 0)))
+        size = tree.find("size")
+        w = int(size.findtext("width") or 0) if size is not None else 0
+        h = int(size.findtext("height") or 0) if size is not None else 0
+        parsed.append((i, tree.findtext("filename") or f"{i}.jpg", objs, w, h))
+    meta = root / "dataset.json"
+    classes = json.loads(meta.read_text()).get("classes") if meta.exists() else None
+    classes = list(classes) if classes else sorted(names)
+    unknown = names - set(classes)
+    if unknown:
+        raise UsageError(f"{root}: VOC names not in the class list: {', '.join(sorted(unknown))}")
+    lab = {c: k + 1 for k, c in enumerate(classes)}
+    img_dir = _image_dir(root, split)
+    samples = [
+        Sample(
+            img_dir / fn,
+            np.array([o[1] for o in objs], np.float32).reshape(-1, 4),
+            np.array([lab[o[0]] for o in objs], np.int64),
+            np.array([bool(o[2]) for o in objs], bool),
+            w,
+            h,
+        )
+        for _, fn, objs, w, h in parsed
+    ]
+    return classes, samples, files
+
+
+def load_split(root: str | Path, split: str) -> tuple[list[str], list[Sample], str]:
+    """``(classes, samples, fingerprint)`` of one split; the fingerprint hashes the annotation files.
+
+    Raises:
+        UsageError: no COCO or VOC layout for ``split`` under ``root``, or malformed annotations.
+    """
+    r = Path(root)
+    if not r.is_dir():
+        raise UsageError(f"{r}: no such dataset folder")
+    cj = _coco_json(r, split)
+    if cj is not None:
+        classes, samples, files = _load_coco(r, cj, split)
+    elif (r / "Annotations").is_dir():
+        classes, samples, files = _load_voc(r, split)
+    else:
+        raise UsageError(f"{r}: neither COCO (coco/instances_{split}.json) nor VOC (Annotations/) layout")
+    if not samples:
+        raise UsageError(f"{r}: split {split!r} has no images")
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.read_bytes())
+    return classes, samples, h.hexdigest()[:16]
+
+
+def ssd_train_transform(size: int = 300, mean: list[float] | None = None) -> v2.Compose:
+    """SSD's augmentation: photometric distortion, zoom-out, IoU crop, horizontal flip, then resize."""
+    fill = [round(255 * m) for m in (mean or [0.485, 0.456, 0.406])]
+    return v2.Compose(
+        [
+            v2.RandomPhotometricDistort(p=0.5),
+            v2.RandomZoomOut(fill={tv_tensors.Image: fill, "others": 0}, side_range=(1.0, 3.0), p=0.5),
+            v2.RandomIoUCrop(),
+            v2.RandomHorizontalFlip(p=0.5),
+            v2.Resize((size, size), antialias=True),
+            v2.SanitizeBoundingBoxes(min_size=2),
+            v2.ToDtype(torch.float32, scale=True),
+        ]
+    )
+
+
+def eval_transform(size: int = 300) -> v2.Compose:
+    """Resize and scale only (evaluation)."""
+    return v2.Compose([v2.Resize((size, size), antialias=True), v2.ToDtype(torch.float32, scale=True)])
+
+
+class DetectionDataset(torch.utils.data.Dataset[tuple[Any, dict[str, Any]]]):
+    """Images as ``tv_tensors.Image`` with their boxes; difficult boxes are left out of training targets."""
+
+    def __init__(self, samples: list[Sample], transform: v2.Compose | None, keep_difficult: bool = False) -> None:
+        self.samples = samples
+        self.transform = transform
+        self.keep_difficult = keep_difficult
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> tuple[Any, dict[str, Any]]:
+        s = self.samples[i]
+        bgr = cv2.imread(str(s.image), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise UsageError(f"{s.image}: cannot read image")
+        img = torch.from_numpy(np.ascontiguousarray(bgr[..., ::-1])).permute(2, 0, 1)
+        keep = np.ones(len(s.labels), bool) if self.keep_difficult else ~s.difficult
+        h, w = img.shape[-2:]
+        target = {
+            "boxes": tv_tensors.BoundingBoxes(torch.from_numpy(s.boxes[keep]), format="XYXY", canvas_size=(h, w)),
+            "labels": torch.from_numpy(s.labels[keep]),
+        }
+        image = tv_tensors.Image(img)
+        if self.transform is not None:
+            image, target = self.transform(image, target)
+        return image, target
+
+
+def collate(batch: list[tuple[Any, dict[str, Any]]]) -> tuple[list[Any], list[dict[str, Any]]]:
+    return [b[0] for b in batch], [b[1] for b in batch]
