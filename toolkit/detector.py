@@ -251,7 +251,7 @@ class Detector:
         if weights is None and not path.exists():
             raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")
         model, meta, _ = load_checkpoint(path, dev)
-        self.model = model.to(dev).eval()
+        self.model = model.to(dev).to(memory_format=torch.channels_last).eval()
         self.meta = meta
         self.classes: list[str] = list(meta["classes"])
         self.device = torch.device(dev)

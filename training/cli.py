@@ -104,6 +104,30 @@ def eval_cmd(weights: str | None, data: str, split: str, device: str, as_json: b
     click.echo(f"  VOC mAP@0.5 {rep['voc_map']:.3f}  VOC07 {rep['voc07_map']:.3f}  COCO mAP@[.5:.95] {rep['coco_map']:.3f}")
 
 
+@click.command("detect", context_settings=CONTEXT)
+@click.option(
+    "--weights",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Trained Light_L checkpoint (default: random weights).",
+)
+@click.option("--batch", default=8, show_default=True, type=click.IntRange(min=1), help="Batched case size.")
+@click.option("--min-seconds", default=3.0, show_default=True, type=float, help="Time each case for at least this long.")
+@click.option("--no-vgg", is_flag=True, help="Skip the VGG16 baseline.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bool, as_json: bool, out: str | None) -> None:
+    """Frames/s of Light_L and the VGG16 baseline (whole model), batch 1 and batched, with params and GFLOPs.
+
+    \b
+    Example:
+      semmap bench detect --weights runs/train/sim/best.pt --out bench_detect.json
+    """
+    from training.bench import bench_detect as run
+
+    write_json_or_echo(run(weights, batch, min_seconds, not no_vgg), out)
+
+
 @click.command("export", context_settings=PLANNED)
 def export() -> None:
     """Export a detector checkpoint to ONNX (not built yet).
