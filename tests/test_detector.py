@@ -187,3 +187,25 @@ def test_train_resume_and_eval_from_the_cli(tmp_path: Path) -> None:
     rep = json.loads(r.output)
     assert set(rep["per_class"]) == {"sofa", "chair", "desk", "cabinet", "bed", "tv"}
     assert 0.0 <= rep["voc_map"] <= 1.0
+
+
+def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
+    from toolkit.detector import Detector
+
+    model = build_model(6, "light_l")
+    save_checkpoint(tmp_path / "m.pt", model, {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"})
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (270, 480, 3), dtype=np.uint8), rng.integers(0, 256, (424, 512, 3), dtype=np.uint8)]
+    a = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch").raw(images)
+    b = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").raw(images)
+    for (ba, la, sa), (bb, lb, sb) in zip(a, b, strict=True):
+        assert len(ba) > 10  # random weights still give candidates above 0.01
+        assert torch.equal(la, lb)
+        assert (ba - bb).abs().max() < 1e-3
+        assert (sa - sb).abs().max() < 1e-4
+    r = CliRunner().invoke(cli, ["export", "--weights", str(tmp_path / "m.pt"), "--out", str(tmp_path / "x.onnx")])
+    assert r.exit_code == 0, r.output
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "x.onnx")).metadata_props}
+    assert json.loads(meta["semmap"])["classes"] == list("abcdef")

@@ -34,9 +34,14 @@ __all__ = [
     "Detections",
     "Detector",
     "LightLBackbone",
+    "SSDCore",
     "build_model",
+    "default_boxes",
+    "export_onnx",
     "load_checkpoint",
     "model_stats",
+    "postprocess",
+    "preprocess",
     "save_checkpoint",
 ]
 
@@ -242,32 +247,173 @@ class Detections:
     scores: np.ndarray
 
 
-class Detector:
-    """A loaded model for inference on RGB ``uint8`` images of any size."""
+class SSDCore(nn.Module):
+    """The network alone: normalised ``(N, 3, S, S)`` -> class logits ``(N, A, C+1)``, box offsets ``(N, A, 4)``.
 
-    def __init__(self, weights: str | Path | None = None, device: str = "auto", score_threshold: float = 0.5) -> None:
+    This is what ONNX export writes; :func:`preprocess` and :func:`postprocess` do the rest, the
+    same for every runtime.
+    """
+
+    def __init__(self, model: SSD) -> None:
+        super().__init__()
+        self.backbone = model.backbone
+        self.head = model.head
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.head(list(self.backbone(x).values()))
+        return out["cls_logits"], out["bbox_regression"]
+
+
+def default_boxes(model: SSD, size: int) -> torch.Tensor:
+    """The model's default boxes ``(A, 4)`` XYXY in ``size`` x ``size`` pixels."""
+    from torchvision.models.detection.image_list import ImageList
+
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        x = torch.zeros(1, 3, size, size)
+        feats = list(model.backbone(x).values())
+        anchors = model.anchor_generator(ImageList(x, [(size, size)]), feats)[0]
+    model.train(was)
+    return anchors
+
+
+def preprocess(images: list[np.ndarray], size: int, mean: list[float], std: list[float]) -> np.ndarray:
+    """RGB ``uint8`` images of any size -> normalised ``(N, 3, size, size)`` float32 (bilinear resize)."""
+    import cv2
+
+    m = np.array(mean, np.float32) * 255.0
+    sd = np.array(std, np.float32) * 255.0
+    out = np.empty((len(images), 3, size, size), np.float32)
+    for k, im in enumerate(images):
+        r = cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        out[k] = ((r - m) / sd).transpose(2, 0, 1)
+    return out
+
+
+def postprocess(
+    cls_logits: torch.Tensor,
+    bbox_regression: torch.Tensor,
+    anchors: torch.Tensor,
+    sizes: list[tuple[int, int]],
+    input_size: int,
+    score_thresh: float = 0.01,
+    nms_thresh: float = 0.45,
+    topk: int = 200,
+    max_det: int = 200,
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """torchvision SSD's post-processing: decode, softmax, per-class threshold and top-k, batched NMS;
+    boxes scaled from the network input to each image's ``(height, width)``."""
+    from torchvision.models.detection import _utils as det_utils
+    from torchvision.ops import boxes as box_ops
+
+    coder = det_utils.BoxCoder(weights=(10.0, 10.0, 5.0, 5.0))
+    scores_all = torch.softmax(cls_logits, -1)
+    out = []
+    for regs, scores, (h, w) in zip(bbox_regression, scores_all, sizes, strict=True):
+        boxes = box_ops.clip_boxes_to_image(coder.decode_single(regs, anchors), (input_size, input_size))
+        bs, ss, ls = [], [], []
+        for label in range(1, scores.shape[-1]):
+            sc = scores[:, label]
+            keep = sc > score_thresh
+            sc, bx = sc[keep], boxes[keep]
+            sc, idx = sc.topk(min(topk, sc.numel()))
+            bs.append(bx[idx])
+            ss.append(sc)
+            ls.append(torch.full_like(sc, label, dtype=torch.int64))
+        b, s_, lab = torch.cat(bs), torch.cat(ss), torch.cat(ls)
+        keep = box_ops.batched_nms(b, s_, lab, nms_thresh)[:max_det]
+        scale = torch.tensor([w / input_size, h / input_size, w / input_size, h / input_size])
+        out.append((b[keep] * scale, lab[keep], s_[keep]))
+    return out
+
+
+def export_onnx(weights: str | Path, out: str | Path, opset: int = 18) -> Path:
+    """Write the network of a checkpoint (:class:`SSDCore`, dynamic batch) as ONNX, with its metadata."""
+    import json
+
+    model, meta, _ = load_checkpoint(weights)
+    core = SSDCore(model).eval()
+    size = int(meta["input_size"])
+    x = torch.zeros(2, 3, size, size)
+    from toolkit.files import atomic_output
+
+    target = Path(out)
+    with atomic_output(target) as tmp:
+        torch.onnx.export(
+            core,
+            (x,),
+            str(tmp),
+            input_names=["images"],
+            output_names=["cls_logits", "bbox_regression"],
+            dynamic_axes={"images": {0: "batch"}, "cls_logits": {0: "batch"}, "bbox_regression": {0: "batch"}},
+            opset_version=opset,
+            dynamo=False,
+        )
+        import onnx
+
+        proto = onnx.load(str(tmp))
+        entry = proto.metadata_props.add()
+        info = {"classes": meta["classes"], "input_size": size, "base_net": meta["base_net"]}
+        info.update(mean=meta.get("mean", IMAGE_MEAN), std=meta.get("std", IMAGE_STD))
+        entry.key, entry.value = "semmap", json.dumps(info)
+        onnx.save(proto, str(tmp))
+    return target
+
+
+class Detector:
+    """A loaded model for inference on RGB ``uint8`` images of any size.
+
+    ``runtime = torch`` runs :class:`SSDCore` in torch (channels-last); ``onnxruntime`` runs its ONNX
+    export (written next to the checkpoint as ``<weights>.onnx`` when missing). Pre- and
+    post-processing are shared, so the two differ only by the network's arithmetic.
+    """
+
+    def __init__(
+        self, weights: str | Path | None = None, device: str = "auto", score_threshold: float = 0.5, runtime: str = "torch"
+    ) -> None:
         dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
         path = Path(weights) if weights else BUNDLED_WEIGHTS
         if weights is None and not path.exists():
             raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")
-        model, meta, _ = load_checkpoint(path, dev)
-        self.model = model.to(dev).to(memory_format=torch.channels_last).eval()
+        model, meta, _ = load_checkpoint(path, "cpu")
         self.meta = meta
         self.classes: list[str] = list(meta["classes"])
-        self.device = torch.device(dev)
+        self.size = int(meta["input_size"])
+        self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
         self.score_threshold = score_threshold
+        self.anchors = default_boxes(model, self.size)
+        self.runtime = runtime
+        self.device = torch.device(dev)
+        if runtime == "torch":
+            self.core = SSDCore(model).to(self.device).to(memory_format=torch.channels_last).eval()
+        elif runtime == "onnxruntime":
+            import onnxruntime as ort
+
+            onnx_path = path.with_suffix(".onnx")
+            if not onnx_path.exists() or onnx_path.stat().st_mtime < path.stat().st_mtime:
+                export_onnx(path, onnx_path)
+            opts = ort.SessionOptions()
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        else:
+            raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
 
     @torch.inference_mode()
+    def raw(self, images: list[np.ndarray]) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Candidates after NMS (score > 0.01), boxes in image pixels, labels 1-based."""
+        x = preprocess(images, self.size, self.mean, self.std)
+        if self.runtime == "torch":
+            t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
+            logits, regs = (o.float().cpu() for o in self.core(t))
+        else:
+            lo, rg = self.session.run(None, {"images": x})
+            logits, regs = torch.from_numpy(lo), torch.from_numpy(rg)
+        return postprocess(logits, regs, self.anchors, [im.shape[:2] for im in images], self.size)
+
     def __call__(self, images: list[np.ndarray]) -> list[Detections]:
-        batch = [torch.from_numpy(np.ascontiguousarray(im)).to(self.device).permute(2, 0, 1).float().div_(255) for im in images]
         out = []
-        for r in self.model(batch):
-            keep = r["scores"] >= self.score_threshold
-            out.append(
-                Detections(
-                    r["boxes"][keep].cpu().numpy(),
-                    [self.classes[int(k) - 1] for k in r["labels"][keep].cpu()],
-                    r["scores"][keep].cpu().numpy(),
-                )
-            )
+        for b, lab, s in self.raw(images):
+            keep = s >= self.score_threshold
+            out.append(Detections(b[keep].numpy(), [self.classes[int(k) - 1] for k in lab[keep]], s[keep].numpy()))
         return out

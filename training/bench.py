@@ -2,8 +2,8 @@
 
 Light_L and the VGG16 baseline run on the same 960x540 RGB frames in one run, batch 1 and batched,
 on the CPU (and CUDA when torch sees one). With ``--weights`` the Light_L model is the trained one;
-otherwise both have random weights, whose post-processing (more candidate boxes above the score
-threshold) is slower than a trained model's.
+otherwise both have random weights, whose post-processing (more candidate boxes above the
+candidate threshold) is slower than a trained model's.
 """
 
 from __future__ import annotations
@@ -42,25 +42,23 @@ def _fps(model: Any, frames: list[np.ndarray], device: torch.device, batch: int,
 def bench_detect(
     weights: str | Path | None = None, batch: int = 8, min_s: float = 3.0, vgg: bool = True, threads: int | None = None
 ) -> dict[str, Any]:
-    """Frames/s per model, device and batch size, with parameter counts and GFLOPs."""
+    """Frames/s per model, runtime, device and batch size, with parameter counts and GFLOPs.
+
+    Light_L runs through semmap's :class:`~toolkit.detector.Detector` (the path replay uses) with the
+    torch and ONNX Runtime back ends, and as torchvision's whole SSD module; VGG16 as torchvision's
+    whole SSD module.
+    """
+    import tempfile
+
+    from toolkit.detector import Detector, save_checkpoint
+
     if threads:
         torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (540, 960, 3), dtype=np.uint8) for _ in range(batch)]
-    if weights:
-        sim = Path(weights)
-        light, meta, _ = load_checkpoint(sim)
-        n_cls = len(meta["classes"])
-    else:
-        n_cls = 6
-        light = build_model(n_cls, "light_l")
-    models = {"light_l": light.eval()}
-    if vgg:
-        models["vgg16"] = build_model(n_cls, "vgg16").eval()
-    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     res: dict[str, Any] = {
         "benchmark": "detect",
-        "input": "960x540 RGB uint8, resized to 300x300 inside the model",
+        "input": "960x540 RGB uint8 frames (resized to 300x300)",
         "weights": str(weights) if weights else "random",
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
@@ -70,15 +68,52 @@ def bench_detect(
         },
         "models": {},
     }
-    for name, m in models.items():
-        entry: dict[str, Any] = model_stats(m)
-        for dev in devices:
-            md = m.to(dev)
-            entry[f"{dev.type}_batch1_fps"] = round(_fps(md, frames, dev, 1, min_s if name == "light_l" else min_s / 2), 2)
-            if name == "light_l" or dev.type == "cuda":
-                entry[f"{dev.type}_batch{batch}_fps"] = round(_fps(md, frames, dev, batch, min_s), 2)
-        res["models"][name] = entry
-    if "vgg16" in res["models"]:
-        a, b = res["models"]["light_l"]["cpu_batch1_fps"], res["models"]["vgg16"]["cpu_batch1_fps"]
-        res["light_l_vs_vgg16_cpu_batch1"] = round(a / b, 2)
+    with tempfile.TemporaryDirectory(prefix="semmap-bench-detect-") as tmp:
+        if weights:
+            light, meta, _ = load_checkpoint(weights)
+            path = Path(weights)
+        else:
+            light = build_model(6, "light_l")
+            meta = {"classes": ["c1", "c2", "c3", "c4", "c5", "c6"], "input_size": 300, "base_net": "light_l"}
+            path = Path(tmp) / "random.pt"
+            save_checkpoint(path, light, meta)
+        n_cls = len(meta["classes"])
+        entry: dict[str, Any] = model_stats(light)
+        onnx_src = path if weights is None else Path(tmp) / "copy.pt"
+        if weights is not None:
+            import shutil
+
+            shutil.copy(path, onnx_src)  # the .onnx goes into the temp folder, not beside the user's file
+        weights_copy = onnx_src
+        for runtime in ("torch", "onnxruntime"):
+            det = Detector(weights_copy, "cpu", 0.5, runtime)
+            entry[f"semmap_{runtime}_cpu_batch1_fps"] = round(_fps_det(det, frames, 1, min_s), 2)
+            entry[f"semmap_{runtime}_cpu_batch{batch}_fps"] = round(_fps_det(det, frames, batch, min_s), 2)
+        entry["torchvision_ssd_cpu_batch1_fps"] = round(_fps(light.eval(), frames, torch.device("cpu"), 1, min_s), 2)
+        if torch.cuda.is_available():
+            det = Detector(weights_copy, "cuda", 0.5, "torch")
+            entry["semmap_torch_cuda_batch1_fps"] = round(_fps_det(det, frames, 1, min_s), 2)
+            entry[f"semmap_torch_cuda_batch{batch}_fps"] = round(_fps_det(det, frames, batch, min_s), 2)
+        res["models"]["light_l"] = entry
+        if vgg:
+            v = build_model(n_cls, "vgg16").eval()
+            ve: dict[str, Any] = model_stats(v)
+            ve["torchvision_ssd_cpu_batch1_fps"] = round(_fps(v, frames, torch.device("cpu"), 1, min_s / 2), 2)
+            if torch.cuda.is_available():
+                ve["torchvision_ssd_cuda_batch1_fps"] = round(_fps(v.cuda(), frames, torch.device("cuda"), 1, min_s), 2)
+            res["models"]["vgg16"] = ve
+            a = entry["semmap_torch_cpu_batch1_fps"]
+            res["light_l_semmap_torch_vs_vgg16_cpu_batch1"] = round(a / ve["torchvision_ssd_cpu_batch1_fps"], 2)
+            res["light_l_torchvision_vs_vgg16_cpu_batch1"] = round(
+                entry["torchvision_ssd_cpu_batch1_fps"] / ve["torchvision_ssd_cpu_batch1_fps"], 2
+            )
     return res
+
+
+def _fps_det(det: Any, frames: list[np.ndarray], batch: int, min_s: float) -> float:
+    det(frames[:batch])
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_s or n < 2:
+        det(frames[:batch])
+        n += 1
+    return n * batch / (time.perf_counter() - t0)

@@ -6,8 +6,8 @@ import sys
 
 import click
 
-from toolkit.cli.core import not_built, write_json_or_echo
-from toolkit.cli.main import CONTEXT, PLANNED
+from toolkit.cli.core import write_json_or_echo
+from toolkit.cli.main import CONTEXT
 
 
 @click.command("train", context_settings=CONTEXT)
@@ -128,12 +128,25 @@ def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bo
     write_json_or_echo(run(weights, batch, min_seconds, not no_vgg), out)
 
 
-@click.command("export", context_settings=PLANNED)
-def export() -> None:
-    """Export a detector checkpoint to ONNX (not built yet).
+@click.command("export", context_settings=CONTEXT)
+@click.option("--weights", required=True, type=click.Path(exists=True, dir_okay=False), help="Checkpoint to export.")
+@click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True)
+@click.option("--out", default=None, type=click.Path(dir_okay=False), help="Output file (default: <weights>.onnx).")
+@click.option("--opset", default=18, show_default=True, type=click.IntRange(min=13))
+def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
+    """Export a detector checkpoint's network to ONNX (dynamic batch; classes and input size in its metadata).
+
+    The ONNX graph is the network (normalised 300x300 input -> class logits, box offsets); semmap's
+    ONNX Runtime path (--runtime onnxruntime) adds the same pre- and post-processing as torch.
 
     \b
-    Example (once built):
-      semmap export --weights best.pt --format onnx
+    Example:
+      semmap export --weights runs/train/sim/best.pt --format onnx
     """
-    not_built("export", "detector issue")
+    from pathlib import Path
+
+    from toolkit.detector import export_onnx
+
+    target = Path(out) if out else Path(weights).with_suffix(".onnx")
+    export_onnx(weights, target, opset)
+    click.echo(f"wrote {target} ({target.stat().st_size / 1e6:.1f} MB, {fmt}, opset {opset})")
