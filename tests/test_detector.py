@@ -209,3 +209,22 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
 
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / "x.onnx")).metadata_props}
     assert json.loads(meta["semmap"])["classes"] == list("abcdef")
+
+
+def test_batchnorm_folding_keeps_the_outputs() -> None:
+    from toolkit.detector import SSDCore, fuse_batchnorm
+
+    model = build_model(6, "light_l")
+    with torch.no_grad():  # non-trivial running statistics
+        model.train()
+        for _ in range(3):
+            model.backbone(torch.rand(4, 3, 300, 300))
+    core = SSDCore(model).eval()
+    x = torch.rand(2, 3, 300, 300)
+    with torch.no_grad():
+        ref = core(x)
+        fused = fuse_batchnorm(SSDCore(model).eval())
+        got = fused(x)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    for a, b in zip(ref, got, strict=True):
+        assert (a - b).abs().max() < 1e-3

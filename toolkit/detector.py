@@ -38,6 +38,7 @@ __all__ = [
     "build_model",
     "default_boxes",
     "export_onnx",
+    "fuse_batchnorm",
     "load_checkpoint",
     "model_stats",
     "postprocess",
@@ -264,6 +265,38 @@ class SSDCore(nn.Module):
         return out["cls_logits"], out["bbox_regression"]
 
 
+def fuse_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold every ``Conv2d -> BatchNorm2d`` pair of ``_conv`` blocks into one biased convolution (inference)."""
+    for name, child in module.named_children():
+        if (
+            isinstance(child, nn.Sequential)
+            and len(child) >= 2
+            and isinstance(child[0], nn.Conv2d)
+            and isinstance(child[1], nn.BatchNorm2d)
+        ):
+            conv, bn = child[0], child[1]
+            assert bn.running_var is not None
+            assert bn.running_mean is not None
+            fused = nn.Conv2d(
+                conv.in_channels,
+                conv.out_channels,
+                conv.kernel_size,  # type: ignore[arg-type]
+                conv.stride,  # type: ignore[arg-type]
+                conv.padding,  # type: ignore[arg-type]
+                conv.dilation,  # type: ignore[arg-type]
+                conv.groups,
+                bias=True,
+            )
+            scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
+            fused.weight.data = conv.weight.detach() * scale[:, None, None, None]
+            bias = conv.bias.detach() if conv.bias is not None else torch.zeros_like(bn.running_mean)
+            fused.bias.data = (bias - bn.running_mean) * scale + bn.bias.detach()  # type: ignore[union-attr]
+            setattr(module, name, nn.Sequential(fused, *list(child)[2:]))
+        else:
+            fuse_batchnorm(child)
+    return module
+
+
 def default_boxes(model: SSD, size: int) -> torch.Tensor:
     """The model's default boxes ``(A, 4)`` XYXY in ``size`` x ``size`` pixels."""
     from torchvision.models.detection.image_list import ImageList
@@ -333,7 +366,7 @@ def export_onnx(weights: str | Path, out: str | Path, opset: int = 18) -> Path:
     import json
 
     model, meta, _ = load_checkpoint(weights)
-    core = SSDCore(model).eval()
+    core = fuse_batchnorm(SSDCore(model).eval())
     size = int(meta["input_size"])
     x = torch.zeros(2, 3, size, size)
     from toolkit.files import atomic_output
@@ -386,7 +419,8 @@ class Detector:
         self.runtime = runtime
         self.device = torch.device(dev)
         if runtime == "torch":
-            self.core = SSDCore(model).to(self.device).to(memory_format=torch.channels_last).eval()
+            core = fuse_batchnorm(SSDCore(model).eval())
+            self.core = core.to(self.device).to(memory_format=torch.channels_last)
         elif runtime == "onnxruntime":
             import onnxruntime as ort
 
