@@ -187,12 +187,61 @@ def test_train_resume_and_eval_from_the_cli(tmp_path: Path) -> None:
     rep = json.loads(r.output)
     assert set(rep["per_class"]) == {"sofa", "chair", "desk", "cabinet", "bed", "tv"}
     assert 0.0 <= rep["voc_map"] <= 1.0
+    for name in ("losses.png", "pr_val.png", "confusion_val.png"):
+        assert (tmp_path / "run" / "plots" / name).read_bytes()[:4] == b"\x89PNG"
+    weights = str(tmp_path / "run" / "best.pt")
+    pics = tmp_path / "pics"
+    r = run(
+        cli,
+        [
+            "eval",
+            "detect",
+            "--weights",
+            weights,
+            "--data",
+            str(root),
+            "--plots",
+            str(pics),
+            "--draw",
+            str(pics / "d.png"),
+            "--score",
+            "0.05",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert "VOC mAP@0.5" in r.output
+    assert sorted(p.name for p in pics.iterdir()) == ["confusion_test.png", "d.png", "pr_test.png"]
+    r = run(
+        cli, ["eval", "detect", "--weights", weights, "--images", str(root / "JPEGImages"), "--draw", str(tmp_path / "u.png")]
+    )
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "u.png").exists()
+    both = run(cli, ["eval", "detect", "--weights", weights, "--data", str(root), "--images", str(root)])
+    assert both.exit_code == 2 and "exactly one of --data" in both.output
+
+
+def test_confusion_counts() -> None:
+    from training.plots import confusion
+
+    g = np.array([[0, 0, 10, 10], [20, 20, 30, 30.0]])
+    d = np.array([[0, 0, 10, 10], [50, 50, 60, 60.0]])
+    ds = DetectionSet([(g, np.array([1, 2]), np.zeros(2, bool))], [(d, np.array([2, 1]), np.array([0.9, 0.8]))])
+    m = confusion(ds, 2)
+    assert m[0, 1] == 1  # a class-1 object detected as class 2
+    assert m[2, 0] == 1  # a false positive of class 1 on background
+    assert m[1, 2] == 1  # the class-2 object was missed
+    assert m.sum() == 3
 
 
 def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
     from toolkit.detector import Detector
 
+    torch.manual_seed(0)
     model = build_model(6, "light_l")
+    with torch.no_grad():  # spread the class scores so that no two candidates tie within float noise
+        for m in model.head.classification_head.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.mul_(20.0)
     save_checkpoint(tmp_path / "m.pt", model, {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"})
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (270, 480, 3), dtype=np.uint8), rng.integers(0, 256, (424, 512, 3), dtype=np.uint8)]

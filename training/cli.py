@@ -67,41 +67,60 @@ def train(
 
 @click.command("detect", context_settings=CONTEXT)
 @click.option("--weights", default=None, type=click.Path(dir_okay=False), help="Checkpoint (default: the bundled model).")
-@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder.")
+@click.option("--data", default=None, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder to score.")
 @click.option("--split", default="test", show_default=True)
+@click.option(
+    "--images",
+    "images_dir",
+    default=None,
+    type=click.Path(exists=True, file_okay=False),
+    help="Unlabelled images to draw detections on (not scored).",
+)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option(
+    "--runtime", type=click.Choice(["torch", "onnxruntime"]), default="torch", show_default=True, help="Inference runtime."
+)
+@click.option(
+    "--plots", "plots_dir", default=None, type=click.Path(file_okay=False), help="Write PR curves and the confusion matrix here."
+)
+@click.option(
+    "--draw", "draw_path", default=None, type=click.Path(dir_okay=False), help="Draw detections on up to 12 images into this PNG."
+)
+@click.option(
+    "--score",
+    default=0.5,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Score threshold for --draw and the confusion matrix.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
-def eval_cmd(weights: str | None, data: str, split: str, device: str, as_json: bool, out: str | None) -> None:
+def eval_cmd(
+    weights: str | None,
+    data: str | None,
+    split: str,
+    images_dir: str | None,
+    device: str,
+    runtime: str,
+    plots_dir: str | None,
+    draw_path: str | None,
+    score: float,
+    as_json: bool,
+    out: str | None,
+) -> None:
     """Evaluate a detector: VOC mAP@0.5 (all-point and VOC07 11-point) per class and COCO mAP@[.5:.95].
 
+    With --images instead of --data, the detections on unlabelled images are only drawn (--draw).
+
     \b
-    Example:
+    Examples:
       semmap eval detect --weights runs/train/sim/best.pt --data data/sim --split test --json
+      semmap eval detect --data data/sim --plots runs/eval/plots --draw runs/eval/test.png
+      semmap eval detect --images photos/ --draw photos_detected.png
     """
-    import torch
+    from training.evaluate_cli import run_eval
 
-    from toolkit.detector import BUNDLED_WEIGHTS, load_checkpoint
-    from toolkit.errors import UsageError
-    from training.data import load_split
-    from training.train import evaluate_model, predict_split
-
-    path = weights or str(BUNDLED_WEIGHTS)
-    model, meta, _ = load_checkpoint(path)
-    classes, samples, fingerprint = load_split(data, split)
-    if classes != list(meta["classes"]):
-        raise UsageError(f"{data}: classes {classes} differ from the checkpoint's {meta['classes']}")
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
-    rep = evaluate_model(predict_split(model.to(dev), samples, int(meta["input_size"]), dev), classes)
-    rep.update({"weights": path, "data": data, "split": split, "images": len(samples), "dataset_fingerprint": fingerprint})
-    if as_json or out:
-        write_json_or_echo(rep, out)
-        return
-    click.echo(f"{path} on {data} [{split}, {len(samples)} images]")
-    click.echo(f"  {'class':10s} {'AP@0.5':>7s} {'AP07':>7s} {'GT':>6s}")
-    for name, v in rep["per_class"].items():
-        click.echo(f"  {name:10s} {v['ap']:7.3f} {v['ap_07']:7.3f} {v['positives']:6d}")
-    click.echo(f"  VOC mAP@0.5 {rep['voc_map']:.3f}  VOC07 {rep['voc07_map']:.3f}  COCO mAP@[.5:.95] {rep['coco_map']:.3f}")
+    run_eval(weights, data, split, images_dir, device, runtime, plots_dir, draw_path, score, as_json, out)
 
 
 @click.command("detect", context_settings=CONTEXT)

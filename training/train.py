@@ -5,7 +5,8 @@ first ``warmup_iters`` iterations from lr/10, then steps of x0.1 at 2/3 and 5/6 
 (SSD's schedule). The model runs in channels-last memory layout (about 1.4x faster convolutions on
 the CPU). Every epoch appends a row to ``metrics.csv`` (losses, lr, validation VOC mAP@0.5)
 and writes ``last.pt`` (weights, optimiser, scheduler, epoch, RNG state: what ``--resume`` reads);
-the best validation mAP is kept as ``best.pt``. A non-finite loss stops the run with a clear error
+the best validation mAP is kept as ``best.pt``. At the end ``plots/`` gets the loss curves and the
+best model's per-class precision-recall curves and confusion matrix on the validation split. A non-finite loss stops the run with a clear error
 and leaves the last good checkpoint in place. Seeds are fixed.
 """
 
@@ -229,6 +230,15 @@ def train(
         save_checkpoint(last, model, meta, extra)
         if progress:
             progress(f"epoch {epoch + 1}: loss {sums['loss'] / max(n, 1):.3f}, val VOC mAP {ev['voc_map']:.3f} (best {best:.3f})")
+    best_model, _, _ = load_checkpoint(out / "best.pt", dev)
+    ds_val = predict_split(best_model.to(dev), val_samples, spec.size, dev)
+    from training.plots import plot_confusion, plot_losses, plot_pr_curves
+
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    plot_losses(csv_path, plots / "losses.png")
+    plot_pr_curves(ds_val, classes, plots / "pr_val.png")
+    plot_confusion(ds_val, classes, plots / "confusion_val.png")
     summary = {"out": str(out), "epochs": spec.epochs, "iterations": it, "best_val_voc_map": best, "classes": classes}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary

@@ -1,0 +1,106 @@
+"""The work behind ``semmap eval detect`` (scoring a dataset split, or drawing on unlabelled images)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import cv2
+import numpy as np
+import torch
+
+from toolkit.cli.core import write_json_or_echo
+from toolkit.detector import BUNDLED_WEIGHTS, Detections, Detector
+from toolkit.errors import UsageError
+from training.data import load_split
+from training.evaluate import DetectionSet
+from training.plots import draw_detections, plot_confusion, plot_pr_curves
+from training.train import evaluate_model
+
+__all__ = ["run_eval"]
+
+Raw = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _read(p: Path) -> np.ndarray:
+    im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if im is None:
+        raise UsageError(f"{p}: cannot read image")
+    return np.ascontiguousarray(im[..., ::-1])
+
+
+def _run(det: Detector, paths: list[Path]) -> list[Raw]:
+    res = []
+    for start in range(0, len(paths), 8):
+        for b, lab, s in det.raw([_read(p) for p in paths[start : start + 8]]):
+            res.append((b.numpy(), lab.numpy(), s.numpy()))
+    return res
+
+
+def _as_dets(det: Detector, raw: Raw, score: float) -> Detections:
+    b, lab, s = raw
+    keep = s >= score
+    return Detections(b[keep], [det.classes[int(k) - 1] for k in lab[keep]], s[keep])
+
+
+def run_eval(
+    weights: str | None,
+    data: str | None,
+    split: str,
+    images_dir: str | None,
+    device: str,
+    runtime: str,
+    plots_dir: str | None,
+    draw_path: str | None,
+    score: float,
+    as_json: bool,
+    out: str | None,
+) -> None:
+    """See ``semmap eval detect --help``."""
+    if (data is None) == (images_dir is None):
+        raise UsageError("give exactly one of --data (score a dataset) or --images (draw on unlabelled images)")
+    path = weights or str(BUNDLED_WEIGHTS)
+    dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+    det = Detector(path, dev, 0.0, runtime)
+    if images_dir is not None:
+        paths = sorted(p for p in Path(images_dir).rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))[:12]
+        if not paths:
+            raise UsageError(f"{images_dir}: no .jpg or .png images")
+        raws = _run(det, paths)
+        target = Path(draw_path or "detections.png")
+        draw_detections([_read(p) for p in paths], [_as_dets(det, r, score) for r in raws], target, [p.name for p in paths])
+        click.echo(f"wrote {target} ({len(paths)} images, score >= {score})")
+        return
+    assert data is not None
+    classes, samples, fingerprint = load_split(data, split)
+    if classes != det.classes:
+        raise UsageError(f"{data}: classes {classes} differ from the checkpoint's {det.classes}")
+    raws = _run(det, [s.image for s in samples])
+    ds = DetectionSet([(s.boxes, s.labels, s.difficult) for s in samples], raws)
+    rep = evaluate_model(ds, classes)
+    rep.update(
+        {
+            "weights": path,
+            "runtime": runtime,
+            "data": data,
+            "split": split,
+            "images": len(samples),
+            "dataset_fingerprint": fingerprint,
+        }
+    )
+    if plots_dir:
+        Path(plots_dir).mkdir(parents=True, exist_ok=True)
+        plot_pr_curves(ds, classes, Path(plots_dir) / f"pr_{split}.png")
+        plot_confusion(ds, classes, Path(plots_dir) / f"confusion_{split}.png", score)
+    if draw_path:
+        n = min(12, len(samples))
+        dets = [_as_dets(det, r, score) for r in raws[:n]]
+        draw_detections([_read(s.image) for s in samples[:n]], dets, Path(draw_path), [s.image.name for s in samples[:n]])
+    if as_json or out:
+        write_json_or_echo(rep, out)
+        return
+    click.echo(f"{path} on {data} [{split}, {len(samples)} images, {runtime}]")
+    click.echo(f"  {'class':10s} {'AP@0.5':>7s} {'AP07':>7s} {'GT':>6s}")
+    for name, v in rep["per_class"].items():
+        click.echo(f"  {name:10s} {v['ap']:7.3f} {v['ap_07']:7.3f} {v['positives']:6d}")
+    click.echo(f"  VOC mAP@0.5 {rep['voc_map']:.3f}  VOC07 {rep['voc07_map']:.3f}  COCO mAP@[.5:.95] {rep['coco_map']:.3f}")
