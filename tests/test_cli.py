@@ -27,7 +27,7 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED = ["annotate", "train", "eval detect", "export", "replay", "query", "report"]
+PLANNED = ["annotate", "replay", "query", "report"]
 
 
 def run(*args: str) -> object:
