@@ -15,7 +15,6 @@ training command, the dataset fingerprint and the semmap version.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -27,6 +26,7 @@ from torchvision.models.detection.ssd import SSD, SSDHead
 
 from toolkit import __version__
 from toolkit.errors import UsageError
+from toolkit.records import Detections
 
 __all__ = [
     "BASE_NETS",
@@ -239,15 +239,6 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return model, meta, payload
 
 
-@dataclass(frozen=True)
-class Detections:
-    """Boxes ``(N, 4)`` ``[x0, y0, x1, y1]`` in input-image pixels, class names, scores."""
-
-    boxes: np.ndarray
-    labels: list[str]
-    scores: np.ndarray
-
-
 class SSDCore(nn.Module):
     """The network alone: normalised ``(N, 3, S, S)`` -> class logits ``(N, A, C+1)``, box offsets ``(N, A, 4)``.
 
@@ -446,8 +437,18 @@ class Detector:
         return postprocess(logits, regs, self.anchors, [im.shape[:2] for im in images], self.size)
 
     def __call__(self, images: list[np.ndarray]) -> list[Detections]:
+        """Detections at or above the score threshold (labels index :attr:`classes`)."""
         out = []
+        names = tuple(self.classes)
         for b, lab, s in self.raw(images):
             keep = s >= self.score_threshold
-            out.append(Detections(b[keep].numpy(), [self.classes[int(k) - 1] for k in lab[keep]], s[keep].numpy()))
+            out.append(
+                Detections(
+                    b[keep].numpy().astype(np.float32),
+                    lab[keep].numpy().astype(np.int64) - 1,
+                    s[keep].numpy().astype(np.float32),
+                    np.zeros(int(keep.sum()), bool),
+                    names,
+                )
+            )
         return out

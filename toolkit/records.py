@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "CameraIntrinsics",
+    "Detections",
     "Frame",
     "LaserScan",
     "OccupancyGrid",
@@ -191,3 +192,38 @@ class Frame:
     grid: OccupancyGrid | None = None
     index: int = 0
     depth_stamp_ns: int = 0
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Boxes of one image.
+
+    Attributes:
+        boxes_xyxy: ``(N, 4) float32`` ``[x0, y0, x1, y1]`` in image pixels (pixel-edge coordinates).
+        labels: ``(N,) int64`` indices into ``classes``.
+        scores: ``(N,) float32`` confidences.
+        propagated: ``(N,) bool``: carried from a neighbouring frame by MGP rather than detected.
+        classes: the class names ``labels`` index.
+    """
+
+    boxes_xyxy: NDArray[np.float32]
+    labels: NDArray[np.int64]
+    scores: NDArray[np.float32]
+    propagated: NDArray[np.bool_]
+    classes: tuple[str, ...]
+
+    @classmethod
+    def empty(cls, classes: tuple[str, ...]) -> Detections:
+        return cls(np.zeros((0, 4), np.float32), np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, bool), classes)
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    @property
+    def names(self) -> list[str]:
+        """The class name of every box."""
+        return [self.classes[int(k)] for k in self.labels]
+
+    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> Detections:
+        """The boxes picked by a mask or index array."""
+        return Detections(self.boxes_xyxy[keep], self.labels[keep], self.scores[keep], self.propagated[keep], self.classes)

@@ -10,8 +10,9 @@ import numpy as np
 import torch
 
 from toolkit.cli.core import write_json_or_echo
-from toolkit.detector import BUNDLED_WEIGHTS, Detections, Detector
+from toolkit.detector import BUNDLED_WEIGHTS, Detector
 from toolkit.errors import UsageError
+from toolkit.records import Detections
 from training.data import load_split
 from training.evaluate import DetectionSet
 from training.plots import draw_detections, plot_confusion, plot_pr_curves
@@ -40,7 +41,13 @@ def _run(det: Detector, paths: list[Path]) -> list[Raw]:
 def _as_dets(det: Detector, raw: Raw, score: float) -> Detections:
     b, lab, s = raw
     keep = s >= score
-    return Detections(b[keep], [det.classes[int(k) - 1] for k in lab[keep]], s[keep])
+    return Detections(
+        b[keep].astype(np.float32),
+        lab[keep].astype(np.int64) - 1,
+        s[keep].astype(np.float32),
+        np.zeros(int(keep.sum()), bool),
+        tuple(det.classes),
+    )
 
 
 def run_eval(

@@ -120,7 +120,7 @@ def plot_confusion(ds: DetectionSet, classes: list[str], out: str | Path, score:
 def draw_detections(
     images: list[np.ndarray], dets: list[Any], out: str | Path, titles: list[str] | None = None, cols: int = 3
 ) -> Path:
-    """A grid of RGB images with their :class:`~toolkit.detector.Detections` drawn."""
+    """A grid of RGB images with their :class:`~toolkit.records.Detections` drawn (propagated boxes dashed)."""
     plt = _plt()
     from matplotlib.patches import Rectangle
 
@@ -133,9 +133,9 @@ def draw_detections(
             continue
         ax.imshow(images[k])
         d = dets[k]
-        for b, lab, s in zip(d.boxes, d.labels, d.scores, strict=True):
+        for b, lab, s, prop in zip(d.boxes_xyxy, d.names, d.scores, d.propagated, strict=True):
             c = palette(sum(map(ord, lab)) % 10)
-            ax.add_patch(Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False, lw=2, ec=c))
+            ax.add_patch(Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False, lw=2, ec=c, ls="--" if prop else "-"))
             ax.text(
                 b[0] + 2, b[1] + 2, f"{lab} {s:.2f}", va="top", fontsize=7, color="white", bbox={"fc": c, "ec": "none", "pad": 1}
             )
