@@ -18,6 +18,7 @@ from toolkit.files import atomic_write_text
 
 __all__ = [
     "bench_group",
+    "bench_mgp_cmd",
     "bench_read_cmd",
     "bench_repair_cmd",
     "bench_simulate_cmd",
@@ -298,6 +299,26 @@ def bench_repair_cmd(
     from toolkit.repair_eval import bench_repair
 
     write_json_or_echo(bench_repair(load_config(config_path).repair, batch, min_seconds, not no_reference), out)
+
+
+@bench_group.command("mgp", context_settings=CONTEXT)
+@click.option("--boxes", default=10, show_default=True, type=click.IntRange(min=1), help="Boxes per frame.")
+@click.option("--min-seconds", default=2.0, show_default=True, type=float, help="Time each case for at least this long.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+def bench_mgp_cmd(boxes: int, min_seconds: float, as_json: bool, out: str | None) -> None:
+    """Milliseconds per frame of motion-guided propagation on one core, beside the literal per-box algorithm.
+
+    Uses the real TUM frame pair in $SEMMAP_REALDATA/depth/slambook_ch7_tum.
+
+    \b
+    Example:
+      semmap bench mgp --out bench_mgp.json
+    """
+    from toolkit.mgp_bench import bench_mgp
+
+    root = Path(os.environ.get("SEMMAP_REALDATA", "../shared/realdata"))
+    write_json_or_echo(bench_mgp(root if root.exists() else None, boxes, min_seconds), out)
 
 
 def _bench_sample(folder: Path, frames: int) -> Path:

@@ -1,0 +1,191 @@
+"""Motion-guided propagation (the paper's Algorithm 1): carry boxes from frame t to t+1 with optical flow.
+
+For each box of frame t: corners inside it (Shi-Tomasi, ``goodFeaturesToTrack``) are tracked to t+1
+with pyramidal Lucas-Kanade (a corner counts as tracked when LK converges and, with ``fb_max_px``,
+tracking it back lands within that distance of where it started); if the share tracked is below ``min_tracked_fraction`` the
+box is dropped, else it moves by the mean flow of its tracked corners and carries its confidence
+(times ``score_decay``). Class-wise NMS then merges the propagated boxes with the fresh detections
+of t+1, so a missed detection is recovered and a duplicate is removed. Every box keeps a
+``propagated`` flag.
+
+:class:`Propagator` does this at the cost the replay budget allows: corners are searched once per
+frame inside the union of the boxes, on a half-resolution image (then assigned to every box
+containing them), and all corners go
+through one LK call (OpenCV's Python binding does not take prebuilt pyramids, so LK builds them).
+:func:`propagate_per_box` is the literal per-box algorithm, kept for comparison.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from toolkit.config import MgpConfig
+from toolkit.records import Detections
+
+__all__ = ["Propagator", "merge", "nms", "propagate_per_box"]
+
+
+def nms(boxes: NDArray[np.float32], scores: NDArray[np.float32], iou: float) -> NDArray[np.int64]:
+    """Indices kept by greedy NMS (highest score first)."""
+    order = np.argsort(-scores, kind="stable")
+    keep = []
+    x0, y0, x1, y1 = boxes.T
+    area = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    while order.size:
+        i = order[0]
+        keep.append(i)
+        rest = order[1:]
+        ix0, iy0 = np.maximum(x0[i], x0[rest]), np.maximum(y0[i], y0[rest])
+        ix1, iy1 = np.minimum(x1[i], x1[rest]), np.minimum(y1[i], y1[rest])
+        inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+        ov = inter / np.maximum(area[i] + area[rest] - inter, 1e-9)
+        order = rest[ov <= iou]
+    return np.array(keep, np.int64)
+
+
+def merge(fresh: Detections, propagated: Detections, iou: float) -> Detections:
+    """Class-wise NMS over fresh and propagated boxes (a fresh box wins a tie)."""
+    if len(propagated) == 0:
+        return fresh
+    boxes = np.concatenate([fresh.boxes_xyxy, propagated.boxes_xyxy])
+    labels = np.concatenate([fresh.labels, propagated.labels])
+    # A tiny bonus makes fresh detections win exact ties with what was propagated.
+    scores = np.concatenate([fresh.scores + 1e-6, propagated.scores])
+    flags = np.concatenate([fresh.propagated, np.ones(len(propagated), bool)])
+    keep = []
+    for c in np.unique(labels):
+        idx = np.nonzero(labels == c)[0]
+        keep.extend(idx[nms(boxes[idx], scores[idx], iou)].tolist())
+    keep_a = np.array(sorted(keep), np.int64)
+    real = np.concatenate([fresh.scores, propagated.scores])
+    return Detections(boxes[keep_a], labels[keep_a], real[keep_a], flags[keep_a], fresh.classes)
+
+
+class Propagator:
+    """Forward MGP over a stream of frames (one instance per direction of a replay).
+
+    Call :meth:`step` with each frame's image and its fresh detections (empty on frames where the
+    detector did not run); it returns the merged boxes of that frame and remembers them for the next.
+    """
+
+    def __init__(self, cfg: MgpConfig | None = None) -> None:
+        self.cfg = cfg or MgpConfig()
+        self._prev: np.ndarray | None = None
+        self._boxes: Detections | None = None
+        self.stats = {"propagated": 0, "dropped": 0, "kept_after_nms": 0}
+
+    def carry(self, gray: np.ndarray) -> Detections | None:
+        """The previous frame's boxes moved into ``gray`` (``None`` when there is no previous frame)."""
+        if self._prev is None or self._boxes is None:
+            return None
+        boxes = self._boxes
+        if len(boxes) == 0:
+            return boxes
+        cfg = self.cfg
+        h, w = gray.shape
+        # Corners are searched only in the bounding rectangle of all boxes, masked to the boxes, on
+        # an image scaled by corner_scale; LK then tracks them at full resolution.
+        bx = boxes.boxes_xyxy
+        rx0, ry0 = max(0, int(bx[:, 0].min())), max(0, int(bx[:, 1].min()))
+        rx1, ry1 = min(w, int(np.ceil(bx[:, 2].max()))), min(h, int(np.ceil(bx[:, 3].max())))
+        if rx1 - rx0 < 3 or ry1 - ry0 < 3:
+            self.stats["dropped"] += len(boxes)
+            return boxes.select(np.zeros(len(boxes), bool))
+        sc = cfg.corner_scale
+        roi = self._prev[ry0:ry1, rx0:rx1]
+        if sc < 1.0:
+            roi = cv2.resize(roi, None, fx=sc, fy=sc, interpolation=cv2.INTER_AREA)
+        mh, mw = roi.shape
+        mask = np.zeros((mh, mw), np.uint8)
+        for x0, y0, x1, y1 in bx:
+            mask[
+                max(0, int((y0 - ry0) * sc)) : max(0, int(np.ceil((y1 - ry0) * sc))),
+                max(0, int((x0 - rx0) * sc)) : max(0, int(np.ceil((x1 - rx0) * sc))),
+            ] = 255
+        n_max = cfg.max_corners_per_box * len(boxes)
+        pts = cv2.goodFeaturesToTrack(
+            np.ascontiguousarray(roi), n_max, cfg.quality_level, max(1.0, cfg.min_distance_px * sc), mask=mask, blockSize=3
+        )
+        if pts is None:
+            self.stats["dropped"] += len(boxes)
+            return boxes.select(np.zeros(len(boxes), bool))
+        p0 = (np.asarray(pts, np.float32).reshape(-1, 2) / sc + np.array([rx0, ry0], np.float32)).astype(np.float32)
+        win = (cfg.lk_window_px, cfg.lk_window_px)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(
+            self._prev, gray, p0, np.empty_like(p0), winSize=win, maxLevel=cfg.pyramid_levels, criteria=crit
+        )
+        ok = st.reshape(-1).astype(bool) & np.isfinite(p1).all(1)
+        if cfg.fb_max_px > 0:  # forward-backward check: LK's status alone accepts wrong matches
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(
+                gray, self._prev, p1, np.empty_like(p1), winSize=win, maxLevel=cfg.pyramid_levels, criteria=crit
+            )
+            back = np.linalg.norm(pb.reshape(-1, 2) - p0, axis=1)
+            ok &= stb.reshape(-1).astype(bool) & (back <= cfg.fb_max_px)
+        flow = (p1 - p0).reshape(-1, 2)
+        keep = np.zeros(len(boxes), bool)
+        moved = boxes.boxes_xyxy.copy()
+        for k, (x0, y0, x1, y1) in enumerate(boxes.boxes_xyxy):
+            inside = (p0[:, 0] >= x0) & (p0[:, 0] < x1) & (p0[:, 1] >= y0) & (p0[:, 1] < y1)
+            total = int(inside.sum())
+            tracked = inside & ok
+            if total == 0 or tracked.sum() / total < cfg.min_tracked_fraction:
+                continue
+            d = flow[tracked].mean(0)
+            moved[k] += np.array([d[0], d[1], d[0], d[1]], np.float32)
+            keep[k] = True
+        moved[:, [0, 2]] = np.clip(moved[:, [0, 2]], 0, w)
+        moved[:, [1, 3]] = np.clip(moved[:, [1, 3]], 0, h)
+        keep &= (moved[:, 2] - moved[:, 0] >= 2) & (moved[:, 3] - moved[:, 1] >= 2)
+        self.stats["propagated"] += int(keep.sum())
+        self.stats["dropped"] += int((~keep).sum())
+        out = Detections(
+            moved[keep], boxes.labels[keep], boxes.scores[keep] * cfg.score_decay, np.ones(int(keep.sum()), bool), boxes.classes
+        )
+        return out
+
+    def step(self, rgb: NDArray[np.uint8], fresh: Detections) -> Detections:
+        """Merge ``fresh`` with the previous boxes carried into this frame; remember the result."""
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        carried = self.carry(gray)
+        merged = fresh if carried is None else merge(fresh, carried, self.cfg.nms_iou)
+        self.stats["kept_after_nms"] += int(merged.propagated.sum())
+        self._prev = gray
+        self._boxes = merged
+        return merged
+
+
+def propagate_per_box(
+    prev_rgb: NDArray[np.uint8], rgb: NDArray[np.uint8], boxes: Detections, cfg: MgpConfig | None = None
+) -> Detections:
+    """The literal Algorithm 1: per box, corners in its ROI and one LK call each."""
+    cfg = cfg or MgpConfig()
+    g0 = cv2.cvtColor(prev_rgb, cv2.COLOR_RGB2GRAY)
+    g1 = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    h, w = g0.shape
+    keep = np.zeros(len(boxes), bool)
+    moved = boxes.boxes_xyxy.copy()
+    win = (cfg.lk_window_px, cfg.lk_window_px)
+    for k, (x0, y0, x1, y1) in enumerate(boxes.boxes_xyxy):
+        mask = np.zeros((h, w), np.uint8)
+        mask[max(0, int(y0)) : max(0, int(np.ceil(y1))), max(0, int(x0)) : max(0, int(np.ceil(x1)))] = 255
+        pts = cv2.goodFeaturesToTrack(g0, cfg.max_corners_per_box, cfg.quality_level, cfg.min_distance_px, mask=mask, blockSize=3)
+        if pts is None:
+            continue
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, pts, np.empty_like(pts), winSize=win, maxLevel=cfg.pyramid_levels)
+        ok = st.reshape(-1).astype(bool)
+        if cfg.fb_max_px > 0:
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, np.empty_like(p1), winSize=win, maxLevel=cfg.pyramid_levels)
+            ok &= stb.reshape(-1).astype(bool) & (np.linalg.norm((pb - pts).reshape(-1, 2), axis=1) <= cfg.fb_max_px)
+        if ok.sum() / len(ok) < cfg.min_tracked_fraction:
+            continue
+        d = (p1 - pts).reshape(-1, 2)[ok].mean(0)
+        moved[k] += np.array([d[0], d[1], d[0], d[1]], np.float32)
+        keep[k] = True
+    moved[:, [0, 2]] = np.clip(moved[:, [0, 2]], 0, w)
+    moved[:, [1, 3]] = np.clip(moved[:, [1, 3]], 0, h)
+    return Detections(
+        moved[keep], boxes.labels[keep], boxes.scores[keep] * cfg.score_decay, np.ones(int(keep.sum()), bool), boxes.classes
+    )
