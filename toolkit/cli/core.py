@@ -17,6 +17,7 @@ from toolkit.errors import NotBuiltError
 from toolkit.files import atomic_write_text
 
 __all__ = [
+    "bench_fusion_cmd",
     "bench_group",
     "bench_mgp_cmd",
     "bench_read_cmd",
@@ -319,6 +320,24 @@ def bench_mgp_cmd(boxes: int, min_seconds: float, as_json: bool, out: str | None
 
     root = Path(os.environ.get("SEMMAP_REALDATA", "../shared/realdata"))
     write_json_or_echo(bench_mgp(root if root.exists() else None, boxes, min_seconds), out)
+
+
+@bench_group.command("fusion", context_settings=CONTEXT)
+@click.option("--size", default=2000, show_default=True, type=click.IntRange(min=100), help="Grid side, cells.")
+@click.option("--classes", default=10, show_default=True, type=click.IntRange(min=1), help="Classes (probability layers).")
+@click.option("--frames", default=300, show_default=True, type=click.IntRange(min=1), help="Frame updates timed.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+def bench_fusion_cmd(size: int, classes: int, frames: int, as_json: bool, out: str | None) -> None:
+    """Frame updates/s of the per-class Bayes fusion (hits and misses), beside the visibility cast alone.
+
+    \b
+    Example:
+      semmap bench fusion --out bench_fusion.json
+    """
+    from toolkit.fusion_bench import bench_fusion
+
+    write_json_or_echo(bench_fusion(size, classes, frames), out)
 
 
 def _bench_sample(folder: Path, frames: int) -> Path:

@@ -1,0 +1,152 @@
+"""Bayes fusion and the semantic map: evidence raises and misses lower the right cells, the geometry
+channel weighs in, the layers follow a growing map, and regions become rectangles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from toolkit.config import FusionConfig, PostprocessConfig
+from toolkit.fusion import GEO_FREE, GEO_NEAR, GEO_OBSTACLE, GEO_UNKNOWN, Hit, SemanticFusion, geometric_classes, visible_cells
+from toolkit.records import OccupancyGrid
+from toolkit.semantic_map import extract_objects
+
+CLASSES = ("sofa", "chair")
+
+
+def _room(h: int = 60, w: int = 80, origin: tuple[float, float] = (-1.0, -1.5)) -> OccupancyGrid:
+    d = np.zeros((h, w), np.int8)
+    d[0, :] = d[-1, :] = d[:, 0] = d[:, -1] = 100
+    d[20:30, 50:60] = 100  # a block inside
+    d[:, 70:] = -1  # unexplored strip
+    return OccupancyGrid(d, 0.05, (*origin, 0.0), "map", 0)
+
+
+def test_geometric_classes() -> None:
+    g = _room()
+    geo = geometric_classes(g, near_m=0.2)
+    assert geo[0, 10] == GEO_OBSTACLE and geo[25, 55] == GEO_OBSTACLE
+    assert geo[30, 75] == GEO_UNKNOWN
+    assert geo[25, 48] == GEO_NEAR  # 2 cells (0.1 m) from the block
+    assert geo[25, 40] == GEO_FREE  # 10 cells away
+
+
+def test_one_detection_is_the_papers_bayes_update() -> None:
+    cfg = FusionConfig()
+    f = SemanticFusion(CLASSES, cfg)
+    g = _room()
+    f.set_grid(g)
+    f.update([Hit(0, 25, 40)], None)  # a free cell far from obstacles
+    p = f.probabilities()[0, 25, 40]
+    pl = cfg.prior
+    po_l, po_n = cfg.p_detect_given_object, cfg.p_detect_given_empty
+    pm_l, pm_n = cfg.geometric_given_object.free, cfg.geometric_given_empty.free
+    expected = po_l * pm_l * pl / (po_l * pm_l * pl + po_n * pm_n * (1 - pl))  # eq. 12, normalised
+    assert p == pytest.approx(min(expected, cfg.clamp_max), abs=1e-5)
+    assert f.probabilities()[1, 25, 40] == pytest.approx(pl)  # other classes untouched
+    assert f.hits[0, 25, 40] == 1
+
+
+def test_repeated_evidence_saturates_misses_lower_and_clamps_allow_recovery() -> None:
+    cfg = FusionConfig()
+    f = SemanticFusion(CLASSES, cfg)
+    f.set_grid(_room())
+    for _ in range(30):
+        f.update([Hit(0, 25, 48)], None)
+    assert f.probabilities()[0, 25, 48] == pytest.approx(cfg.clamp_max, abs=1e-5)
+    vis = (np.array([25, 10]), np.array([48, 10]))
+    for _ in range(30):
+        f.update([], vis)
+    assert f.probabilities()[0, 25, 48] == pytest.approx(cfg.clamp_min, abs=1e-5)
+    assert f.probabilities()[1, 10, 10] == pytest.approx(cfg.clamp_min, abs=1e-5)
+    for _ in range(30):
+        f.update([Hit(0, 25, 48)], None)
+    assert f.labelled()[0, 25, 48]
+
+
+def test_a_cell_changes_once_per_frame_and_a_hit_is_not_also_a_miss() -> None:
+    f = SemanticFusion(CLASSES)
+    f.set_grid(_room())
+    vis = (np.array([25, 25]), np.array([40, 41]))
+    f.update([Hit(0, 25, 40), Hit(0, 25, 40), Hit(0, 25, 40, propagated=True)], vis)
+    once = SemanticFusion(CLASSES)
+    once.set_grid(_room())
+    once.update([Hit(0, 25, 40)], None)
+    assert f.logodds[0, 25, 40] == pytest.approx(once.logodds[0, 25, 40])
+    assert f.logodds[0, 25, 41] < f.l0  # a miss for the sofa next to it
+    assert f.logodds[1, 25, 40] < f.l0  # and a miss for the chair on the hit cell
+
+
+def test_geometry_channel_favours_obstacle_cells() -> None:
+    f = SemanticFusion(CLASSES)
+    f.set_grid(_room())
+    f.update([Hit(0, 25, 55), Hit(0, 25, 40)], None)  # inside the block vs open floor
+    p = f.probabilities()[0]
+    assert p[25, 55] > p[25, 40]
+
+
+def test_layers_follow_a_grown_map() -> None:
+    f = SemanticFusion(CLASSES)
+    small = _room()
+    f.set_grid(small)
+    f.update([Hit(1, 25, 40)], None)
+    before = f.probabilities()[1, 25, 40]
+    wx, wy = small.cell_to_world(np.array([[40, 25]]))[0]
+    big = OccupancyGrid(np.zeros((100, 140), np.int8), 0.05, (-2.0, -2.5, 0.0), "map", 1)  # 1 m more on each side
+    f.set_grid(big)
+    c, r = big.world_to_cell(np.array([[wx, wy]]))[0]
+    assert f.probabilities()[1, r, c] == pytest.approx(before)
+    assert f.logodds.shape == (2, 100, 140)
+    assert f.hits[1].sum() == 1 and f.hits[1, r, c] == 1
+    coarse = OccupancyGrid(np.zeros((50, 70), np.int8), 0.1, (-2.0, -2.5, 0.0), "map", 2)
+    f.set_grid(coarse)
+    c2, r2 = coarse.world_to_cell(np.array([[wx, wy]]))[0]
+    assert f.probabilities()[1, r2, c2] == pytest.approx(before)  # the coarser cell keeps the evidence
+    assert f.hits[1].sum() == 1
+
+
+def test_visible_cells_stop_at_obstacles() -> None:
+    g = _room()
+    # Camera at cell (25, 20) looking along +x, 60 degrees wide: it sees the block's face, not behind it.
+    xy = tuple(g.cell_to_world(np.array([[20, 25]]))[0])
+    rows, cols = visible_cells(g, xy, 0.0, math.radians(60), 4.0)
+    seen = set(zip(rows.tolist(), cols.tolist(), strict=True))
+    assert (25, 45) in seen and (25, 50) in seen  # free floor and the block's near face
+    assert (25, 55) not in seen and (25, 65) not in seen  # inside and behind the block
+    assert (25, 10) not in seen  # behind the camera
+    assert all(0 <= r < g.height and 0 <= c < g.width for r, c in seen)
+
+
+def test_extract_objects_rectangles_and_description() -> None:
+    g = _room()
+    labelled = np.zeros((2, g.height, g.width), bool)
+    labelled[0, 10:14, 10:20] = True
+    labelled[0, 15, 10:20] = True  # one row gap: closing joins it
+    labelled[0, 40, 40] = True  # a single cell: dropped as too small
+    labelled[1, 30:33, 60:62] = True
+    probs = np.where(labelled, 0.9, 0.1).astype(np.float32)
+    m = extract_objects(labelled, probs, g, CLASSES, PostprocessConfig(closing_kernel_cells=3, min_area_cells=4))
+    assert [(o.label, o.x, o.y, o.w, o.h) for o in m.objects] == [("sofa", 10, 10, 10, 6), ("chair", 60, 30, 2, 3)]
+    sofa = m.objects[0]
+    assert sofa.world_rect == pytest.approx((-1.0 + 0.5, -1.5 + 0.5, -1.0 + 1.0, -1.5 + 0.8))
+    assert sofa.probability == pytest.approx(0.9)
+    text = m.description()
+    assert "resolution 0.05" in text and "1 sofa 10 10 10 6" in text and "2 chair 60 30 2 3" in text
+    assert [o.id for o in m.query("chair")] == [2]
+
+
+def test_bench_fusion_writes_json(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+
+    out = tmp_path / "f.json"
+    r = CliRunner().invoke(cli, ["bench", "fusion", "--size", "300", "--classes", "3", "--frames", "5", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    data = json.loads(out.read_text())
+    assert data["visible_cells_per_frame"] > 100
+    assert data["updates_per_s"] > 0

@@ -1,0 +1,223 @@
+"""Per-class Bayes fusion of object observations into the SLAM grid (the paper's eqs. 11-13).
+
+Every cell G keeps, per class l, P(L) as clamped log-odds. The cell's geometric class M(G) comes from
+the current occupancy grid: M1 obstacle, M2 unknown, M3 free within ``near_m`` of an obstacle, M4 free.
+With the detector channel O and the geometric channel independent given L, Bayes' rule (eq. 12)
+becomes, in log-odds,
+
+    detection (O):  l <- l + log(P(O|L) / P(O|~L)) + log(P(M|L) / P(M|~L))
+    miss (~O, eq. 13): l <- l + log(P(~O|L) / P(~O|~L)) + log(P(M|L) / P(M|~L))
+
+A miss is applied to the cells of a class that lie in the camera's field this frame (horizontal field
+of view, up to ``max_range_m``, not behind an obstacle in the grid) and got no observation of it.
+Each cell changes at most once per class and frame. Values are clamped to
+[``clamp_min``, ``clamp_max``] so that evidence can always be overturned.
+
+The layers follow the SLAM map: when a new grid has another origin or size (the map grew), they are
+moved into its frame by the whole-cell offset (resampled by nearest cell if the resolution changed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from toolkit.config import FusionConfig
+from toolkit.records import OccupancyGrid
+
+__all__ = ["GEO_FREE", "GEO_NEAR", "GEO_OBSTACLE", "GEO_UNKNOWN", "SemanticFusion", "geometric_classes", "visible_cells"]
+
+GEO_OBSTACLE, GEO_UNKNOWN, GEO_NEAR, GEO_FREE = 0, 1, 2, 3
+OCCUPIED = 65  # map_server's default occupied threshold (percent)
+
+
+def geometric_classes(grid: OccupancyGrid, near_m: float) -> NDArray[np.uint8]:
+    """M(G) per cell: 0 obstacle, 1 unknown, 2 free near an obstacle, 3 free."""
+    d = grid.data
+    obstacle = d >= OCCUPIED
+    out = np.full(d.shape, GEO_FREE, np.uint8)
+    out[d < 0] = GEO_UNKNOWN
+    if obstacle.any() and near_m > 0:
+        dist = cv2.distanceTransform((~obstacle).astype(np.uint8), cv2.DIST_L2, 5) * grid.resolution_m
+        out[(dist <= near_m) & (d >= 0) & ~obstacle] = GEO_NEAR
+    out[obstacle] = GEO_OBSTACLE
+    return out
+
+
+def visible_cells(
+    grid: OccupancyGrid, cam_xy: tuple[float, float], heading: float, hfov: float, max_range: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``(rows, cols)`` of the grid cells a camera at ``cam_xy`` looking along ``heading`` (radians in
+    the map) sees: rays across ``hfov`` stop at the first obstacle cell (which is itself visible)."""
+    res = grid.resolution_m
+    n_rays = max(8, math.ceil(hfov * max_range / res))
+    n_steps = max(2, math.ceil(max_range / (0.5 * res)))
+    ang = heading + np.linspace(-hfov / 2, hfov / 2, n_rays)
+    s = (np.arange(1, n_steps + 1) * 0.5 * res)[None, :]
+    ox, oy, _ = grid.origin_xy_yaw
+    cols = np.floor((cam_xy[0] + np.cos(ang)[:, None] * s - ox) / res).astype(np.int64)
+    rows = np.floor((cam_xy[1] + np.sin(ang)[:, None] * s - oy) / res).astype(np.int64)
+    inside = (cols >= 0) & (cols < grid.width) & (rows >= 0) & (rows < grid.height)
+    occ = np.zeros(cols.shape, bool)
+    occ[inside] = grid.data[rows[inside], cols[inside]] >= OCCUPIED
+    # Everything after the first obstacle (or after leaving the grid) along a ray is hidden.
+    blocked = np.cumsum(occ | ~inside, axis=1) - (occ & inside)
+    seen = inside & (blocked == 0)
+    lin = np.unique(rows[seen] * grid.width + cols[seen])
+    return lin // grid.width, lin % grid.width
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1 - p))
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One observation in the grid: class index, cell ``(row, col)``, whether it came from MGP."""
+
+    label: int
+    row: int
+    col: int
+    propagated: bool = False
+
+
+class SemanticFusion:
+    """The per-class probability layers of one replay."""
+
+    def __init__(self, classes: tuple[str, ...], cfg: FusionConfig | None = None) -> None:
+        self.classes = classes
+        self.cfg = c = cfg or FusionConfig()
+        g_l, g_n = c.geometric_given_object, c.geometric_given_empty
+        geo_ratio = np.array(
+            [
+                math.log(g_l.obstacle / g_n.obstacle),
+                math.log(g_l.unknown / g_n.unknown),
+                math.log(g_l.near_obstacle / g_n.near_obstacle),
+                math.log(g_l.free / g_n.free),
+            ],
+            np.float32,
+        )
+        self.l_hit = (math.log(c.p_detect_given_object / c.p_detect_given_empty) + geo_ratio).astype(np.float32)
+        self.l_miss = (math.log((1 - c.p_detect_given_object) / (1 - c.p_detect_given_empty)) + geo_ratio).astype(np.float32)
+        self.l0 = _logit(c.prior)
+        self.lo, self.hi = _logit(c.clamp_min), _logit(c.clamp_max)
+        self.grid: OccupancyGrid | None = None
+        self.geo: NDArray[np.uint8] | None = None
+        # Stored cell-major (H, W, C): a frame's update touches all classes of a cell together, so
+        # one cache line serves them; the public views are class-major (C, H, W).
+        self._lo = np.zeros((0, 0, len(classes)), np.float32)
+        self._hits = np.zeros((0, 0, len(classes)), np.int32)
+        self._hits_p = np.zeros((0, 0, len(classes)), np.int32)
+        self.frames = 0
+
+    @property
+    def logodds(self) -> NDArray[np.float32]:
+        """``(C, H, W)`` log-odds (a view)."""
+        return np.moveaxis(self._lo, -1, 0)
+
+    @property
+    def hits(self) -> NDArray[np.int32]:
+        """``(C, H, W)`` detected observations per cell (a view)."""
+        return np.moveaxis(self._hits, -1, 0)
+
+    @property
+    def hits_propagated(self) -> NDArray[np.int32]:
+        """``(C, H, W)`` MGP-propagated observations per cell (a view)."""
+        return np.moveaxis(self._hits_p, -1, 0)
+
+    # ------------------------------------------------------------------------------------------ grid
+    def set_grid(self, grid: OccupancyGrid) -> None:
+        """Adopt a (new) SLAM grid, moving the layers into its frame."""
+        old = self.grid
+        c = len(self.classes)
+        shape = (grid.height, grid.width, c)
+        if old is None:
+            self._lo = np.full(shape, self.l0, np.float32)
+            self._hits = np.zeros(shape, np.int32)
+            self._hits_p = np.zeros(shape, np.int32)
+        elif (old.origin_xy_yaw, old.resolution_m, old.data.shape) != (grid.origin_xy_yaw, grid.resolution_m, grid.data.shape):
+
+            def move(a: np.ndarray, fill: float) -> np.ndarray:
+                return np.ascontiguousarray(np.moveaxis(self._moved(np.moveaxis(a, -1, 0), old, grid, fill), 0, -1))
+
+            self._lo = move(self._lo, self.l0)
+            self._hits = move(self._hits, 0)
+            self._hits_p = move(self._hits_p, 0)
+        self.grid = grid
+        self.geo = geometric_classes(grid, self.cfg.near_m)
+
+    @staticmethod
+    def _moved(layers: np.ndarray, old: OccupancyGrid, new: OccupancyGrid, fill: float) -> np.ndarray:
+        out = np.full((layers.shape[0], new.height, new.width), fill, layers.dtype)
+        if old.resolution_m == new.resolution_m:
+            dc = round((old.origin_xy_yaw[0] - new.origin_xy_yaw[0]) / new.resolution_m)
+            dr = round((old.origin_xy_yaw[1] - new.origin_xy_yaw[1]) / new.resolution_m)
+            r0, c0 = max(0, dr), max(0, dc)
+            r1, c1 = min(new.height, dr + old.height), min(new.width, dc + old.width)
+            if r1 > r0 and c1 > c0:
+                out[:, r0:r1, c0:c1] = layers[:, r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            return out
+        # Another resolution: every new cell takes the old cell under its centre; then, where old
+        # cells fall into a coarser new cell, the largest of them (an object seen in any of the
+        # finer cells stays), or their sum for counts.
+        rr, cc = np.mgrid[0 : new.height, 0 : new.width]
+        nx0, ny0 = new.origin_xy_yaw[0], new.origin_xy_yaw[1]
+        ox0, oy0 = old.origin_xy_yaw[0], old.origin_xy_yaw[1]
+        oc = np.floor((nx0 + (cc + 0.5) * new.resolution_m - ox0) / old.resolution_m).astype(int)
+        orr = np.floor((ny0 + (rr + 0.5) * new.resolution_m - oy0) / old.resolution_m).astype(int)
+        ok = (oc >= 0) & (oc < old.width) & (orr >= 0) & (orr < old.height)
+        out[:, ok] = layers[:, orr[ok], oc[ok]]
+        if new.resolution_m > old.resolution_m:
+            r2, c2 = np.mgrid[0 : old.height, 0 : old.width]
+            nc = np.floor((ox0 + (c2 + 0.5) * old.resolution_m - nx0) / new.resolution_m).astype(int)
+            nr = np.floor((oy0 + (r2 + 0.5) * old.resolution_m - ny0) / new.resolution_m).astype(int)
+            inside = (nc >= 0) & (nc < new.width) & (nr >= 0) & (nr < new.height)
+            for k in range(layers.shape[0]):
+                if np.issubdtype(layers.dtype, np.integer):
+                    acc = np.zeros((new.height, new.width), layers.dtype)
+                    np.add.at(acc, (nr[inside], nc[inside]), layers[k][inside])
+                    out[k] = acc
+                else:
+                    top = np.full((new.height, new.width), -np.inf, layers.dtype)
+                    np.maximum.at(top, (nr[inside], nc[inside]), layers[k][inside])
+                    out[k] = np.where(np.isfinite(top), top, out[k])
+        return out
+
+    # ------------------------------------------------------------------------------------------ update
+    def update(self, hits: list[Hit], visible: tuple[NDArray[np.int64], NDArray[np.int64]] | None) -> None:
+        """One frame: raise the hit cells of their class, lower the visible cells of each class that got no hit."""
+        if self.grid is None or self.geo is None:
+            raise RuntimeError("SemanticFusion.update before set_grid")
+        self.frames += 1
+        w = self.grid.width
+        hit_sets: list[set[int]] = [set() for _ in self.classes]
+        for h in hits:
+            if 0 <= h.row < self.grid.height and 0 <= h.col < w:
+                lin = h.row * w + h.col
+                if lin not in hit_sets[h.label]:
+                    hit_sets[h.label].add(lin)
+                    (self._hits_p if h.propagated else self._hits)[h.row, h.col, h.label] += 1
+        flat = self._lo.reshape(-1, len(self.classes))
+        geo = self.geo.reshape(-1)
+        hit_idx = [np.fromiter(cells, np.int64, len(cells)) for cells in hit_sets]
+        saved = [flat[idx, k] for k, idx in enumerate(hit_idx)]
+        if visible is not None and visible[0].size:
+            # Misses for every class over the whole view in one gather/scatter ...
+            vis = visible[0] * w + visible[1]
+            flat[vis] = np.clip(flat[vis] + self.l_miss[geo[vis]][:, None], self.lo, self.hi)
+        for k, idx in enumerate(hit_idx):
+            if idx.size:  # ... then the hit cells get their pre-miss value back plus the hit update.
+                flat[idx, k] = np.clip(saved[k] + self.l_hit[geo[idx]], self.lo, self.hi)
+
+    # ------------------------------------------------------------------------------------------ results
+    def probabilities(self) -> NDArray[np.float32]:
+        """``(C, H, W)`` P(L) per class and cell."""
+        return np.ascontiguousarray((1.0 / (1.0 + np.exp(-self.logodds))).astype(np.float32))
+
+    def labelled(self) -> NDArray[np.bool_]:
+        """``(C, H, W)``: cells whose P(L) ends above the threshold."""
+        return self.probabilities() > self.cfg.threshold

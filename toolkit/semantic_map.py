@@ -1,0 +1,135 @@
+"""From labelled cells to a semantic map: per class, morphological closing, connected components,
+dropping small regions, bounding rectangles (the paper's section 4.3); and its description file.
+
+Cell coordinates follow the occupancy grid's data: ``x`` is the column, ``y`` the row, with row 0
+at the map origin (the lower edge in the world, as ``nav_msgs/OccupancyGrid`` stores it); a
+rectangle ``(x, y, w, h)`` covers columns ``x .. x+w-1`` and rows ``y .. y+h-1``. World rectangles are
+in metres in the map frame.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from toolkit.config import PostprocessConfig
+from toolkit.records import OccupancyGrid
+
+__all__ = ["MapObject", "SemanticMap", "extract_objects"]
+
+
+@dataclass(frozen=True)
+class MapObject:
+    """One object of the semantic map."""
+
+    id: int
+    label: str
+    x: int
+    y: int
+    w: int
+    h: int
+    world_rect: tuple[float, float, float, float]
+    probability: float
+    cells: int
+    evidence: int
+    evidence_propagated: int
+
+    @property
+    def centre_m(self) -> tuple[float, float]:
+        x0, y0, x1, y1 = self.world_rect
+        return ((x0 + x1) / 2, (y0 + y1) / 2)
+
+
+@dataclass(frozen=True)
+class SemanticMap:
+    """The objects, with the grid geometry they are expressed in."""
+
+    objects: tuple[MapObject, ...]
+    resolution_m: float
+    origin_xy_yaw: tuple[float, float, float]
+    width: int
+    height: int
+
+    def description(self) -> str:
+        """The paper's description file: resolution and origin, then ``id label x y w h`` per object."""
+        ox, oy, oyaw = self.origin_xy_yaw
+        lines = [
+            "# semmap semantic map: x y w h in grid cells (x = column, y = row from the map origin)",
+            f"resolution {self.resolution_m:.6g}",
+            f"origin {ox:.6g} {oy:.6g} {oyaw:.6g}",
+            f"size {self.width} {self.height}",
+            "# id label x y w h",
+        ]
+        lines += [f"{o.id} {o.label} {o.x} {o.y} {o.w} {o.h}" for o in self.objects]
+        return "\n".join(lines) + "\n"
+
+    def as_json(self) -> str:
+        """The same with world coordinates, probabilities and evidence counts."""
+        return json.dumps(
+            {
+                "resolution_m": self.resolution_m,
+                "origin": list(self.origin_xy_yaw),
+                "size": [self.width, self.height],
+                "objects": [
+                    {
+                        "id": o.id,
+                        "label": o.label,
+                        "cell_rect": [o.x, o.y, o.w, o.h],
+                        "world_rect_m": [round(v, 4) for v in o.world_rect],
+                        "centre_m": [round(v, 4) for v in o.centre_m],
+                        "probability": round(o.probability, 4),
+                        "cells": o.cells,
+                        "evidence_detected": o.evidence,
+                        "evidence_propagated": o.evidence_propagated,
+                    }
+                    for o in self.objects
+                ],
+            },
+            indent=1,
+        )
+
+    def query(self, label: str) -> list[MapObject]:
+        """The objects of one label."""
+        return [o for o in self.objects if o.label == label]
+
+
+def extract_objects(
+    labelled: NDArray[np.bool_],
+    probabilities: NDArray[np.float32],
+    grid: OccupancyGrid,
+    classes: tuple[str, ...],
+    cfg: PostprocessConfig | None = None,
+    hits: NDArray[np.int32] | None = None,
+    hits_propagated: NDArray[np.int32] | None = None,
+) -> SemanticMap:
+    """Rectangles of the labelled regions of every class (``labelled`` and ``probabilities`` are ``(C, H, W)``)."""
+    cfg = cfg or PostprocessConfig()
+    k = np.ones((cfg.closing_kernel_cells, cfg.closing_kernel_cells), np.uint8)
+    res = grid.resolution_m
+    ox, oy, _ = grid.origin_xy_yaw
+    objects: list[MapObject] = []
+    for c, name in enumerate(classes):
+        mask = labelled[c].astype(np.uint8)
+        if not mask.any():
+            continue
+        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k) if cfg.closing_kernel_cells > 1 else mask
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=cfg.connectivity)
+        for j in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[j])
+            if area < cfg.min_area_cells:
+                continue
+            region = lab == j
+            prob = (
+                float(probabilities[c][region & (mask > 0)].mean())
+                if (region & (mask > 0)).any()
+                else float(probabilities[c][region].mean())
+            )
+            ev = int(hits[c][region].sum()) if hits is not None else 0
+            evp = int(hits_propagated[c][region].sum()) if hits_propagated is not None else 0
+            rect = (ox + x * res, oy + y * res, ox + (x + w) * res, oy + (y + h) * res)
+            objects.append(MapObject(len(objects) + 1, name, x, y, w, h, rect, prob, int(area), ev, evp))
+    return SemanticMap(tuple(objects), res, grid.origin_xy_yaw, grid.width, grid.height)
