@@ -1,0 +1,385 @@
+"""The replay loop: a logged session through repair, detection, MGP, localisation and Bayes fusion into
+a post-processed semantic map, with its pictures, description files and (given the truth) its scores.
+
+Per synchronised frame (``toolkit.session.sync.FrameIterator``: color, registered depth, pose from
+TF, latest ``/map``): repair the depth; detect every ``detect_every`` frames; carry boxes forward with
+MGP; localise each box (centroid of its valid 3-D points), move the point to the map and to a cell;
+update the per-class fusion layers with the hits and with misses over the camera's visible cells.
+At the end the layers are thresholded and turned into rectangles.
+
+The detector is any callable ``images -> list[Detections]``: the Light_L model
+(:class:`toolkit.detector.Detector`) or, for a simulated session, :class:`TruthDetector`, which
+returns the ground-truth boxes (an oracle that isolates the mapping stages from detection errors).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolkit import __version__
+from toolkit.config import PipelineConfig, config_hash, config_to_dict
+from toolkit.errors import SyncError, UsageError
+from toolkit.files import atomic_output, atomic_write_text
+from toolkit.fusion import Hit, SemanticFusion, visible_cells
+from toolkit.localise import localise, to_cell, to_map
+from toolkit.mgp import Propagator
+from toolkit.records import Detections, Frame, OccupancyGrid
+from toolkit.repair import repair_depth
+from toolkit.semantic_map import SemanticMap, extract_objects
+from toolkit.session.reader import open_session
+from toolkit.session.sync import FrameIterator
+
+__all__ = ["ReplayResult", "TruthDetector", "evaluate_map", "replay"]
+
+DetectFn = Callable[[list[np.ndarray]], list[Detections]]
+
+
+class TruthDetector:
+    """Ground-truth boxes of a simulated session as detections (score 1), keyed by the color stamp."""
+
+    def __init__(self, truth: dict[str, Any], min_visible: float = 0.3, min_pixels: int = 150) -> None:
+        self.classes = tuple(truth["classes"])
+        self._by_stamp = {f["stamp_ns"]: f for f in truth["frames"]}
+        self.min_visible, self.min_pixels = min_visible, min_pixels
+        self.stamp: int | None = None
+
+    def __call__(self, images: list[np.ndarray]) -> list[Detections]:
+        fr = self._by_stamp.get(self.stamp or -1)
+        if fr is None:
+            return [Detections.empty(self.classes) for _ in images]
+        objs = [o for o in fr["objects"] if o["visible_fraction"] >= self.min_visible and o["pixels"] >= self.min_pixels]
+        boxes = np.array([o["box"] for o in objs], np.float32).reshape(-1, 4)
+        labels = np.array([self.classes.index(o["label"]) for o in objs], np.int64)
+        return [Detections(boxes, labels, np.ones(len(objs), np.float32), np.zeros(len(objs), bool), self.classes)]
+
+
+@dataclass
+class ReplayResult:
+    """What a replay produced."""
+
+    out: Path
+    semantic_map: SemanticMap
+    frames: int
+    used: int
+    seconds: float
+    timings_ms: dict[str, float]
+    evaluation: dict[str, Any] | None = None
+    files: list[str] = field(default_factory=list)
+
+
+def _heading_and_hfov(frame: Frame) -> tuple[tuple[float, float], float, float]:
+    assert frame.T_map_cam is not None
+    z = frame.T_map_cam[:3, 2]
+    heading = math.atan2(z[1], z[0])
+    w = frame.color.shape[1]
+    hfov = 2 * math.atan(w / (2 * frame.K[0, 0]))
+    return (float(frame.T_map_cam[0, 3]), float(frame.T_map_cam[1, 3])), heading, hfov
+
+
+def replay(
+    session: str | Path,
+    out: str | Path,
+    cfg: PipelineConfig,
+    detector: DetectFn,
+    classes: tuple[str, ...],
+    truth: dict[str, Any] | None = None,
+    mgp: bool = True,
+    limit: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> ReplayResult:
+    """Replay ``session`` into ``out`` (created). See the module doc for the stages.
+
+    Raises:
+        SyncError: the session has no usable frame (no color/depth pair with a pose and a map).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings = dict.fromkeys(("read", "repair", "detect", "mgp", "localise", "fusion"), 0.0)
+    fusion = SemanticFusion(classes, cfg.fusion)
+    prop = Propagator(cfg.mgp) if mgp and cfg.mgp.enabled else None
+    frames = used = 0
+    grid: OccupancyGrid | None = None
+    frame_eval: list[dict[str, Any]] = []
+    with open_session(session) as s, atomic_output(out / "detections.jsonl") as tmp_jsonl, tmp_jsonl.open("w") as jl:
+        it = FrameIterator(s, cfg, require_pose=True, limit=limit)
+        total = limit or 0
+        t_read = time.perf_counter()
+        for frame in it:
+            timings["read"] += time.perf_counter() - t_read
+            frames += 1
+            if frame.T_map_cam is None or frame.grid is None:
+                t_read = time.perf_counter()
+                continue
+            used += 1
+            t = time.perf_counter()
+            depth = repair_depth(frame.depth_m, cfg.repair).depth if cfg.repair.enabled else frame.depth_m
+            timings["repair"] += time.perf_counter() - t
+            t = time.perf_counter()
+            if isinstance(detector, TruthDetector):
+                detector.stamp = frame.stamp_ns
+            fresh = detector([frame.color])[0] if (frame.index % cfg.detector.detect_every == 0) else Detections.empty(classes)
+            timings["detect"] += time.perf_counter() - t
+            t = time.perf_counter()
+            boxes = prop.step(frame.color, fresh) if prop is not None else fresh
+            timings["mgp"] += time.perf_counter() - t
+            t = time.perf_counter()
+            if grid is None or frame.grid is not grid:
+                grid = frame.grid
+                fusion.set_grid(grid)
+            hits = []
+            records = []
+            for b, lab, sc, pr in zip(boxes.boxes_xyxy, boxes.labels, boxes.scores, boxes.propagated, strict=True):
+                p_cam = localise(depth, frame.K, b)
+                rec: dict[str, Any] = {
+                    "box": [round(float(v), 1) for v in b],
+                    "label": classes[int(lab)],
+                    "score": round(float(sc), 4),
+                    "propagated": bool(pr),
+                }
+                if p_cam is not None and p_cam[2] <= cfg.fusion.max_range_m:
+                    p_map = to_map(p_cam, frame.T_map_cam)
+                    cell = to_cell(p_map, grid)
+                    rec.update(
+                        point_cam=[round(float(v), 4) for v in p_cam],
+                        point_map=[round(float(v), 4) for v in p_map],
+                        cell=list(cell) if cell else None,
+                    )
+                    if cell is not None:
+                        hits.append(Hit(int(lab), cell[0], cell[1], bool(pr)))
+                records.append(rec)
+            timings["localise"] += time.perf_counter() - t
+            t = time.perf_counter()
+            xy, heading, hfov = _heading_and_hfov(frame)
+            fusion.update(hits, visible_cells(grid, xy, heading, hfov, cfg.fusion.max_range_m))
+            timings["fusion"] += time.perf_counter() - t
+            jl.write(json.dumps({"index": frame.index, "stamp_ns": frame.stamp_ns, "boxes": records}) + "\n")
+            if truth is not None:
+                frame_eval.append({"stamp_ns": frame.stamp_ns, "fresh": fresh, "merged": boxes})
+            if progress is not None:
+                progress(frames, total)
+            t_read = time.perf_counter()
+        stats = it.stats
+    if used == 0:
+        raise SyncError(
+            f"{session}: no usable frame (color+depth pair with a pose and a /map); read {frames}, dropped {dict(stats.dropped)}"
+        )
+    assert grid is not None
+    smap = extract_objects(
+        fusion.labelled(), fusion.probabilities(), grid, classes, cfg.postprocess, fusion.hits, fusion.hits_propagated
+    )
+    files = _write_outputs(out, smap, fusion, grid, classes)
+    seconds = time.perf_counter() - t_start
+    evaluation = None
+    if truth is not None:
+        evaluation = evaluate_map(smap, truth, frame_eval)
+        atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
+        files.append("evaluation.json")
+    run = {
+        "semmap": __version__,
+        "session": str(session),
+        "config": config_to_dict(cfg),
+        "config_hash": config_hash(cfg),
+        "frames_read": frames,
+        "frames_used": used,
+        "dropped": dict(stats.dropped),
+        "seconds": round(seconds, 3),
+        "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
+        "mgp": asdict(cfg.mgp) if prop is not None else None,
+        "mgp_stats": prop.stats if prop is not None else None,
+        "objects": len(smap.objects),
+    }
+    atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str) + "\n")
+    files += ["run.json", "detections.jsonl"]
+    return ReplayResult(out, smap, frames, used, seconds, run["timings_ms_per_frame"], evaluation, files)
+
+
+def _write_outputs(
+    out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: OccupancyGrid, classes: tuple[str, ...]
+) -> list[str]:
+    import cv2
+
+    atomic_write_text(out / "semantic_map.txt", smap.description())
+    atomic_write_text(out / "semantic_map.json", smap.as_json() + "\n")
+    # map_server format: PGM rows top-down (the grid's last row first), 254 free, 0 occupied, 205 unknown.
+    pgm = np.where(grid.data < 0, 205, np.where(grid.data >= 65, 0, 254)).astype(np.uint8)[::-1]
+    ok, buf = cv2.imencode(".pgm", pgm)
+    if not ok:
+        raise UsageError("cannot encode map.pgm")
+    with atomic_output(out / "map.pgm") as tmp:
+        tmp.write_bytes(buf.tobytes())
+    ox, oy, oyaw = grid.origin_xy_yaw
+    atomic_write_text(
+        out / "map.yaml",
+        f"image: map.pgm\nresolution: {grid.resolution_m}\norigin: [{ox}, {oy}, {oyaw}]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
+    )
+    with atomic_output(out / "layers.npz") as tmp, tmp.open("wb") as f:
+        np.savez_compressed(
+            f,
+            probabilities=fusion.probabilities(),
+            classes=np.array(classes),
+            resolution=grid.resolution_m,
+            origin=np.array(grid.origin_xy_yaw),
+        )
+    _draw(out, smap, fusion, grid, classes)
+    return [
+        "semantic_map.txt",
+        "semantic_map.json",
+        "map.pgm",
+        "map.yaml",
+        "layers.npz",
+        "semantic_map.png",
+        "semantic_map_raw.png",
+    ]
+
+
+def _draw(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: OccupancyGrid, classes: tuple[str, ...]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch, Rectangle
+
+    palette = plt.get_cmap("tab10")
+    ox, oy, _ = grid.origin_xy_yaw
+    extent = (ox, ox + grid.width * grid.resolution_m, oy, oy + grid.height * grid.resolution_m)
+    shade = np.where(grid.data < 0, 0.7, np.where(grid.data >= 65, 0.0, 1.0))
+    lab = fusion.labelled()
+    for name, with_rects in (("semantic_map_raw.png", False), ("semantic_map.png", True)):
+        fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8))
+        ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest")
+        if with_rects:
+            for o in smap.objects:
+                c = palette(classes.index(o.label) % 10)
+                x0, y0, x1, y1 = o.world_rect
+                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fc=(*c[:3], 0.45), ec=c, lw=2))
+                ax.text(x0, y1, str(o.id), fontsize=7, color="black", va="bottom")
+        else:
+            rgba = np.zeros((*grid.data.shape, 4))
+            for k in range(len(classes)):
+                rgba[lab[k]] = (*palette(k % 10)[:3], 1.0)
+            ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest")
+        ax.legend(
+            handles=[Patch(color=palette(k % 10), label=c) for k, c in enumerate(classes)],
+            loc="upper left",
+            bbox_to_anchor=(1, 1),
+            fontsize=8,
+        )
+        ax.set_title("semantic map" if with_rects else "labelled cells before post-processing")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        fig.tight_layout()
+        with atomic_output(out / name) as tmp:
+            fig.savefig(tmp, dpi=90, format="png")
+        plt.close(fig)
+
+
+def _rect_distance(rect: tuple[float, float, float, float], p: tuple[float, float]) -> float:
+    x0, y0, x1, y1 = rect
+    dx = max(x0 - p[0], 0.0, p[0] - x1)
+    dy = max(y0 - p[1], 0.0, p[1] - y1)
+    return math.hypot(dx, dy)
+
+
+def evaluate_map(
+    smap: SemanticMap, truth: dict[str, Any], frame_eval: list[dict[str, Any]] | None = None, radius_m: float = 0.5
+) -> dict[str, Any]:
+    """Object-level precision/recall/F1 per class and position error; frame-level detection recall and
+    precision with and without MGP.
+
+    Matching rule: a map object matches a true object of the same class whose footprint centre lies
+    within ``radius_m`` of the object's rectangle; pairs are taken greedily by that distance, one to
+    one. Only true objects the camera saw (in at least one frame's truth) count. Position error is the
+    distance from the rectangle's centre to the true centre, over matched pairs.
+    """
+    seen_ids = {o["id"] for f in truth["frames"] for o in f["objects"] if o["visible_fraction"] >= 0.3 and o["pixels"] >= 150}
+    gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
+    classes = list(truth["classes"])
+    per: dict[str, Any] = {}
+    errors = []
+    for c in classes:
+        g = [o for o in gts if o["label"] == c]
+        m = [o for o in smap.objects if o.label == c]
+        pairs = sorted(
+            ((_rect_distance(mo.world_rect, tuple(go["centre"][:2])), i, j) for i, mo in enumerate(m) for j, go in enumerate(g)),
+        )
+        used_m: set[int] = set()
+        used_g: set[int] = set()
+        for d, i, j in pairs:
+            if d > radius_m or i in used_m or j in used_g:
+                continue
+            used_m.add(i)
+            used_g.add(j)
+            cx, cy = m[i].centre_m
+            errors.append(math.hypot(cx - g[j]["centre"][0], cy - g[j]["centre"][1]))
+        tp = len(used_m)
+        prec = tp / len(m) if m else (1.0 if not g else 0.0)
+        rec = tp / len(g) if g else (1.0 if not m else 0.0)
+        f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+        per[c] = {"true_objects": len(g), "map_objects": len(m), "matched": tp, "precision": prec, "recall": rec, "f1": f1}
+    present = [v for v in per.values() if v["true_objects"] or v["map_objects"]]
+    result: dict[str, Any] = {
+        "rule": f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw",
+        "per_class": per,
+        "mean_f1": float(np.mean([v["f1"] for v in present])) if present else 0.0,
+        "mean_position_error_m": float(np.mean(errors)) if errors else None,
+    }
+    if frame_eval:
+        result["frames"] = _frame_scores(truth, frame_eval)
+    return result
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    x0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    ua = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    ub = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / np.maximum(ua[:, None] + ub[None, :] - inter, 1e-9)
+
+
+def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> dict[str, Any]:
+    """Detection recall/precision per frame (IoU >= 0.5, same class) for fresh boxes and after MGP."""
+    by = {f["stamp_ns"]: f for f in truth["frames"]}
+    classes = list(truth["classes"])
+    out = {}
+    for key in ("fresh", "merged"):
+        tp = fp = fn = 0
+        for fe in frame_eval:
+            fr = by.get(fe["stamp_ns"])
+            if fr is None:
+                continue
+            gt = [o for o in fr["objects"] if o["visible_fraction"] >= 0.3 and o["pixels"] >= 150]
+            gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
+            gl = np.array([classes.index(o["label"]) for o in gt], int)
+            d: Detections = fe[key]
+            ious = _iou(d.boxes_xyxy.astype(np.float64), gb)
+            used = np.zeros(len(gb), bool)
+            for k in np.argsort(-d.scores, kind="stable"):
+                cand = np.where((gl == d.labels[k]) & ~used, ious[k], 0.0) if len(gb) else np.zeros(0)
+                if cand.size and cand.max() >= 0.5:
+                    used[int(np.argmax(cand))] = True
+                    tp += 1
+                else:
+                    fp += 1
+            fn += int((~used).sum())
+        out["without_mgp" if key == "fresh" else "with_mgp"] = {
+            "recall": tp / (tp + fn) if tp + fn else 0.0,
+            "precision": tp / (tp + fp) if tp + fp else 0.0,
+            "tp": tp,
+            "fp": fp,
+            "fn": fn,
+        }
+    return out

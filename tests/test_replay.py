@@ -1,0 +1,104 @@
+"""The replay loop on a simulated session with the ground-truth oracle as detector: every output is
+written and the map finds what the camera saw."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay.run import TruthDetector, evaluate_map, replay
+from toolkit.config import PipelineConfig
+from toolkit.semantic_map import MapObject, SemanticMap
+from toolkit.sim.session import KinectRig, SimSpec, simulate_session, truth_path
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("replay")
+    spec = SimSpec(world="apartment", frames=150, seed=1, color_encoding="jpeg", rig=KinectRig(color_size=(320, 180)))
+    return simulate_session(root / "s.bag", "ros1", spec).session
+
+
+def test_replay_with_the_oracle_writes_every_output_and_finds_objects(sim: Path, tmp_path: Path) -> None:
+    truth = json.loads(truth_path(sim).read_text())
+    res = replay(sim, tmp_path / "run", PipelineConfig(), TruthDetector(truth), tuple(truth["classes"]), truth=truth)
+    out = tmp_path / "run"
+    for name in (
+        "semantic_map.png",
+        "semantic_map_raw.png",
+        "semantic_map.txt",
+        "semantic_map.json",
+        "map.pgm",
+        "map.yaml",
+        "layers.npz",
+        "detections.jsonl",
+        "run.json",
+        "evaluation.json",
+    ):
+        assert (out / name).exists(), name
+    assert res.used == res.frames == 150
+    lines = (out / "semantic_map.txt").read_text().splitlines()
+    assert lines[1] == "resolution 0.05"
+    objs = [ln.split() for ln in lines if ln and not ln.startswith("#") and ln.split()[0].isdigit()]
+    assert len(objs) == len(res.semantic_map.objects) >= 1
+    ev = res.evaluation
+    assert ev is not None
+    matched = sum(v["matched"] for v in ev["per_class"].values())
+    assert matched >= 1
+    assert ev["mean_position_error_m"] < 0.6
+    frames = ev["frames"]
+    assert frames["without_mgp"]["recall"] == pytest.approx(1.0)  # the oracle misses nothing
+    assert frames["with_mgp"]["tp"] >= frames["without_mgp"]["tp"]
+    det = [json.loads(ln) for ln in (out / "detections.jsonl").read_text().splitlines()]
+    assert len(det) == 150
+    with_cells = [b for d in det for b in d["boxes"] if b.get("cell")]
+    assert with_cells and all(len(b["point_map"]) == 3 for b in with_cells)
+    layers = np.load(out / "layers.npz")
+    assert layers["probabilities"].shape[0] == len(truth["classes"])
+    run = json.loads((out / "run.json").read_text())
+    assert (
+        run["frames_used"] == 150
+        and run["config_hash"]
+        and set(run["timings_ms_per_frame"]) >= {"repair", "detect", "mgp", "fusion"}
+    )
+
+
+def test_evaluation_matching_rule() -> None:
+    truth = {
+        "classes": ["sofa", "chair"],
+        "frames": [
+            {"objects": [{"id": 1, "visible_fraction": 1.0, "pixels": 999}, {"id": 2, "visible_fraction": 1.0, "pixels": 999}]}
+        ],
+        "world": {
+            "objects": [
+                {"id": 1, "label": "sofa", "centre": [1.0, 1.0, 0.4]},
+                {"id": 2, "label": "chair", "centre": [3.0, 1.0, 0.4]},
+                {"id": 3, "label": "chair", "centre": [9.0, 9.0, 0.4]},  # never seen: does not count
+            ]
+        },
+    }
+
+    def obj(i: int, label: str, rect: tuple[float, float, float, float]) -> MapObject:
+        return MapObject(i, label, 0, 0, 1, 1, rect, 0.9, 1, 1, 0)
+
+    smap = SemanticMap(
+        (obj(1, "sofa", (1.2, 0.8, 1.6, 1.2)), obj(2, "chair", (4.0, 1.0, 4.2, 1.2)), obj(3, "sofa", (7.0, 7.0, 7.5, 7.5))),
+        0.05,
+        (0, 0, 0),
+        10,
+        10,
+    )
+    ev = evaluate_map(smap, truth)
+    assert ev["per_class"]["sofa"] == {
+        "true_objects": 1,
+        "map_objects": 2,
+        "matched": 1,
+        "precision": 0.5,
+        "recall": 1.0,
+        "f1": pytest.approx(2 / 3),
+    }
+    assert ev["per_class"]["chair"]["matched"] == 0  # 1.0 m away: beyond 0.5 m
+    assert ev["mean_position_error_m"] == pytest.approx(0.4)
