@@ -4,31 +4,105 @@ from __future__ import annotations
 
 import click
 
-from toolkit.cli.core import config_option, not_built
-from toolkit.cli.main import CONTEXT, PLANNED
+from toolkit.cli.core import config_option
+from toolkit.cli.main import CONTEXT
 from toolkit.config import load_config
 
 
-@click.command("replay", context_settings=PLANNED)
-def replay() -> None:
-    """Replay a session through repair, detection, MGP, fusion into a semantic map (not built yet).
+@click.command("replay", context_settings=CONTEXT)
+@click.argument("session", type=click.Path(exists=True))
+@config_option
+@click.option(
+    "--out", "out_dir", default=None, type=click.Path(file_okay=False), help="Run folder (default: runs/replay/<session name>)."
+)
+@click.option(
+    "--weights",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Detector checkpoint (default: config, then the bundled model).",
+)
+@click.option(
+    "--detector",
+    "detector_kind",
+    type=click.Choice(["model", "truth"]),
+    default="model",
+    show_default=True,
+    help="'truth' uses a simulated session's ground-truth boxes (an oracle that isolates the mapping stages).",
+)
+@click.option(
+    "--truth",
+    "truth_file",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Ground truth (default: <SESSION>.truth.json when present).",
+)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Override detector.device.")
+@click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
+@click.option("--no-mgp", is_flag=True, help="Do not propagate boxes between frames.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames.")
+def replay(
+    session: str,
+    config_path: str | None,
+    out_dir: str | None,
+    weights: str | None,
+    detector_kind: str,
+    truth_file: str | None,
+    device: str | None,
+    detect_every: int | None,
+    no_mgp: bool,
+    limit: int | None,
+) -> None:
+    """Replay a session through repair, detection, MGP, localisation and Bayes fusion into a semantic map.
+
+    Writes semantic_map.png / semantic_map_raw.png, semantic_map.txt (id label x y w h in cells) and
+    .json, map.pgm + map.yaml, layers.npz, detections.jsonl, run.json, and evaluation.json when the
+    truth is known.
 
     \b
-    Example (once built):
+    Examples:
       semmap replay run.bag --out runs/replay/lab --detect-every 3
+      semmap replay sim.bag --detector truth
     """
-    not_built("replay", "replay issue")
+    from replay.cli_run import run_replay
+
+    run_replay(
+        session, load_config(config_path), out_dir, weights, detector_kind, truth_file, device, detect_every, no_mgp, limit
+    )
 
 
-@click.command("query", context_settings=PLANNED)
-def query() -> None:
-    """Map positions of every object of a label in a replay run (not built yet).
+@click.command("query", context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("label")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def query(run_dir: str, label: str, as_json: bool) -> None:
+    """Map positions (metres) of every object of LABEL in a replay run.
 
     \b
-    Example (once built):
+    Example:
       semmap query runs/replay/lab sofa
     """
-    not_built("query", "replay issue")
+    import json
+    from pathlib import Path
+
+    from toolkit.errors import UsageError
+
+    f = Path(run_dir) / "semantic_map.json"
+    if not f.exists():
+        raise UsageError(f"{run_dir}: no semantic_map.json (not a replay run folder)")
+    data = json.loads(f.read_text())
+    objs = [o for o in data["objects"] if o["label"] == label]
+    if as_json:
+        click.echo(json.dumps(objs, indent=1))
+        return
+    if not objs:
+        labels = sorted({o["label"] for o in data["objects"]})
+        click.echo(f"no {label} in {run_dir} (labels present: {', '.join(labels) or 'none'})")
+        return
+    for o in objs:
+        (cx, cy), (x0, y0, x1, y1) = o["centre_m"], o["world_rect_m"]
+        click.echo(
+            f"{o['id']:3d} {label}: centre ({cx:.2f}, {cy:.2f}) m, rectangle x {x0:.2f}..{x1:.2f} y {y0:.2f}..{y1:.2f} m, P {o['probability']:.2f}"
+        )
 
 
 @click.command("demo", context_settings=CONTEXT)
@@ -59,4 +133,17 @@ def demo(out_dir: str, config_path: str | None, frames: int) -> None:
     click.echo(f"frames read:     {result.frames} synchronised color+depth frames with a pose (dropped: {dropped})")
     click.echo(f"session report:  {result.inspect_json} ({result.problems} problems listed)")
     click.echo(f"picture:         {result.picture}")
-    click.echo("(replay, detection and the semantic map join this demo as their issues land)")
+    if result.replay_dir is not None:
+        click.echo(f"detector:        {result.detector}")
+        click.echo(
+            f"semantic map:    {result.replay_dir / 'semantic_map.png'} (description: {result.replay_dir / 'semantic_map.txt'})"
+        )
+        ev = result.evaluation or {}
+        per = ev.get("per_class", {})
+        if isinstance(per, dict):
+            click.echo(f"  {'class':8s} {'true':>4s} {'map':>4s} {'match':>5s} {'F1':>5s}")
+            for name, v in per.items():
+                if v["true_objects"] or v["map_objects"]:
+                    click.echo(f"  {name:8s} {v['true_objects']:4d} {v['map_objects']:4d} {v['matched']:5d} {v['f1']:5.2f}")
+        err = ev.get("mean_position_error_m")
+        click.echo(f"  mean F1 {ev.get('mean_f1', 0.0):.3f}, mean position error {'-' if err is None else f'{err:.2f} m'}")

@@ -1,10 +1,11 @@
 """``semmap demo``: the main job on the embedded default input, a simulated session, as far as it is built.
 
 The input is the simulator's ``apartment`` world driven for ``frames`` frames (JPEG color, 16UC1
-depth), written once into the output folder and reused on later runs. Today the demo runs the session
-doctor on it, streams its synchronised frames and draws the session picture (a frame with its
-ground-truth boxes, its raw depth, the map with the true objects and paths). It grows into the full
-replay (repair, detection, MGP, fusion, semantic map) as those stages land.
+depth), written once into the output folder and reused on later runs. The demo runs the session
+doctor on it, draws the session picture (a frame with its ground-truth boxes, its raw depth, the map
+with the true objects and paths), and replays it into a semantic map with its evaluation. The
+detector is the bundled Light_L model when this checkout has it; until then the replay uses the
+simulator's ground-truth boxes (the oracle detector) and says so.
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ class DemoResult:
     frames: int
     dropped: dict[str, int]
     problems: int
+    replay_dir: Path | None = None
+    detector: str = ""
+    evaluation: dict[str, object] | None = None
 
 
 def run_demo(out_dir: str | Path, config: PipelineConfig | None = None, frames: int = DEMO_FRAMES) -> DemoResult:
@@ -58,4 +62,29 @@ def run_demo(out_dir: str | Path, config: PipelineConfig | None = None, frames: 
             pass
         stats = it.stats
     picture = draw_session_preview(session_path, truth_path(session_path), out / "demo_overview.png")
-    return DemoResult(session_path, generated, inspect_json, picture, stats.frames, dict(stats.dropped), len(report.problems))
+    from replay.run import TruthDetector, replay
+    from toolkit.detector import BUNDLED_WEIGHTS
+
+    truth = json.loads(truth_path(session_path).read_text())
+    if BUNDLED_WEIGHTS.exists():
+        from toolkit.detector import Detector
+
+        d = cfg.detector
+        model = Detector(None, d.device, d.score_threshold, d.runtime)
+        det, kind, classes = model, "bundled Light_L model", tuple(model.classes)
+    else:
+        oracle = TruthDetector(truth)
+        det, kind, classes = oracle, "ground-truth oracle (no bundled weights in this checkout yet)", oracle.classes
+    res = replay(session_path, out / "replay", cfg, det, classes, truth=truth)  # type: ignore[arg-type]
+    return DemoResult(
+        session_path,
+        generated,
+        inspect_json,
+        picture,
+        stats.frames,
+        dict(stats.dropped),
+        len(report.problems),
+        res.out,
+        kind,
+        res.evaluation,
+    )

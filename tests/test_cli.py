@@ -27,7 +27,7 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED = ["annotate", "replay", "query", "report"]
+PLANNED = ["annotate", "report"]
 
 
 def run(*args: str) -> object:
@@ -114,6 +114,8 @@ def test_demo_writes_picture_and_report(tmp_path: Path) -> None:
     assert "12 synchronised color+depth frames" in r.output
     assert "(simulated now;" in r.output
     assert json.loads((tmp_path / "d" / "inspect.json").read_text())["sync"]["pairs"] == 12
+    assert (tmp_path / "d" / "replay" / "semantic_map.txt").read_text().startswith("# semmap semantic map")
+    assert "detector:" in r.output and "semantic map:" in r.output
     again = run("demo", "--out", str(tmp_path / "d"), "--frames", "12")
     assert "(cached;" in again.output
 

@@ -102,3 +102,27 @@ def test_evaluation_matching_rule() -> None:
     }
     assert ev["per_class"]["chair"]["matched"] == 0  # 1.0 m away: beyond 0.5 m
     assert ev["mean_position_error_m"] == pytest.approx(0.4)
+
+
+def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+
+    run = CliRunner().invoke
+    out = tmp_path / "cli"
+    r = run(cli, ["replay", str(sim), "--detector", "truth", "--out", str(out), "--limit", "60", "--no-mgp"])
+    assert r.exit_code == 0, r.output
+    assert "replayed 60 of 60 frames" in r.output
+    data = json.loads((out / "semantic_map.json").read_text())
+    labels = {o["label"] for o in data["objects"]}
+    for label in labels:
+        q = run(cli, ["query", str(out), label, "--json"])
+        assert q.exit_code == 0
+        assert all(o["label"] == label for o in json.loads(q.output))
+    none = run(cli, ["query", str(out), "piano"])
+    assert none.exit_code == 0 and "no piano" in none.output
+    bad = run(cli, ["query", str(tmp_path), "sofa"])
+    assert bad.exit_code == 2 and "not a replay run folder" in bad.output
+    nomodel = run(cli, ["replay", str(sim), "--weights", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x")])
+    assert nomodel.exit_code == 2 and "no such checkpoint" in nomodel.output

@@ -1,0 +1,82 @@
+"""The work behind ``semmap replay`` (building the detector, the progress bar, the summary)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import click
+
+from replay.run import TruthDetector, replay
+from toolkit.config import PipelineConfig
+from toolkit.errors import UsageError
+
+__all__ = ["run_replay"]
+
+
+def run_replay(
+    session: str,
+    cfg: PipelineConfig,
+    out_dir: str | None,
+    weights: str | None,
+    detector_kind: str,
+    truth_file: str | None,
+    device: str | None,
+    detect_every: int | None,
+    no_mgp: bool,
+    limit: int | None,
+) -> None:
+    """See ``semmap replay --help``."""
+    from tqdm import tqdm
+
+    over = {k: v for k, v in {"device": device, "detect_every": detect_every}.items() if v is not None}
+    if over:
+        cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, **over))
+    src = Path(session)
+    tf = Path(truth_file) if truth_file else src.with_name(src.name.rstrip("/") + ".truth.json")
+    truth = json.loads(tf.read_text()) if tf.exists() else None
+    if detector_kind == "truth":
+        if truth is None:
+            raise UsageError(f"--detector truth needs the ground truth ({tf} is missing; pass --truth)")
+        det = TruthDetector(truth)
+        classes = det.classes
+    else:
+        from toolkit.detector import Detector
+
+        d = cfg.detector
+        model = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime)
+        det = model  # type: ignore[assignment]
+        classes = tuple(model.classes)
+        if truth is not None and list(truth["classes"]) != list(classes):
+            raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")
+    out = Path(out_dir) if out_dir else Path("runs") / "replay" / src.name.replace(".", "_")
+    bar = tqdm(desc="replay", unit="frame", total=limit, dynamic_ncols=True, leave=False)
+
+    def progress(done: int, _total: int) -> None:
+        bar.update(done - bar.n)
+
+    try:
+        res = replay(src, out, cfg, det, classes, truth=truth, mgp=not no_mgp, limit=limit, progress=progress)
+    finally:
+        bar.close()
+    fps = res.used / res.seconds if res.seconds else 0.0
+    click.echo(
+        f"replayed {res.used} of {res.frames} frames in {res.seconds:.1f} s ({fps:.1f} frames/s); {len(res.semantic_map.objects)} objects"
+    )
+    for o in res.semantic_map.objects:
+        cx, cy = o.centre_m
+        click.echo(
+            f"  {o.id:3d} {o.label:8s} cells x {o.x} y {o.y} w {o.w} h {o.h}  centre ({cx:.2f}, {cy:.2f}) m  P {o.probability:.2f}"
+        )
+    if res.evaluation is not None:
+        ev = res.evaluation
+        err = ev["mean_position_error_m"]
+        click.echo(f"evaluation: mean F1 {ev['mean_f1']:.3f}, mean position error {'-' if err is None else f'{err:.2f} m'}")
+        fr = ev.get("frames")
+        if fr:
+            a, b = fr["without_mgp"], fr["with_mgp"]
+            click.echo(
+                f"  frame recall {a['recall']:.3f} -> {b['recall']:.3f} with MGP, precision {a['precision']:.3f} -> {b['precision']:.3f}"
+            )
+    click.echo(f"wrote {out}/ ({', '.join(res.files)})")
