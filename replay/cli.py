@@ -40,6 +40,7 @@ from toolkit.config import load_config
 @click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
 @click.option("--no-mgp", is_flag=True, help="Do not propagate boxes between frames.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run in --out from its state.npz.")
 def replay(
     session: str,
     config_path: str | None,
@@ -51,12 +52,14 @@ def replay(
     detect_every: int | None,
     no_mgp: bool,
     limit: int | None,
+    resume: bool,
 ) -> None:
     """Replay a session through repair, detection, MGP, localisation and Bayes fusion into a semantic map.
 
     Writes semantic_map.png / semantic_map_raw.png, semantic_map.txt (id label x y w h in cells) and
     .json, map.pgm + map.yaml, layers.npz, detections.jsonl, run.json, and evaluation.json when the
-    truth is known.
+    truth is known. The state is saved every 100 frames; --resume continues an interrupted run and
+    ends with the same map.
 
     \b
     Examples:

@@ -26,6 +26,7 @@ def run_replay(
     detect_every: int | None,
     no_mgp: bool,
     limit: int | None,
+    resume: bool = False,
 ) -> None:
     """See ``semmap replay --help``."""
     from tqdm import tqdm
@@ -57,7 +58,7 @@ def run_replay(
         bar.update(done - bar.n)
 
     try:
-        res = replay(src, out, cfg, det, classes, truth=truth, mgp=not no_mgp, limit=limit, progress=progress)
+        res = replay(src, out, cfg, det, classes, truth=truth, mgp=not no_mgp, limit=limit, progress=progress, resume=resume)
     finally:
         bar.close()
     fps = res.used / res.seconds if res.seconds else 0.0

@@ -84,6 +84,57 @@ def _heading_and_hfov(frame: Frame) -> tuple[tuple[float, float], float, float]:
     return (float(frame.T_map_cam[0, 3]), float(frame.T_map_cam[1, 3])), heading, hfov
 
 
+STATE_FILE = "state.npz"
+PARTIAL_JSONL = "detections.jsonl.partial"
+
+
+def _dets_arrays(d: Detections, prefix: str) -> dict[str, np.ndarray]:
+    return {
+        f"{prefix}_boxes": d.boxes_xyxy,
+        f"{prefix}_labels": d.labels,
+        f"{prefix}_scores": d.scores,
+        f"{prefix}_prop": d.propagated,
+    }
+
+
+def _dets_from(st: Any, prefix: str, classes: tuple[str, ...]) -> Detections:
+    return Detections(st[f"{prefix}_boxes"], st[f"{prefix}_labels"], st[f"{prefix}_scores"], st[f"{prefix}_prop"], classes)
+
+
+def _save_state(
+    out: Path,
+    next_index: int,
+    used: int,
+    offset: int,
+    fusion: SemanticFusion,
+    prop: Propagator | None,
+    timings: dict[str, float],
+    key: str,
+) -> None:
+    g = fusion.grid
+    assert g is not None
+    arrays: dict[str, Any] = {
+        "next_index": np.int64(next_index),
+        "used": np.int64(used),
+        "jsonl_offset": np.int64(offset),
+        "key": np.array(key),
+        "timings": np.array(json.dumps(timings)),
+        "logodds": fusion._lo,
+        "hits": fusion._hits,
+        "hits_p": fusion._hits_p,
+        "fusion_frames": np.int64(fusion.frames),
+        "grid_data": g.data,
+        "grid_meta": np.array([g.resolution_m, *g.origin_xy_yaw, g.stamp_ns], np.float64),
+        "grid_frame": np.array(g.frame_id),
+    }
+    if prop is not None and prop._prev is not None and prop._boxes is not None:
+        arrays["mgp_prev"] = prop._prev
+        arrays.update(_dets_arrays(prop._boxes, "mgp"))
+        arrays["mgp_stats"] = np.array(json.dumps(prop.stats))
+    with atomic_output(out / STATE_FILE) as tmp, tmp.open("wb") as f:
+        np.savez(f, **arrays)
+
+
 def replay(
     session: str | Path,
     out: str | Path,
@@ -94,11 +145,18 @@ def replay(
     mgp: bool = True,
     limit: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 100,
 ) -> ReplayResult:
     """Replay ``session`` into ``out`` (created). See the module doc for the stages.
 
+    Every ``checkpoint_every`` frames the state (fusion layers, MGP's last frame and boxes, counters,
+    the length of ``detections.jsonl`` so far) is saved atomically to ``state.npz``; ``resume``
+    continues from it and ends with the same map as an uninterrupted run.
+
     Raises:
         SyncError: the session has no usable frame (no color/depth pair with a pose and a map).
+        UsageError: ``resume`` with a state saved by another session, config or options.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,16 +164,52 @@ def replay(
     timings = dict.fromkeys(("read", "repair", "detect", "mgp", "localise", "fusion"), 0.0)
     fusion = SemanticFusion(classes, cfg.fusion)
     prop = Propagator(cfg.mgp) if mgp and cfg.mgp.enabled else None
-    frames = used = 0
+    key = json.dumps(
+        {
+            "session": str(Path(session).resolve()),
+            "config": config_hash(cfg),
+            "classes": list(classes),
+            "mgp": prop is not None,
+            "limit": limit,
+        }
+    )
+    frames = used = start_index = 0
     grid: OccupancyGrid | None = None
-    frame_eval: list[dict[str, Any]] = []
-    with open_session(session) as s, atomic_output(out / "detections.jsonl") as tmp_jsonl, tmp_jsonl.open("w") as jl:
+    state_path = out / STATE_FILE
+    partial = out / PARTIAL_JSONL
+    if resume and state_path.exists():
+        with np.load(state_path) as st:
+            if str(st["key"]) != key:
+                raise UsageError(f"{state_path}: saved by a run of another session, config or options; start without --resume")
+            start_index, used = int(st["next_index"]), int(st["used"])
+            timings = json.loads(str(st["timings"]))
+            m = st["grid_meta"]
+            grid = OccupancyGrid(
+                st["grid_data"], float(m[0]), (float(m[1]), float(m[2]), float(m[3])), str(st["grid_frame"]), int(m[4])
+            )
+            fusion.set_grid(grid)
+            fusion._lo, fusion._hits, fusion._hits_p = st["logodds"].copy(), st["hits"].copy(), st["hits_p"].copy()
+            fusion.frames = int(st["fusion_frames"])
+            if prop is not None and "mgp_prev" in st.files:
+                prop._prev = st["mgp_prev"].copy()
+                prop._boxes = _dets_from(st, "mgp", classes)
+                prop.stats = json.loads(str(st["mgp_stats"]))
+            offset = int(st["jsonl_offset"])
+        with partial.open("r+b") as f:
+            f.truncate(offset)
+    else:
+        partial.write_bytes(b"")
+        state_path.unlink(missing_ok=True)
+    with open_session(session) as s, partial.open("a") as jl:
         it = FrameIterator(s, cfg, require_pose=True, limit=limit)
         total = limit or 0
         t_read = time.perf_counter()
         for frame in it:
-            timings["read"] += time.perf_counter() - t_read
             frames += 1
+            if frame.index < start_index:
+                t_read = time.perf_counter()
+                continue
+            timings["read"] += time.perf_counter() - t_read
             if frame.T_map_cam is None or frame.grid is None:
                 t_read = time.perf_counter()
                 continue
@@ -132,7 +226,7 @@ def replay(
             boxes = prop.step(frame.color, fresh) if prop is not None else fresh
             timings["mgp"] += time.perf_counter() - t
             t = time.perf_counter()
-            if grid is None or frame.grid is not grid:
+            if grid is None or (frame.grid is not grid and not _same_grid(frame.grid, grid)):
                 grid = frame.grid
                 fusion.set_grid(grid)
             hits = []
@@ -161,9 +255,14 @@ def replay(
             xy, heading, hfov = _heading_and_hfov(frame)
             fusion.update(hits, visible_cells(grid, xy, heading, hfov, cfg.fusion.max_range_m))
             timings["fusion"] += time.perf_counter() - t
-            jl.write(json.dumps({"index": frame.index, "stamp_ns": frame.stamp_ns, "boxes": records}) + "\n")
-            if truth is not None:
-                frame_eval.append({"stamp_ns": frame.stamp_ns, "fresh": fresh, "merged": boxes})
+            fresh_rec = [
+                {"box": [round(float(v), 1) for v in b], "label": classes[int(lab)], "score": round(float(sc), 4)}
+                for b, lab, sc in zip(fresh.boxes_xyxy, fresh.labels, fresh.scores, strict=True)
+            ]
+            jl.write(json.dumps({"index": frame.index, "stamp_ns": frame.stamp_ns, "boxes": records, "fresh": fresh_rec}) + "\n")
+            if checkpoint_every and used % checkpoint_every == 0:
+                jl.flush()
+                _save_state(out, frame.index + 1, used, partial.stat().st_size, fusion, prop, timings, key)
             if progress is not None:
                 progress(frames, total)
             t_read = time.perf_counter()
@@ -173,6 +272,7 @@ def replay(
             f"{session}: no usable frame (color+depth pair with a pose and a /map); read {frames}, dropped {dict(stats.dropped)}"
         )
     assert grid is not None
+    partial.replace(out / "detections.jsonl")
     smap = extract_objects(
         fusion.labelled(), fusion.probabilities(), grid, classes, cfg.postprocess, fusion.hits, fusion.hits_propagated
     )
@@ -180,7 +280,7 @@ def replay(
     seconds = time.perf_counter() - t_start
     evaluation = None
     if truth is not None:
-        evaluation = evaluate_map(smap, truth, frame_eval)
+        evaluation = evaluate_map(smap, truth, _frame_eval_from(out / "detections.jsonl", classes))
         atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
         files.append("evaluation.json")
     run = {
@@ -190,6 +290,7 @@ def replay(
         "config_hash": config_hash(cfg),
         "frames_read": frames,
         "frames_used": used,
+        "resumed_at_frame": start_index if resume else None,
         "dropped": dict(stats.dropped),
         "seconds": round(seconds, 3),
         "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
@@ -198,8 +299,34 @@ def replay(
         "objects": len(smap.objects),
     }
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str) + "\n")
+    state_path.unlink(missing_ok=True)
     files += ["run.json", "detections.jsonl"]
     return ReplayResult(out, smap, frames, used, seconds, run["timings_ms_per_frame"], evaluation, files)
+
+
+def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
+    return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
+
+
+def _frame_eval_from(jsonl: Path, classes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Per frame, the fresh and the merged boxes, read back from ``detections.jsonl``."""
+
+    def dets(items: list[dict[str, Any]], propagated: bool) -> Detections:
+        n = len(items)
+        return Detections(
+            np.array([i["box"] for i in items], np.float32).reshape(-1, 4),
+            np.array([classes.index(i["label"]) for i in items], np.int64),
+            np.array([i["score"] for i in items], np.float32),
+            np.array([i.get("propagated", False) for i in items], bool) if propagated else np.zeros(n, bool),
+            classes,
+        )
+
+    out = []
+    with jsonl.open() as f:
+        for line in f:
+            r = json.loads(line)
+            out.append({"stamp_ns": r["stamp_ns"], "fresh": dets(r["fresh"], False), "merged": dets(r["boxes"], True)})
+    return out
 
 
 def _write_outputs(

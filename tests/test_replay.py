@@ -3,6 +3,7 @@ written and the map finds what the camera saw."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -126,3 +127,48 @@ def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
     assert bad.exit_code == 2 and "not a replay run folder" in bad.output
     nomodel = run(cli, ["replay", str(sim), "--weights", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x")])
     assert nomodel.exit_code == 2 and "no such checkpoint" in nomodel.output
+
+
+def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path) -> None:
+    truth = json.loads(truth_path(sim).read_text())
+    classes = tuple(truth["classes"])
+    cfg = PipelineConfig()
+    full = replay(sim, tmp_path / "full", cfg, TruthDetector(truth), classes, truth=truth, limit=100, checkpoint_every=20)
+
+    class KilledError(Exception):
+        pass
+
+    def kill_at_70(done: int, _total: int) -> None:
+        if done == 70:
+            raise KilledError
+
+    with pytest.raises(KilledError):
+        replay(
+            sim,
+            tmp_path / "cut",
+            cfg,
+            TruthDetector(truth),
+            classes,
+            truth=truth,
+            limit=100,
+            checkpoint_every=20,
+            progress=kill_at_70,
+        )
+    assert (tmp_path / "cut" / "state.npz").exists()
+    assert not (tmp_path / "cut" / "semantic_map.txt").exists()
+    again = replay(
+        sim, tmp_path / "cut", cfg, TruthDetector(truth), classes, truth=truth, limit=100, checkpoint_every=20, resume=True
+    )
+    assert again.used == full.used == 100
+    for name in ("semantic_map.txt", "semantic_map.json", "detections.jsonl", "evaluation.json"):
+        assert (tmp_path / "cut" / name).read_text() == (tmp_path / "full" / name).read_text(), name
+    a, b = np.load(tmp_path / "full" / "layers.npz"), np.load(tmp_path / "cut" / "layers.npz")
+    assert np.array_equal(a["probabilities"], b["probabilities"])
+    assert not (tmp_path / "cut" / "state.npz").exists()
+    run = json.loads((tmp_path / "cut" / "run.json").read_text())
+    assert run["resumed_at_frame"] == 60
+    other = PipelineConfig(mgp=dataclasses.replace(cfg.mgp, score_decay=0.5))
+    with pytest.raises(KilledError):
+        replay(sim, tmp_path / "c2", cfg, TruthDetector(truth), classes, limit=100, checkpoint_every=20, progress=kill_at_70)
+    with pytest.raises(Exception, match="another session, config or options"):
+        replay(sim, tmp_path / "c2", other, TruthDetector(truth), classes, limit=100, checkpoint_every=20, resume=True)
