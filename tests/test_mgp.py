@@ -86,10 +86,10 @@ def test_fast_propagation_agrees_with_the_literal_algorithm_on_real_frames(reald
     b = cv2.cvtColor(cv2.imread(str(d / "2.png")), cv2.COLOR_BGR2RGB)
     boxes = [[80, 60, 260, 220], [300, 100, 460, 300], [420, 200, 600, 400], [150, 250, 330, 450]]
     dets = _dets(boxes, [0, 1, 2, 0])
-    p = Propagator(MgpConfig(max_corners_per_box=50, corner_scale=1.0))
+    p = Propagator(MgpConfig(max_corners_per_box=50, track_scale=1.0, lk_window_px=15, pyramid_levels=3))
     p.step(a, dets)
     fast = p.step(b, Detections.empty(CLASSES))
-    slow = propagate_per_box(a, b, dets, MgpConfig(max_corners_per_box=50))
+    slow = propagate_per_box(a, b, dets, MgpConfig(max_corners_per_box=50, lk_window_px=15, pyramid_levels=3))
     assert len(fast) == len(slow) >= 3
     shift_fast = fast.boxes_xyxy - np.array(boxes)[: len(fast)]
     shift_slow = slow.boxes_xyxy - np.array(boxes)[: len(slow)]
@@ -108,7 +108,13 @@ def test_fast_propagation_agrees_with_the_literal_algorithm_on_real_frames(reald
     r.step(a, dets)
     default = r.step(b, Detections.empty(CLASSES))
     assert len(default) >= 3
-    assert np.median(np.abs(default.boxes_xyxy[:, :2] - slow.boxes_xyxy[: len(default), :2])) < 2.0
+    # Each kept box lies where the literal algorithm put a box of its class (within parallax).
+    gaps = [
+        np.abs(slow.boxes_xyxy[slow.labels == lab] - b).max(1).min()
+        for b, lab in zip(default.boxes_xyxy, default.labels, strict=True)
+    ]
+    assert np.median(gaps) < 2.0
+    assert max(gaps) < 8.0
 
 
 @pytest.mark.parametrize("frames", [3])

@@ -153,11 +153,13 @@ class MgpConfig:
     enabled: bool = param(True, "propagate boxes between frames")
     direction: str = param("forward", "propagate to later frames, earlier ones, or both", choices=("forward", "backward", "both"))
     max_corners_per_box: int = param(12, "corners searched in each box (their mean flow moves it)", min=1, max=10000)
-    corner_scale: float = param(0.5, "corners are searched on the image scaled by this (1 = full resolution)", min=0.1, max=1.0)
+    track_scale: float = param(
+        0.5, "corners are found and tracked on the image scaled by this (1 = full resolution)", min=0.1, max=1.0
+    )
     quality_level: float = param(0.01, "goodFeaturesToTrack quality level", min=1e-6, max=1.0)
     min_distance_px: float = param(5.0, "minimum distance between corners, pixels", min=0.0, max=1000.0)
-    lk_window_px: int = param(15, "Lucas-Kanade window side, pixels", min=3, max=101, odd=True)
-    pyramid_levels: int = param(3, "pyramid levels above the base image", min=0, max=8)
+    lk_window_px: int = param(11, "Lucas-Kanade window side, pixels of the tracking image", min=3, max=101, odd=True)
+    pyramid_levels: int = param(2, "pyramid levels above the tracking image", min=0, max=8)
     min_tracked_fraction: float = param(0.5, "drop a box when tracked/total corners is below this", min=0.0, max=1.0)
     fb_max_px: float = param(
         1.0, "a corner counts as tracked when tracking it back lands this close (0 = LK status only)", min=0.0, max=100.0

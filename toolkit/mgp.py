@@ -8,9 +8,10 @@ box is dropped, else it moves by the mean flow of its tracked corners and carrie
 of t+1, so a missed detection is recovered and a duplicate is removed. Every box keeps a
 ``propagated`` flag.
 
-:class:`Propagator` does this at the cost the replay budget allows: corners are searched once per
-frame inside the union of the boxes, on a half-resolution image (then assigned to every box
-containing them), and all corners go
+:class:`Propagator` does this at the cost the replay budget allows: the frame is scaled by
+``track_scale`` (half resolution by default: the flow of a box is the mean of a dozen corners, and
+half resolution halves LK's pyramid work twice over); corners are searched once per frame inside
+the union of the boxes (then assigned to every box containing them), and all corners go
 through one LK call (OpenCV's Python binding does not take prebuilt pyramids, so LK builds them).
 :func:`propagate_per_box` is the literal per-box algorithm, kept for comparison.
 """
@@ -73,62 +74,59 @@ class Propagator:
     def __init__(self, cfg: MgpConfig | None = None) -> None:
         self.cfg = cfg or MgpConfig()
         self._prev: np.ndarray | None = None
+        self._full_size = (0, 0)
         self._boxes: Detections | None = None
         self.stats = {"propagated": 0, "dropped": 0, "kept_after_nms": 0}
 
-    def carry(self, gray: np.ndarray) -> Detections | None:
-        """The previous frame's boxes moved into ``gray`` (``None`` when there is no previous frame)."""
+    def carry(self, small: np.ndarray) -> Detections | None:
+        """The previous frame's boxes moved into this frame (``small``: its gray image at ``track_scale``);
+        ``None`` when there is no previous frame."""
         if self._prev is None or self._boxes is None:
             return None
         boxes = self._boxes
         if len(boxes) == 0:
             return boxes
         cfg = self.cfg
-        h, w = gray.shape
-        # Corners are searched only in the bounding rectangle of all boxes, masked to the boxes, on
-        # an image scaled by corner_scale; LK then tracks them at full resolution.
-        bx = boxes.boxes_xyxy
+        sc = cfg.track_scale
+        h, w = small.shape
+        full_w, full_h = self._full_size
+        # Corners are searched only in the bounding rectangle of all boxes, masked to the boxes, and
+        # found and tracked on the scaled image.
+        bx = boxes.boxes_xyxy * sc
         rx0, ry0 = max(0, int(bx[:, 0].min())), max(0, int(bx[:, 1].min()))
         rx1, ry1 = min(w, int(np.ceil(bx[:, 2].max()))), min(h, int(np.ceil(bx[:, 3].max())))
         if rx1 - rx0 < 3 or ry1 - ry0 < 3:
             self.stats["dropped"] += len(boxes)
             return boxes.select(np.zeros(len(boxes), bool))
-        sc = cfg.corner_scale
-        roi = self._prev[ry0:ry1, rx0:rx1]
-        if sc < 1.0:
-            roi = cv2.resize(roi, None, fx=sc, fy=sc, interpolation=cv2.INTER_AREA)
-        mh, mw = roi.shape
-        mask = np.zeros((mh, mw), np.uint8)
+        mask = np.zeros((ry1 - ry0, rx1 - rx0), np.uint8)
         for x0, y0, x1, y1 in bx:
             mask[
-                max(0, int((y0 - ry0) * sc)) : max(0, int(np.ceil((y1 - ry0) * sc))),
-                max(0, int((x0 - rx0) * sc)) : max(0, int(np.ceil((x1 - rx0) * sc))),
+                max(0, int(y0) - ry0) : max(0, int(np.ceil(y1)) - ry0), max(0, int(x0) - rx0) : max(0, int(np.ceil(x1)) - rx0)
             ] = 255
+        roi = np.ascontiguousarray(self._prev[ry0:ry1, rx0:rx1])
         n_max = cfg.max_corners_per_box * len(boxes)
-        pts = cv2.goodFeaturesToTrack(
-            np.ascontiguousarray(roi), n_max, cfg.quality_level, max(1.0, cfg.min_distance_px * sc), mask=mask, blockSize=3
-        )
+        pts = cv2.goodFeaturesToTrack(roi, n_max, cfg.quality_level, max(1.0, cfg.min_distance_px * sc), mask=mask, blockSize=3)
         if pts is None:
             self.stats["dropped"] += len(boxes)
             return boxes.select(np.zeros(len(boxes), bool))
-        p0 = (np.asarray(pts, np.float32).reshape(-1, 2) / sc + np.array([rx0, ry0], np.float32)).astype(np.float32)
+        p0 = (np.asarray(pts, np.float32).reshape(-1, 2) + np.array([rx0, ry0], np.float32)).astype(np.float32)
         win = (cfg.lk_window_px, cfg.lk_window_px)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(
-            self._prev, gray, p0, np.empty_like(p0), winSize=win, maxLevel=cfg.pyramid_levels, criteria=crit
-        )
+        lev = cfg.pyramid_levels
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, small, p0, np.empty_like(p0), winSize=win, maxLevel=lev, criteria=crit)
+        p1 = np.asarray(p1, np.float32).reshape(-1, 2)
         ok = st.reshape(-1).astype(bool) & np.isfinite(p1).all(1)
         if cfg.fb_max_px > 0:  # forward-backward check: LK's status alone accepts wrong matches
             pb, stb, _ = cv2.calcOpticalFlowPyrLK(
-                gray, self._prev, p1, np.empty_like(p1), winSize=win, maxLevel=cfg.pyramid_levels, criteria=crit
+                small, self._prev, p1, np.empty_like(p1), winSize=win, maxLevel=lev, criteria=crit
             )
-            back = np.linalg.norm(pb.reshape(-1, 2) - p0, axis=1)
+            back = np.linalg.norm(np.asarray(pb).reshape(-1, 2) - p0, axis=1) / sc
             ok &= stb.reshape(-1).astype(bool) & (back <= cfg.fb_max_px)
-        flow = (p1 - p0).reshape(-1, 2)
+        p0f, flow = p0 / sc, (p1 - p0) / sc  # back to full-resolution pixels
         keep = np.zeros(len(boxes), bool)
         moved = boxes.boxes_xyxy.copy()
         for k, (x0, y0, x1, y1) in enumerate(boxes.boxes_xyxy):
-            inside = (p0[:, 0] >= x0) & (p0[:, 0] < x1) & (p0[:, 1] >= y0) & (p0[:, 1] < y1)
+            inside = (p0f[:, 0] >= x0) & (p0f[:, 0] < x1) & (p0f[:, 1] >= y0) & (p0f[:, 1] < y1)
             total = int(inside.sum())
             tracked = inside & ok
             if total == 0 or tracked.sum() / total < cfg.min_tracked_fraction:
@@ -136,23 +134,25 @@ class Propagator:
             d = flow[tracked].mean(0)
             moved[k] += np.array([d[0], d[1], d[0], d[1]], np.float32)
             keep[k] = True
-        moved[:, [0, 2]] = np.clip(moved[:, [0, 2]], 0, w)
-        moved[:, [1, 3]] = np.clip(moved[:, [1, 3]], 0, h)
+        moved[:, [0, 2]] = np.clip(moved[:, [0, 2]], 0, full_w)
+        moved[:, [1, 3]] = np.clip(moved[:, [1, 3]], 0, full_h)
         keep &= (moved[:, 2] - moved[:, 0] >= 2) & (moved[:, 3] - moved[:, 1] >= 2)
         self.stats["propagated"] += int(keep.sum())
         self.stats["dropped"] += int((~keep).sum())
-        out = Detections(
+        return Detections(
             moved[keep], boxes.labels[keep], boxes.scores[keep] * cfg.score_decay, np.ones(int(keep.sum()), bool), boxes.classes
         )
-        return out
 
     def step(self, rgb: NDArray[np.uint8], fresh: Detections) -> Detections:
         """Merge ``fresh`` with the previous boxes carried into this frame; remember the result."""
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        carried = self.carry(gray)
+        sc = self.cfg.track_scale
+        small = gray if sc >= 1.0 else cv2.resize(gray, None, fx=sc, fy=sc, interpolation=cv2.INTER_AREA)
+        self._full_size = (gray.shape[1], gray.shape[0])
+        carried = self.carry(small)
         merged = fresh if carried is None else merge(fresh, carried, self.cfg.nms_iou)
         self.stats["kept_after_nms"] += int(merged.propagated.sum())
-        self._prev = gray
+        self._prev = small
         self._boxes = merged
         return merged
 

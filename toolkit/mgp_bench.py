@@ -87,7 +87,9 @@ def _measure(realdata: Path | None, boxes: int, min_s: float, one_core: bool) ->
     t_pair = time_it(fast)
     t_first = time_it(first_only)
     t_literal = time_it(
-        lambda: propagate_per_box(a, b, dets, MgpConfig(max_corners_per_box=50, lk_window_px=21, corner_scale=1.0))
+        lambda: propagate_per_box(
+            a, b, dets, MgpConfig(max_corners_per_box=50, lk_window_px=21, pyramid_levels=3, track_scale=1.0)
+        )
     )
     ms = (t_pair - t_first) * 1000
     return {
@@ -104,6 +106,6 @@ def _measure(realdata: Path | None, boxes: int, min_s: float, one_core: bool) ->
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         "config": {
             k: getattr(MgpConfig(), k)
-            for k in ("max_corners_per_box", "corner_scale", "lk_window_px", "pyramid_levels", "fb_max_px")
+            for k in ("max_corners_per_box", "track_scale", "lk_window_px", "pyramid_levels", "fb_max_px")
         },
     }
