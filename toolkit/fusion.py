@@ -67,8 +67,15 @@ def visible_cells(
     # Everything after the first obstacle (or after leaving the grid) along a ray is hidden.
     blocked = np.cumsum(occ | ~inside, axis=1) - (occ & inside)
     seen = inside & (blocked == 0)
-    lin = np.unique(rows[seen] * grid.width + cols[seen])
-    return lin // grid.width, lin % grid.width
+    r, c = rows[seen], cols[seen]
+    if r.size == 0:
+        return r, c
+    # De-duplicate on a local window around the view (cheaper than sorting all samples).
+    r0, c0 = int(r.min()), int(c.min())
+    local = np.zeros((int(r.max()) - r0 + 1, int(c.max()) - c0 + 1), bool)
+    local[r - r0, c - c0] = True
+    lr, lc = np.nonzero(local)
+    return lr.astype(np.int64) + r0, lc.astype(np.int64) + c0
 
 
 def _logit(p: float) -> float:

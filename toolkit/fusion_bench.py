@@ -1,8 +1,8 @@
 """``semmap bench fusion``: frame updates/s of the Bayes fusion on a large grid, misses included.
 
-Each frame: the camera's visible cells are cast in the grid (70 deg, 4.5 m), a few detections hit
-cells in view, and every class gets its miss update over the rest of the view. The baseline in the
-same run is the visibility cast alone.
+Each frame: the camera, moving along a robot-like path, casts its visible cells in the grid (70 deg,
+4.5 m); a few detections hit cells in view, and every class gets its miss update over the rest of
+the view. The visibility cast and the update are timed apart.
 """
 
 from __future__ import annotations
@@ -36,10 +36,18 @@ def bench_fusion(
     fusion.set_grid(grid)
     t_set = time.perf_counter() - t0
     span = size * 0.05
-    poses = [
-        (float(rng.uniform(5, span - 5)), float(rng.uniform(5, span - 5)), float(rng.uniform(-math.pi, math.pi)))
-        for _ in range(frames)
-    ]
+    # A robot's path, as replay sees it: 0.4 m/s and gentle turns at 30 frames/s, turning back at the
+    # grid's edges, so consecutive frames look at neighbouring cells.
+    poses = []
+    x, y, yaw = span / 2, span / 2, 0.0
+    for _ in range(frames):
+        yaw += float(rng.uniform(-0.02, 0.02))
+        nx, ny = x + 0.4 / 30 * math.cos(yaw), y + 0.4 / 30 * math.sin(yaw)
+        if not (5 < nx < span - 5 and 5 < ny < span - 5):
+            yaw += math.pi
+            nx, ny = x, y
+        x, y = nx, ny
+        poses.append((x, y, yaw))
     hfov = math.radians(70)
     t0 = time.perf_counter()
     views = [visible_cells(grid, (x, y), yaw, hfov, 4.5) for x, y, yaw in poses]
