@@ -29,6 +29,7 @@ from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text
 from toolkit.fusion import Hit, SemanticFusion, visible_cells
+from toolkit.geometry import iou_matrix
 from toolkit.localise import localise, to_cell, to_map
 from toolkit.mgp import Propagator
 from toolkit.records import Detections, Frame, OccupancyGrid
@@ -464,19 +465,6 @@ def evaluate_map(
     return result
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    x0 = np.maximum(a[:, None, 0], b[None, :, 0])
-    y0 = np.maximum(a[:, None, 1], b[None, :, 1])
-    x1 = np.minimum(a[:, None, 2], b[None, :, 2])
-    y1 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
-    ua = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    ub = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    return inter / np.maximum(ua[:, None] + ub[None, :] - inter, 1e-9)
-
-
 def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> dict[str, Any]:
     """Detection recall/precision per frame (IoU >= 0.5, same class) for fresh boxes and after MGP."""
     by = {f["stamp_ns"]: f for f in truth["frames"]}
@@ -492,7 +480,7 @@ def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> di
             gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
             gl = np.array([classes.index(o["label"]) for o in gt], int)
             d: Detections = fe[key]
-            ious = _iou(d.boxes_xyxy.astype(np.float64), gb)
+            ious = iou_matrix(d.boxes_xyxy.astype(np.float64), gb)
             used = np.zeros(len(gb), bool)
             for k in np.argsort(-d.scores, kind="stable"):
                 cand = np.where((gl == d.labels[k]) & ~used, ious[k], 0.0) if len(gb) else np.zeros(0)

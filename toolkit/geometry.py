@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "invert_transform",
+    "iou_matrix",
     "matrix_from_quat",
     "quat_from_matrix",
     "quat_from_yaw",
@@ -125,3 +126,18 @@ def transform_points(T_a_b: Array, points_b: NDArray[np.floating]) -> NDArray[np
     """Map points ``(N, 3)`` from frame ``b`` into frame ``a``."""
     pts = np.asarray(points_b, dtype=np.float64)
     return pts @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def iou_matrix(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.float64]:
+    """IoU ``(len(a), len(b))`` of XYXY boxes."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    iy0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    ix1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    iy1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)

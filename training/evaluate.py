@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from toolkit.geometry import iou_matrix
+
 __all__ = ["DetectionSet", "coco_map", "iou_matrix", "pr_curve", "voc_ap"]
 
 
@@ -30,21 +32,6 @@ class DetectionSet:
 
     gt: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     det: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU ``(len(a), len(b))`` of XYXY boxes."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
-    iy0 = np.maximum(a[:, None, 1], b[None, :, 1])
-    ix1 = np.minimum(a[:, None, 2], b[None, :, 2])
-    iy1 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
 def pr_curve(ds: DetectionSet, label: int, iou_thr: float = 0.5) -> tuple[np.ndarray, np.ndarray, int]:
