@@ -134,14 +134,11 @@ class Propagator:
             d = flow[tracked].mean(0)
             moved[k] += np.array([d[0], d[1], d[0], d[1]], np.float32)
             keep[k] = True
-        moved[:, [0, 2]] = np.clip(moved[:, [0, 2]], 0, full_w)
-        moved[:, [1, 3]] = np.clip(moved[:, [1, 3]], 0, full_h)
+        _clip_boxes(moved, full_w, full_h)
         keep &= (moved[:, 2] - moved[:, 0] >= 2) & (moved[:, 3] - moved[:, 1] >= 2)
         self.stats["propagated"] += int(keep.sum())
         self.stats["dropped"] += int((~keep).sum())
-        return Detections(
-            moved[keep], boxes.labels[keep], boxes.scores[keep] * cfg.score_decay, np.ones(int(keep.sum()), bool), boxes.classes
-        )
+        return _propagated(boxes, moved, keep, cfg.score_decay)
 
     def step(self, rgb: NDArray[np.uint8], fresh: Detections) -> Detections:
         """Merge ``fresh`` with the previous boxes carried into this frame; remember the result."""
@@ -184,8 +181,17 @@ def propagate_per_box(
         d = (p1 - pts).reshape(-1, 2)[ok].mean(0)
         moved[k] += np.array([d[0], d[1], d[0], d[1]], np.float32)
         keep[k] = True
-    moved[:, [0, 2]] = np.clip(moved[:, [0, 2]], 0, w)
-    moved[:, [1, 3]] = np.clip(moved[:, [1, 3]], 0, h)
-    return Detections(
-        moved[keep], boxes.labels[keep], boxes.scores[keep] * cfg.score_decay, np.ones(int(keep.sum()), bool), boxes.classes
-    )
+    _clip_boxes(moved, w, h)
+    return _propagated(boxes, moved, keep, cfg.score_decay)
+
+
+def _clip_boxes(boxes: NDArray[np.float32], width: int, height: int) -> None:
+    """Clip XYXY boxes to the image, in place."""
+    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, width)
+    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, height)
+
+
+def _propagated(boxes: Detections, moved: NDArray[np.float32], keep: NDArray[np.bool_], decay: float) -> Detections:
+    """The kept boxes at their moved positions, flagged propagated, scores times ``decay``."""
+    n = int(keep.sum())
+    return Detections(moved[keep], boxes.labels[keep], boxes.scores[keep] * decay, np.ones(n, bool), boxes.classes)
