@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import platform
-import time
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ from toolkit.config import MgpConfig
 from toolkit.errors import UsageError
 from toolkit.mgp import Propagator, propagate_per_box
 from toolkit.records import Detections
+from toolkit.timing import seconds_per_call
 
 __all__ = ["bench_mgp"]
 
@@ -72,12 +72,7 @@ def _measure(realdata: Path | None, boxes: int, min_s: float, one_core: bool) ->
         return len(p.step(b, empty))
 
     def time_it(fn: Any) -> float:
-        fn()
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < min_s or n < 3:
-            fn()
-            n += 1
-        return (time.perf_counter() - t0) / n
+        return seconds_per_call(fn, min_s, min_calls=3)
 
     # One Propagator frame step = colour conversion, corners, forward-backward LK, merge. fast() runs
     # two steps (the first only stores the frame), so time the pair and subtract a lone first step.

@@ -34,6 +34,7 @@ from toolkit.config import RepairConfig
 from toolkit.errors import UsageError
 from toolkit.files import atomic_output
 from toolkit.repair import repair_depth, repair_reference, spatial_kernel
+from toolkit.timing import seconds_per_call
 
 __all__ = ["BASELINES", "bench_repair", "evaluate_repair", "load_depth", "save_depth_png"]
 
@@ -307,22 +308,6 @@ def _bench_frames(n: int, seed: int = 0) -> np.ndarray:
     return np.stack(out[:n])
 
 
-def _time(fn: Callable[[], Any], min_s: float = 1.0, sync: Callable[[], None] | None = None) -> float:
-    """Seconds per call (after one warm-up call), repeated for at least ``min_s``."""
-    fn()
-    if sync:
-        sync()
-    n, t0 = 0, time.perf_counter()
-    while True:
-        fn()
-        if sync:
-            sync()
-        n += 1
-        dt = time.perf_counter() - t0
-        if dt >= min_s:
-            return dt / n
-
-
 def bench_repair(cfg: RepairConfig | None = None, batch: int = 16, min_s: float = 1.0, reference: bool = True) -> dict[str, Any]:
     """Frames/s per backend and device, batch 1 and batched, beside cv2.inpaint (Telea r5) and the reference."""
     import torch
@@ -346,12 +331,12 @@ def bench_repair(cfg: RepairConfig | None = None, batch: int = 16, min_s: float 
     r = res["results"]
     mm = np.rint(one * 1000).astype(np.uint16)
     mask = (mm == 0).astype(np.uint8)
-    t_telea = _time(lambda: cv2.inpaint(mm, mask, 5, cv2.INPAINT_TELEA), min_s)
+    t_telea = seconds_per_call(lambda: cv2.inpaint(mm, mask, 5, cv2.INPAINT_TELEA), min_s)
     r["cv2_inpaint_telea_r5"] = {"frames_per_s": round(1 / t_telea, 2)}
     for ref in ("median", "guide", "none"):
         c = dataclasses.replace(base, range_ref=ref, backend="numba")
         g = np.full(one.shape, 128.0, np.float32) if ref == "guide" else None
-        t1 = _time(functools.partial(repair_depth, one, c, g), min_s)
+        t1 = seconds_per_call(functools.partial(repair_depth, one, c, g), min_s)
         r[f"numba_{ref}_batch1"] = {"frames_per_s": round(1 / t1, 1), "vs_telea": round(t_telea / t1, 1)}
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for dev in devices:
@@ -364,14 +349,14 @@ def bench_repair(cfg: RepairConfig | None = None, batch: int = 16, min_s: float 
             t1d = tb[:1]
             gb = torch.full_like(tb, 128.0) if ref == "guide" else None
             g1 = gb[:1] if gb is not None else None
-            on_dev_1 = _time(functools.partial(repair_torch, t1d, c, g1), min_s, sync)
-            on_dev_b = _time(functools.partial(repair_torch, tb, c, gb), min_s, sync) / batch
+            on_dev_1 = seconds_per_call(functools.partial(repair_torch, t1d, c, g1), min_s, sync)
+            on_dev_b = seconds_per_call(functools.partial(repair_torch, tb, c, gb), min_s, sync) / batch
 
             def with_copies(c: RepairConfig = c, dev: str = dev, g: Any = g1) -> Any:
                 t = torch.from_numpy(one[None]).to(dev)
                 return repair_torch(t, c, g).cpu()
 
-            copy_1 = _time(with_copies, min_s, sync)
+            copy_1 = seconds_per_call(with_copies, min_s, sync)
             r[f"torch_{dev}_{ref}"] = {
                 "batch1_on_device_fps": round(1 / on_dev_1, 1),
                 f"batch{batch}_on_device_fps": round(1 / on_dev_b, 1),

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import platform
-import time
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ import numpy as np
 import torch
 
 from toolkit.detector import build_model, load_checkpoint, model_stats
+from toolkit.timing import seconds_per_call
 
 __all__ = ["bench_detect"]
 
@@ -31,12 +31,7 @@ def _fps(model: Any, frames: list[np.ndarray], device: torch.device, batch: int,
                 torch.cuda.synchronize()
             _ = [o["boxes"].cpu() for o in out]
 
-    run()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < min_s or n < 2:
-        run()
-        n += 1
-    return n * batch / (time.perf_counter() - t0)
+    return batch / seconds_per_call(run, min_s, min_calls=2)
 
 
 def bench_detect(
@@ -111,9 +106,4 @@ def bench_detect(
 
 
 def _fps_det(det: Any, frames: list[np.ndarray], batch: int, min_s: float) -> float:
-    det(frames[:batch])
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < min_s or n < 2:
-        det(frames[:batch])
-        n += 1
-    return n * batch / (time.perf_counter() - t0)
+    return batch / seconds_per_call(lambda: det(frames[:batch]), min_s, min_calls=2)
