@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -64,29 +65,24 @@ def bench_detect(
         "models": {},
     }
     with tempfile.TemporaryDirectory(prefix="semmap-bench-detect-") as tmp:
+        # The Detector works on a copy in the temp folder, so its ONNX export lands there too.
+        path = Path(tmp) / "model.pt"
         if weights:
             light, meta, _ = load_checkpoint(weights)
-            path = Path(weights)
+            shutil.copy(weights, path)
         else:
             light = build_model(6, "light_l")
             meta = {"classes": ["c1", "c2", "c3", "c4", "c5", "c6"], "input_size": 300, "base_net": "light_l"}
-            path = Path(tmp) / "random.pt"
             save_checkpoint(path, light, meta)
         n_cls = len(meta["classes"])
         entry: dict[str, Any] = model_stats(light)
-        onnx_src = path if weights is None else Path(tmp) / "copy.pt"
-        if weights is not None:
-            import shutil
-
-            shutil.copy(path, onnx_src)  # the .onnx goes into the temp folder, not beside the user's file
-        weights_copy = onnx_src
         for runtime in ("torch", "onnxruntime"):
-            det = Detector(weights_copy, "cpu", 0.5, runtime)
+            det = Detector(path, "cpu", 0.5, runtime)
             entry[f"semmap_{runtime}_cpu_batch1_fps"] = round(_fps_det(det, frames, 1, min_s), 2)
             entry[f"semmap_{runtime}_cpu_batch{batch}_fps"] = round(_fps_det(det, frames, batch, min_s), 2)
         entry["torchvision_ssd_cpu_batch1_fps"] = round(_fps(light.eval(), frames, torch.device("cpu"), 1, min_s), 2)
         if torch.cuda.is_available():
-            det = Detector(weights_copy, "cuda", 0.5, "torch")
+            det = Detector(path, "cuda", 0.5, "torch")
             entry["semmap_torch_cuda_batch1_fps"] = round(_fps_det(det, frames, 1, min_s), 2)
             entry[f"semmap_torch_cuda_batch{batch}_fps"] = round(_fps_det(det, frames, batch, min_s), 2)
         res["models"]["light_l"] = entry

@@ -16,7 +16,7 @@ Topics (iai_kinect2, Hokuyo, a 2D SLAM stack and a differential-drive base)::
 
 Header stamps are sensor times; receive (log) times lag them by a few to tens of milliseconds, the
 color and depth of a frame are a few milliseconds apart, as on a real robot. The ground truth goes
-beside the session as ``<OUT>.truth.json`` (schema in :func:`truth_schema_doc`).
+beside the session as ``<OUT>.truth.json`` (schema 1, documented in the README).
 """
 
 from __future__ import annotations
@@ -406,16 +406,3 @@ def _write_frame(
     write("/kinect2/sd/camera_info", dlog, w.camera_info(sd, cam_d))
     if fr.registered_mm is not None:
         write("/kinect2/qhd/image_depth_rect", dlog + 500_000, w.image(sc, cam_c.frame_id, fr.registered_mm, "16UC1"))
-
-
-def truth_schema_doc() -> str:
-    """The ``.truth.json`` schema, for the README and ``--help``."""
-    return (
-        "schema (1), generator, format, seed, classes, start_ns; "
-        "world {name, seed, bounds [x0,y0,x1,y1], rooms [{name, kind, rect}], doorways [{xy, width, rooms}], "
-        "walls [{centre, size}], objects [{id, label, centre [x,y,z], size [w,d,h], yaw, footprint [[x,y]x4], room}]}; "
-        "cameras {color, depth: {frame_id, width, height, K, T_base_cam}}; laser {frame_id, T_base_laser}; topics; "
-        "robot_poses {fields [stamp_ns, x, y, yaw], rows}; "
-        "frames [{index, stamp_ns, depth_stamp_ns, T_map_cam (4x4, color optical frame in map), "
-        "invalid_depth_fraction, objects [{id, label, box, amodal_box, visible_fraction, pixels, distance_m}]}]"
-    )
