@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import click
 
 from toolkit.cli.core import config_option
@@ -38,6 +40,13 @@ from toolkit.config import load_config
 )
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Override detector.device.")
 @click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
+@click.option(
+    "--mgp",
+    "mgp_direction",
+    type=click.Choice(["forward", "backward", "both"]),
+    default=None,
+    help="Override mgp.direction: carry boxes to later frames, earlier ones (offline look-ahead), or both.",
+)
 @click.option("--no-mgp", is_flag=True, help="Do not propagate boxes between frames.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run in --out from its state.npz.")
@@ -50,6 +59,7 @@ def replay(
     truth_file: str | None,
     device: str | None,
     detect_every: int | None,
+    mgp_direction: str | None,
     no_mgp: bool,
     limit: int | None,
     resume: bool,
@@ -65,12 +75,14 @@ def replay(
     Examples:
       semmap replay run.bag --out runs/replay/lab --detect-every 3
       semmap replay sim.bag --detector truth
+      semmap replay sim.bag --detect-every 3 --mgp both
     """
     from replay.cli_run import run_replay
 
-    run_replay(
-        session, load_config(config_path), out_dir, weights, detector_kind, truth_file, device, detect_every, no_mgp, limit
-    )
+    cfg = load_config(config_path)
+    if mgp_direction is not None:
+        cfg = dataclasses.replace(cfg, mgp=dataclasses.replace(cfg.mgp, direction=mgp_direction))
+    run_replay(session, cfg, out_dir, weights, detector_kind, truth_file, device, detect_every, no_mgp, limit, resume)
 
 
 @click.command("query", context_settings=CONTEXT)

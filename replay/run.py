@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,7 +32,8 @@ from toolkit.files import atomic_output, atomic_write_text
 from toolkit.fusion import Hit, SemanticFusion, visible_cells
 from toolkit.geometry import iou_matrix
 from toolkit.localise import localise, to_cell, to_map
-from toolkit.mgp import Propagator
+from toolkit.mgp import Propagator, merge
+from toolkit.provenance import git_commit, path_checksum, peak_rss_mb
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.repair import repair_depth
 from toolkit.semantic_map import SemanticMap, extract_objects
@@ -108,9 +110,11 @@ def _save_state(
     used: int,
     offset: int,
     fusion: SemanticFusion,
-    prop: Propagator | None,
+    fwd_state: tuple[np.ndarray | None, Detections] | None,
+    mgp_stats: dict[str, Any],
     timings: dict[str, float],
     key: str,
+    span: list[int],
 ) -> None:
     g = fusion.grid
     assert g is not None
@@ -119,6 +123,7 @@ def _save_state(
         "used": np.int64(used),
         "jsonl_offset": np.int64(offset),
         "key": np.array(key),
+        "span": np.array(span, np.int64),
         "timings": np.array(json.dumps(timings)),
         "logodds": fusion._lo,
         "hits": fusion._hits,
@@ -127,13 +132,25 @@ def _save_state(
         "grid_data": g.data,
         "grid_meta": np.array([g.resolution_m, *g.origin_xy_yaw, g.stamp_ns], np.float64),
         "grid_frame": np.array(g.frame_id),
+        "mgp_stats": np.array(json.dumps(mgp_stats)),
     }
-    if prop is not None and prop._prev is not None and prop._boxes is not None:
-        arrays["mgp_prev"] = prop._prev
-        arrays.update(_dets_arrays(prop._boxes, "mgp"))
-        arrays["mgp_stats"] = np.array(json.dumps(prop.stats))
+    if fwd_state is not None and fwd_state[0] is not None:
+        arrays["mgp_prev"] = fwd_state[0]
+        arrays.update(_dets_arrays(fwd_state[1], "mgp"))
     with atomic_output(out / STATE_FILE) as tmp, tmp.open("wb") as f:
         np.savez(f, **arrays)
+
+
+@dataclass
+class _Pending:
+    """A frame between detection and fusion, held while the boxes of later frames are carried back."""
+
+    frame: Frame
+    depth: np.ndarray
+    fresh: Detections
+    forward: Detections  # fresh merged with the boxes carried forward (fresh alone without forward MGP)
+    small: np.ndarray | None  # MGP's tracking image
+    fwd_stats: dict[str, int] | None  # forward MGP's counters just after this frame
 
 
 def replay(
@@ -164,17 +181,22 @@ def replay(
     t_start = time.perf_counter()
     timings = dict.fromkeys(("read", "repair", "detect", "mgp", "localise", "fusion"), 0.0)
     fusion = SemanticFusion(classes, cfg.fusion)
-    prop = Propagator(cfg.mgp) if mgp and cfg.mgp.enabled else None
+    direction = cfg.mgp.direction if mgp and cfg.mgp.enabled else None
+    fwd = Propagator(cfg.mgp) if direction in ("forward", "both") else None
+    bwd = Propagator(cfg.mgp) if direction in ("backward", "both") else None
+    tracker = fwd or bwd
+    lookahead = cfg.mgp.backward_frames if bwd is not None else 0
     key = json.dumps(
         {
             "session": str(Path(session).resolve()),
             "config": config_hash(cfg),
             "classes": list(classes),
-            "mgp": prop is not None,
+            "mgp": direction,
             "limit": limit,
         }
     )
     frames = used = start_index = 0
+    span = [0, 0]  # first and last stamp of the used frames
     grid: OccupancyGrid | None = None
     state_path = out / STATE_FILE
     partial = out / PARTIAL_JSONL
@@ -183,6 +205,7 @@ def replay(
             if str(st["key"]) != key:
                 raise UsageError(f"{state_path}: saved by a run of another session, config or options; start without --resume")
             start_index, used = int(st["next_index"]), int(st["used"])
+            span = [int(v) for v in st["span"]]
             timings = json.loads(str(st["timings"]))
             m = st["grid_meta"]
             grid = OccupancyGrid(
@@ -191,16 +214,88 @@ def replay(
             fusion.set_grid(grid)
             fusion._lo, fusion._hits, fusion._hits_p = st["logodds"].copy(), st["hits"].copy(), st["hits_p"].copy()
             fusion.frames = int(st["fusion_frames"])
-            if prop is not None and "mgp_prev" in st.files:
-                prop._prev = st["mgp_prev"].copy()
-                prop._boxes = _dets_from(st, "mgp", classes)
-                prop.stats = json.loads(str(st["mgp_stats"]))
+            if fwd is not None and "mgp_prev" in st.files:
+                fwd._prev = st["mgp_prev"].copy()
+                fwd._boxes = _dets_from(st, "mgp", classes)
+            stats = json.loads(str(st["mgp_stats"]))
+            for prop, name in ((fwd, "forward"), (bwd, "backward")):
+                if prop is not None and name in stats:
+                    prop.stats = stats[name]
             offset = int(st["jsonl_offset"])
         with partial.open("r+b") as f:
             f.truncate(offset)
     else:
         partial.write_bytes(b"")
         state_path.unlink(missing_ok=True)
+    pending: deque[_Pending] = deque()
+    emitted = 0
+
+    def emit(jl: Any) -> None:
+        """Localise and fuse the oldest pending frame, with the boxes of the pending frames after it
+        carried back to it (direction backward or both)."""
+        nonlocal grid, emitted
+        e = pending[0]
+        frame, boxes = e.frame, e.forward
+        if bwd is not None and len(pending) > 1:
+            t = time.perf_counter()
+            size = (frame.color.shape[1], frame.color.shape[0])
+            later = list(pending)[1:]
+            back = later[-1].fresh
+            for j in range(len(later) - 1, 0, -1):
+                back = merge(later[j - 1].fresh, bwd.move(later[j].small, later[j - 1].small, back, size), cfg.mgp.nms_iou)
+            assert e.small is not None
+            assert later[0].small is not None
+            boxes = merge(boxes, bwd.move(later[0].small, e.small, back, size), cfg.mgp.nms_iou)
+            timings["mgp"] += time.perf_counter() - t
+        t = time.perf_counter()
+        assert frame.grid is not None
+        assert frame.T_map_cam is not None
+        if grid is None or (frame.grid is not grid and not _same_grid(frame.grid, grid)):
+            grid = frame.grid
+            fusion.set_grid(grid)
+        hits = []
+        records = []
+        for b, lab, sc, pr in zip(boxes.boxes_xyxy, boxes.labels, boxes.scores, boxes.propagated, strict=True):
+            p_cam = localise(e.depth, frame.K, b, cfg.localise.method, cfg.localise.min_points)
+            rec: dict[str, Any] = {
+                "box": [round(float(v), 1) for v in b],
+                "label": classes[int(lab)],
+                "score": round(float(sc), 4),
+                "propagated": bool(pr),
+            }
+            if p_cam is not None and p_cam[2] <= cfg.fusion.max_range_m:
+                p_map = to_map(p_cam, frame.T_map_cam)
+                cell = to_cell(p_map, grid)
+                rec.update(
+                    point_cam=[round(float(v), 4) for v in p_cam],
+                    point_map=[round(float(v), 4) for v in p_map],
+                    cell=list(cell) if cell else None,
+                )
+                if cell is not None:
+                    hits.append(Hit(int(lab), cell[0], cell[1], bool(pr)))
+            records.append(rec)
+        timings["localise"] += time.perf_counter() - t
+        t = time.perf_counter()
+        xy, heading, hfov = _heading_and_hfov(frame)
+        fusion.update(hits, visible_cells(grid, xy, heading, hfov, cfg.fusion.max_range_m))
+        timings["fusion"] += time.perf_counter() - t
+        fresh_rec = [
+            {"box": [round(float(v), 1) for v in b], "label": classes[int(lab)], "score": round(float(sc), 4)}
+            for b, lab, sc in zip(e.fresh.boxes_xyxy, e.fresh.labels, e.fresh.scores, strict=True)
+        ]
+        jl.write(json.dumps({"index": frame.index, "stamp_ns": frame.stamp_ns, "boxes": records, "fresh": fresh_rec}) + "\n")
+        emitted += 1
+        if checkpoint_every and emitted % checkpoint_every == 0:
+            jl.flush()
+            # Resuming re-reads the frames still pending, so the state is the one just after this frame.
+            nxt = pending[1].frame.index if len(pending) > 1 else frame.index + 1
+            mgp_stats = {"forward": e.fwd_stats, "backward": dict(bwd.stats) if bwd is not None else None}
+            fwd_state = (e.small, e.forward) if fwd is not None else None
+            _save_state(
+                out, nxt, used - len(pending) + 1, partial.stat().st_size, fusion, fwd_state, mgp_stats, timings, key, span
+            )
+        pending.popleft()
+
     with open_session(session) as s, partial.open("a") as jl:
         it = FrameIterator(s, cfg, require_pose=True, limit=limit)
         total = limit or 0
@@ -215,6 +310,7 @@ def replay(
                 t_read = time.perf_counter()
                 continue
             used += 1
+            span = [span[0] or frame.stamp_ns, frame.stamp_ns]
             t = time.perf_counter()
             depth = repair_depth(frame.depth_m, cfg.repair).depth if cfg.repair.enabled else frame.depth_m
             timings["repair"] += time.perf_counter() - t
@@ -224,49 +320,17 @@ def replay(
             fresh = detector([frame.color])[0] if (frame.index % cfg.detector.detect_every == 0) else Detections.empty(classes)
             timings["detect"] += time.perf_counter() - t
             t = time.perf_counter()
-            boxes = prop.step(frame.color, fresh) if prop is not None else fresh
+            small = tracker.tracking_image(frame.color) if tracker is not None else None
+            forward = fwd.step(frame.color, fresh, small) if fwd is not None else fresh
             timings["mgp"] += time.perf_counter() - t
-            t = time.perf_counter()
-            if grid is None or (frame.grid is not grid and not _same_grid(frame.grid, grid)):
-                grid = frame.grid
-                fusion.set_grid(grid)
-            hits = []
-            records = []
-            for b, lab, sc, pr in zip(boxes.boxes_xyxy, boxes.labels, boxes.scores, boxes.propagated, strict=True):
-                p_cam = localise(depth, frame.K, b)
-                rec: dict[str, Any] = {
-                    "box": [round(float(v), 1) for v in b],
-                    "label": classes[int(lab)],
-                    "score": round(float(sc), 4),
-                    "propagated": bool(pr),
-                }
-                if p_cam is not None and p_cam[2] <= cfg.fusion.max_range_m:
-                    p_map = to_map(p_cam, frame.T_map_cam)
-                    cell = to_cell(p_map, grid)
-                    rec.update(
-                        point_cam=[round(float(v), 4) for v in p_cam],
-                        point_map=[round(float(v), 4) for v in p_map],
-                        cell=list(cell) if cell else None,
-                    )
-                    if cell is not None:
-                        hits.append(Hit(int(lab), cell[0], cell[1], bool(pr)))
-                records.append(rec)
-            timings["localise"] += time.perf_counter() - t
-            t = time.perf_counter()
-            xy, heading, hfov = _heading_and_hfov(frame)
-            fusion.update(hits, visible_cells(grid, xy, heading, hfov, cfg.fusion.max_range_m))
-            timings["fusion"] += time.perf_counter() - t
-            fresh_rec = [
-                {"box": [round(float(v), 1) for v in b], "label": classes[int(lab)], "score": round(float(sc), 4)}
-                for b, lab, sc in zip(fresh.boxes_xyxy, fresh.labels, fresh.scores, strict=True)
-            ]
-            jl.write(json.dumps({"index": frame.index, "stamp_ns": frame.stamp_ns, "boxes": records, "fresh": fresh_rec}) + "\n")
-            if checkpoint_every and used % checkpoint_every == 0:
-                jl.flush()
-                _save_state(out, frame.index + 1, used, partial.stat().st_size, fusion, prop, timings, key)
+            pending.append(_Pending(frame, depth, fresh, forward, small, dict(fwd.stats) if fwd is not None else None))
+            if len(pending) > lookahead:
+                emit(jl)
             if progress is not None:
                 progress(frames, total)
             t_read = time.perf_counter()
+        while pending:
+            emit(jl)
         stats = it.stats
     if used == 0:
         raise SyncError(
@@ -279,6 +343,8 @@ def replay(
     )
     files = _write_outputs(out, smap, fusion, grid, classes)
     seconds = time.perf_counter() - t_start
+    # The session's duration from the used frames' stamps (one frame period added for the last one).
+    session_s = (span[1] - span[0]) / 1e9 * used / (used - 1) if used > 1 else 0.0
     evaluation = None
     if truth is not None:
         evaluation = evaluate_map(smap, truth, _frame_eval_from(out / "detections.jsonl", classes))
@@ -295,9 +361,19 @@ def replay(
         "dropped": dict(stats.dropped),
         "seconds": round(seconds, 3),
         "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
-        "mgp": asdict(cfg.mgp) if prop is not None else None,
-        "mgp_stats": prop.stats if prop is not None else None,
+        "session_seconds": round(session_s, 3),
+        "x_real_time": round(session_s / seconds, 3) if seconds > 0 and not resume else None,
+        "mgp": asdict(cfg.mgp) if direction is not None else None,
+        "mgp_stats": {"forward": fwd.stats if fwd else None, "backward": bwd.stats if bwd else None} if direction else None,
         "objects": len(smap.objects),
+        "device": {
+            "detector": str(getattr(detector, "device", "truth" if isinstance(detector, TruthDetector) else "?")),
+            "runtime": getattr(detector, "runtime", None),
+            "repair": f"{cfg.repair.backend} on {cfg.repair.device}",
+        },
+        "peak_rss_mb": peak_rss_mb(),
+        "commit": git_commit(),
+        "session_checksum": path_checksum(session),
     }
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str) + "\n")
     state_path.unlink(missing_ok=True)

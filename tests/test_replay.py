@@ -129,10 +129,16 @@ def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
     assert nomodel.exit_code == 2 and "no such checkpoint" in nomodel.output
 
 
-def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("direction", ["forward", "both"])
+def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path, direction: str) -> None:
     truth = json.loads(truth_path(sim).read_text())
     classes = tuple(truth["classes"])
-    cfg = PipelineConfig()
+    base = PipelineConfig()
+    cfg = dataclasses.replace(
+        base,
+        mgp=dataclasses.replace(base.mgp, direction=direction),
+        detector=dataclasses.replace(base.detector, detect_every=1 if direction == "forward" else 2),
+    )
     full = replay(sim, tmp_path / "full", cfg, TruthDetector(truth), classes, truth=truth, limit=100, checkpoint_every=20)
 
     class KilledError(Exception):
@@ -172,3 +178,51 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
         replay(sim, tmp_path / "c2", cfg, TruthDetector(truth), classes, limit=100, checkpoint_every=20, progress=kill_at_70)
     with pytest.raises(Exception, match="another session, config or options"):
         replay(sim, tmp_path / "c2", other, TruthDetector(truth), classes, limit=100, checkpoint_every=20, resume=True)
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+
+    args = ["replay", str(sim), "--detector", "truth", "--out", str(tmp_path / "c2"), "--limit", "100", "--resume"]
+    args += ["--mgp", direction, "--detect-every", str(cfg.detector.detect_every)]
+    r = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "c2" / "run.json").read_text())["resumed_at_frame"] == 60
+    assert (tmp_path / "c2" / "semantic_map.txt").read_text() == (tmp_path / "full" / "semantic_map.txt").read_text()
+
+
+def _propagated_by_phase(run_dir: Path) -> dict[int, int]:
+    """Frames (of the first 90) holding a propagated box, by frame index modulo 3."""
+    out = dict.fromkeys(range(3), 0)
+    for ln in (run_dir / "detections.jsonl").read_text().splitlines():
+        d = json.loads(ln)
+        if any(b["propagated"] for b in d["boxes"]):
+            out[d["index"] % 3] += 1
+    return out
+
+
+def test_backward_mgp_carries_later_detections_to_earlier_frames(sim: Path, tmp_path: Path) -> None:
+    truth = json.loads(truth_path(sim).read_text())
+    classes = tuple(truth["classes"])
+    base = PipelineConfig()
+    runs = {}
+    for direction in ("forward", "backward", "both"):
+        cfg = dataclasses.replace(
+            base,
+            mgp=dataclasses.replace(base.mgp, direction=direction, backward_frames=1),
+            detector=dataclasses.replace(base.detector, detect_every=3),
+        )
+        res = replay(sim, tmp_path / direction, cfg, TruthDetector(truth), classes, truth=truth, limit=90)
+        assert res.used == 90
+        runs[direction] = res
+    fwd, bwd, both = (_propagated_by_phase(tmp_path / d) for d in ("forward", "backward", "both"))
+    # The oracle detects on frames 0, 3, 6, ...: forward MGP fills the two frames after each, backward
+    # MGP with a one-frame look-ahead only the frame before each, both fill both. (A detection frame
+    # can also keep a carried box where the oracle drops an object that became barely visible.)
+    assert fwd[1] > 20 and fwd[2] > 20 and fwd[0] < fwd[1] / 3
+    assert bwd[0] == 0 and bwd[1] == 0 and bwd[2] > 20
+    assert both[1] >= fwd[1] and both[2] >= fwd[2]
+    rec = {d: r.evaluation["frames"]["with_mgp"]["recall"] for d, r in runs.items() if r.evaluation}
+    assert rec["both"] > rec["forward"] > rec["backward"] > runs["forward"].evaluation["frames"]["without_mgp"]["recall"]
+    run = json.loads((tmp_path / "both" / "run.json").read_text())
+    assert run["mgp_stats"]["backward"]["propagated"] > 0 and run["mgp_stats"]["forward"]["propagated"] > 0
+    assert run["session_checksum"].startswith("sha256:") and run["peak_rss_mb"] > 50 and run["x_real_time"] > 0

@@ -166,6 +166,21 @@ class MgpConfig:
     )
     score_decay: float = param(1.0, "a propagated box's score is multiplied by this per frame", min=0.0, max=1.0)
     nms_iou: float = param(0.5, "IoU for merging propagated and fresh boxes", min=0.0, max=1.0)
+    backward_frames: int = param(
+        3, "direction backward/both: boxes of up to this many later frames are carried back to each frame", min=1, max=100
+    )
+
+
+@dataclass(frozen=True)
+class LocaliseConfig:
+    """From a box and its registered depth to the object's point in the camera frame (the paper's eq. 5)."""
+
+    method: str = param(
+        "centroid",
+        "centroid: mean of the box's valid 3-D points; cluster: only the points near the nearest strong depth mode",
+        choices=("centroid", "cluster"),
+    )
+    min_points: int = param(20, "a box with fewer valid depth points is not localised", min=1, max=1000000)
 
 
 @dataclass(frozen=True)
@@ -217,6 +232,7 @@ class PipelineConfig:
     repair: RepairConfig = field(default_factory=RepairConfig, metadata={"help": "depth repair"})
     detector: DetectorConfig = field(default_factory=DetectorConfig, metadata={"help": "object detector"})
     mgp: MgpConfig = field(default_factory=MgpConfig, metadata={"help": "motion-guided propagation"})
+    localise: LocaliseConfig = field(default_factory=LocaliseConfig, metadata={"help": "object localisation"})
     fusion: FusionConfig = field(default_factory=FusionConfig, metadata={"help": "Bayes fusion"})
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig, metadata={"help": "map post-processing"})
 

@@ -78,18 +78,28 @@ class Propagator:
         self._boxes: Detections | None = None
         self.stats = {"propagated": 0, "dropped": 0, "kept_after_nms": 0}
 
+    def tracking_image(self, rgb: NDArray[np.uint8]) -> np.ndarray:
+        """The gray image at ``track_scale`` that corners are found and tracked on."""
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        sc = self.cfg.track_scale
+        return gray if sc >= 1.0 else cv2.resize(gray, None, fx=sc, fy=sc, interpolation=cv2.INTER_AREA)
+
     def carry(self, small: np.ndarray) -> Detections | None:
         """The previous frame's boxes moved into this frame (``small``: its gray image at ``track_scale``);
         ``None`` when there is no previous frame."""
         if self._prev is None or self._boxes is None:
             return None
-        boxes = self._boxes
+        return self.move(self._prev, small, self._boxes, self._full_size)
+
+    def move(self, src: np.ndarray, dst: np.ndarray, boxes: Detections, full_size: tuple[int, int]) -> Detections:
+        """``boxes`` of the frame whose tracking image is ``src`` moved into the frame of ``dst`` (either
+        direction in time); ``full_size`` is the full-resolution ``(width, height)`` they are in."""
         if len(boxes) == 0:
             return boxes
         cfg = self.cfg
         sc = cfg.track_scale
-        h, w = small.shape
-        full_w, full_h = self._full_size
+        h, w = dst.shape
+        full_w, full_h = full_size
         # Corners are searched only in the bounding rectangle of all boxes, masked to the boxes, and
         # found and tracked on the scaled image.
         bx = boxes.boxes_xyxy * sc
@@ -103,7 +113,7 @@ class Propagator:
             mask[
                 max(0, int(y0) - ry0) : max(0, int(np.ceil(y1)) - ry0), max(0, int(x0) - rx0) : max(0, int(np.ceil(x1)) - rx0)
             ] = 255
-        roi = np.ascontiguousarray(self._prev[ry0:ry1, rx0:rx1])
+        roi = np.ascontiguousarray(src[ry0:ry1, rx0:rx1])
         n_max = cfg.max_corners_per_box * len(boxes)
         pts = cv2.goodFeaturesToTrack(roi, n_max, cfg.quality_level, max(1.0, cfg.min_distance_px * sc), mask=mask, blockSize=3)
         if pts is None:
@@ -113,13 +123,11 @@ class Propagator:
         win = (cfg.lk_window_px, cfg.lk_window_px)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
         lev = cfg.pyramid_levels
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, small, p0, np.empty_like(p0), winSize=win, maxLevel=lev, criteria=crit)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(src, dst, p0, np.empty_like(p0), winSize=win, maxLevel=lev, criteria=crit)
         p1 = np.asarray(p1, np.float32).reshape(-1, 2)
         ok = st.reshape(-1).astype(bool) & np.isfinite(p1).all(1)
         if cfg.fb_max_px > 0:  # forward-backward check: LK's status alone accepts wrong matches
-            pb, stb, _ = cv2.calcOpticalFlowPyrLK(
-                small, self._prev, p1, np.empty_like(p1), winSize=win, maxLevel=lev, criteria=crit
-            )
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(dst, src, p1, np.empty_like(p1), winSize=win, maxLevel=lev, criteria=crit)
             back = np.linalg.norm(np.asarray(pb).reshape(-1, 2) - p0, axis=1) / sc
             ok &= stb.reshape(-1).astype(bool) & (back <= cfg.fb_max_px)
         p0f, flow = p0 / sc, (p1 - p0) / sc  # back to full-resolution pixels
@@ -140,12 +148,11 @@ class Propagator:
         self.stats["dropped"] += int((~keep).sum())
         return _propagated(boxes, moved, keep, cfg.score_decay)
 
-    def step(self, rgb: NDArray[np.uint8], fresh: Detections) -> Detections:
-        """Merge ``fresh`` with the previous boxes carried into this frame; remember the result."""
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        sc = self.cfg.track_scale
-        small = gray if sc >= 1.0 else cv2.resize(gray, None, fx=sc, fy=sc, interpolation=cv2.INTER_AREA)
-        self._full_size = (gray.shape[1], gray.shape[0])
+    def step(self, rgb: NDArray[np.uint8], fresh: Detections, small: np.ndarray | None = None) -> Detections:
+        """Merge ``fresh`` with the previous boxes carried into this frame; remember the result.
+        ``small``: this frame's :meth:`tracking_image` when the caller already has it."""
+        small = self.tracking_image(rgb) if small is None else small
+        self._full_size = (rgb.shape[1], rgb.shape[0])
         carried = self.carry(small)
         merged = fresh if carried is None else merge(fresh, carried, self.cfg.nms_iou)
         self.stats["kept_after_nms"] += int(merged.propagated.sum())
