@@ -162,3 +162,63 @@ def demo(out_dir: str, config_path: str | None, frames: int) -> None:
                     click.echo(f"  {name:8s} {v['true_objects']:4d} {v['map_objects']:4d} {v['matched']:5d} {v['f1']:5.2f}")
         err = ev.get("mean_position_error_m")
         click.echo(f"  mean F1 {ev.get('mean_f1', 0.0):.3f}, mean position error {'-' if err is None else f'{err:.2f} m'}")
+
+
+@click.command("replay", context_settings=CONTEXT)
+@click.argument("session", type=click.Path(exists=True))
+@config_option
+@click.option("--weights", default=None, type=click.Path(exists=True, dir_okay=False), help="Detector checkpoint.")
+@click.option(
+    "--detector",
+    "detector_kind",
+    type=click.Choice(["model", "truth"]),
+    default="model",
+    show_default=True,
+    help="'truth' times the mapping stages alone with the ground-truth oracle.",
+)
+@click.option(
+    "--case",
+    "cases",
+    multiple=True,
+    metavar="N[:MGP]",
+    help="Detect every N frames, MGP forward|backward|both|off (repeatable; default 1:forward 3:forward 3:both).",
+)
+@click.option("--runtime", type=click.Choice(["torch", "onnxruntime"]), default=None, help="Override detector.runtime.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames per case.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+def bench_replay_cmd(
+    session: str,
+    config_path: str | None,
+    weights: str | None,
+    detector_kind: str,
+    cases: tuple[str, ...],
+    runtime: str | None,
+    limit: int | None,
+    as_json: bool,
+    out: str | None,
+) -> None:
+    """Frames/s, x real time, ms per stage and peak RSS of whole replays of SESSION.
+
+    Goals on 2 CPU cores, 30 Hz session: >= 2x real time detecting every frame, >= 5x with
+    --case 3 (detect every 3 frames, MGP on).
+
+    \b
+    Example:
+      semmap bench replay demo_out/sim_apartment_240.bag --out bench_replay.json
+    """
+    from replay.bench import DEFAULT_CASES, bench_replay, parse_case
+    from toolkit.cli.core import write_json_or_echo
+
+    parsed = tuple(parse_case(c) for c in cases) or DEFAULT_CASES
+    res = bench_replay(
+        session,
+        load_config(config_path),
+        weights,
+        detector_kind,
+        parsed,
+        limit,
+        runtime,
+        progress=lambda m: click.echo(m, err=True),
+    )
+    write_json_or_echo(res, out)

@@ -226,3 +226,25 @@ def test_backward_mgp_carries_later_detections_to_earlier_frames(sim: Path, tmp_
     run = json.loads((tmp_path / "both" / "run.json").read_text())
     assert run["mgp_stats"]["backward"]["propagated"] > 0 and run["mgp_stats"]["forward"]["propagated"] > 0
     assert run["session_checksum"].startswith("sha256:") and run["peak_rss_mb"] > 50 and run["x_real_time"] > 0
+
+
+def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
+    from replay.bench import bench_replay, parse_case
+    from toolkit.errors import UsageError
+
+    res = bench_replay(sim, detector_kind="truth", cases=((1, "forward"), (3, "both"), (3, "off")), limit=30)
+    rows = res["cases"]
+    assert [(r["detect_every"], r["mgp"]) for r in rows] == [(1, "forward"), (3, "both"), (3, "off")]
+    for r in rows:
+        assert r["frames"] == 30
+        assert r["session_seconds"] == pytest.approx(30 / 30.0, rel=0.02)  # 30 frames of a 30 Hz session
+        assert r["x_real_time"] == pytest.approx(r["session_seconds"] / r["seconds"], rel=0.01)
+        assert set(r["ms_per_frame"]) >= {"read", "repair", "detect", "mgp", "localise", "fusion"}
+    assert rows[2]["ms_per_frame"]["mgp"] < rows[1]["ms_per_frame"]["mgp"] / 10
+    g = res["goals"]
+    assert g["detect every frame"]["x_real_time"] == rows[0]["x_real_time"]
+    assert g["detect every 3 frames with MGP"]["met"] == (rows[1]["x_real_time"] >= 5.0)
+    assert res["session_checksum"].startswith("sha256:") and res["environment"]["cpu_count"] >= 1
+    assert parse_case("3:both") == (3, "both") and parse_case("2") == (2, "forward")
+    with pytest.raises(UsageError, match="--case 'x'"):
+        parse_case("x")
