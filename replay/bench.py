@@ -70,7 +70,7 @@ def bench_replay(
         from toolkit.detector import Detector
 
         d = cfg.detector
-        det = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime)
+        det = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
         classes = tuple(det.classes)
         name = f"Light_L ({d.runtime} on {det.device})"
         det([np.zeros((480, 640, 3), np.uint8)])  # warm-up, untimed

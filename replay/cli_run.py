@@ -46,7 +46,7 @@ def run_replay(
         from toolkit.detector import Detector
 
         d = cfg.detector
-        model = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime)
+        model = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
         det = model  # type: ignore[assignment]
         classes = tuple(model.classes)
         if truth is not None and list(truth["classes"]) != list(classes):

@@ -70,7 +70,7 @@ def run_demo(out_dir: str | Path, config: PipelineConfig | None = None, frames: 
         from toolkit.detector import Detector
 
         d = cfg.detector
-        model = Detector(None, d.device, d.score_threshold, d.runtime)
+        model = Detector(None, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
         det, kind, classes = model, "bundled Light_L model", tuple(model.classes)
     else:
         oracle = TruthDetector(truth)

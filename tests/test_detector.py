@@ -252,6 +252,21 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
         assert torch.equal(la, lb)
         assert (ba - bb).abs().max() < 1e-3
         assert (sa - sb).abs().max() < 1e-4
+    # Filtering candidates at the score threshold before NMS keeps exactly the boxes above it (the
+    # model with unscaled random weights has unsaturated scores).
+    save_checkpoint(
+        tmp_path / "u.pt", build_model(6, "light_l"), {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"}
+    )
+    a = Detector(tmp_path / "u.pt", "cpu", 0.0, "torch").raw(images)
+    thr = min(float(sa.median()) for _, _, sa in a)
+    assert thr < 0.99
+    fast = Detector(tmp_path / "u.pt", "cpu", thr, "torch")(images)
+    for (ba, la, sa), d in zip(a, fast, strict=True):
+        keep = sa >= thr
+        assert 0 < len(d) == int(keep.sum())
+        assert np.allclose(d.boxes_xyxy, ba[keep].numpy(), atol=1e-4) and np.array_equal(d.labels, la[keep].numpy() - 1)
+    few = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch", nms_iou=0.3, max_detections=5).raw(images)
+    assert all(len(bx) == 5 for bx, _, _ in few)
     r = CliRunner().invoke(cli, ["export", "--weights", str(tmp_path / "m.pt"), "--out", str(tmp_path / "x.onnx")])
     assert r.exit_code == 0, r.output
     import onnx

@@ -394,7 +394,13 @@ class Detector:
     """
 
     def __init__(
-        self, weights: str | Path | None = None, device: str = "auto", score_threshold: float = 0.5, runtime: str = "torch"
+        self,
+        weights: str | Path | None = None,
+        device: str = "auto",
+        score_threshold: float = 0.5,
+        runtime: str = "torch",
+        nms_iou: float = 0.45,
+        max_detections: int = 200,
     ) -> None:
         dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
         path = Path(weights) if weights else BUNDLED_WEIGHTS
@@ -406,6 +412,7 @@ class Detector:
         self.size = int(meta["input_size"])
         self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
         self.score_threshold = score_threshold
+        self.nms_iou, self.max_detections = nms_iou, max_detections
         self.anchors = default_boxes(model, self.size)
         self.runtime = runtime
         self.device = torch.device(dev)
@@ -425,8 +432,11 @@ class Detector:
             raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
 
     @torch.inference_mode()
-    def raw(self, images: list[np.ndarray]) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """Candidates after NMS (score > 0.01), boxes in image pixels, labels 1-based."""
+    def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Candidates after NMS (score > ``min_score``), boxes in image pixels, labels 1-based.
+
+        Dropping candidates below a threshold before NMS keeps the same boxes above it (a box only
+        suppresses lower-scored ones), so :meth:`__call__` filters first and saves the NMS work."""
         x = preprocess(images, self.size, self.mean, self.std)
         if self.runtime == "torch":
             t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
@@ -434,13 +444,14 @@ class Detector:
         else:
             lo, rg = self.session.run(None, {"images": x})
             logits, regs = torch.from_numpy(lo), torch.from_numpy(rg)
-        return postprocess(logits, regs, self.anchors, [im.shape[:2] for im in images], self.size)
+        sizes = [im.shape[:2] for im in images]
+        return postprocess(logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections)
 
     def __call__(self, images: list[np.ndarray]) -> list[Detections]:
         """Detections at or above the score threshold (labels index :attr:`classes`)."""
         out = []
         names = tuple(self.classes)
-        for b, lab, s in self.raw(images):
+        for b, lab, s in self.raw(images, max(0.01, float(np.nextafter(np.float32(self.score_threshold), np.float32(-1.0))))):
             keep = s >= self.score_threshold
             out.append(
                 Detections(

@@ -37,9 +37,14 @@ class MapObject:
     cells: int
     evidence: int
     evidence_propagated: int
+    position: tuple[float, float] | None = None
 
     @property
     def centre_m(self) -> tuple[float, float]:
+        """The object's position in the map, metres: the mean of the cells that detections of it
+        landed in, weighted by how many did (the rectangle's centre when there is no such count)."""
+        if self.position is not None:
+            return self.position
         x0, y0, x1, y1 = self.world_rect
         return ((x0 + x1) / 2, (y0 + y1) / 2)
 
@@ -131,5 +136,15 @@ def extract_objects(
             ev = int(hits[c][region].sum()) if hits is not None else 0
             evp = int(hits_propagated[c][region].sum()) if hits_propagated is not None else 0
             rect = (ox + x * res, oy + y * res, ox + (x + w) * res, oy + (y + h) * res)
-            objects.append(MapObject(len(objects) + 1, name, x, y, w, h, rect, prob, int(area), ev, evp))
+            position = None
+            if hits is not None and ev + evp > 0:
+                rows, cols = np.nonzero(region)
+                wts = hits[c][rows, cols].astype(np.float64)
+                if hits_propagated is not None:
+                    wts += hits_propagated[c][rows, cols]
+                position = (
+                    float(ox + (np.dot(wts, cols) / wts.sum() + 0.5) * res),
+                    float(oy + (np.dot(wts, rows) / wts.sum() + 0.5) * res),
+                )
+            objects.append(MapObject(len(objects) + 1, name, x, y, w, h, rect, prob, int(area), ev, evp, position))
     return SemanticMap(tuple(objects), res, grid.origin_xy_yaw, grid.width, grid.height)
