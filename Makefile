@@ -5,8 +5,13 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SEMMAP_REALDATA ?= $(abspath ../shared/realdata)
 export SEMMAP_REALDATA
+# The Label Studio server the annotate tests start lives in its own venv, never in semmap's.
+LS_VENV := .venv-labelstudio
+LS_STAMP := $(LS_VENV)/.installed
+SEMMAP_LABEL_STUDIO ?= $(abspath $(LS_VENV))/bin/label-studio
+export SEMMAP_LABEL_STUDIO
 
-.PHONY: install demo test lint typecheck pytest freeze clean
+.PHONY: install labelstudio demo test lint typecheck pytest freeze clean
 
 install: $(STAMP)
 
@@ -21,6 +26,14 @@ $(STAMP): setup.cfg constraints.txt pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
+# Label Studio 1.23.2 and its exact dependencies (about 1 GB, 80-100 s); only the tests use it.
+labelstudio: $(LS_STAMP)
+
+$(LS_STAMP): tests/labelstudio_constraints.txt
+	@test -x $(LS_VENV)/bin/python || $(PYTHON) -m venv $(LS_VENV)
+	$(LS_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -c tests/labelstudio_constraints.txt label-studio
+	@touch $(LS_STAMP)
+
 demo: install
 	$(BIN)/semmap demo --out demo_out
 
@@ -31,7 +44,7 @@ lint: install
 typecheck: install
 	$(BIN)/mypy toolkit
 
-pytest: install
+pytest: install labelstudio
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
@@ -41,4 +54,4 @@ freeze: install
 	@{ echo "# Exact versions CI and 'make install' use (pip -c constraints.txt). Regenerate with 'make freeze'."; cat constraints.txt.new; } > constraints.txt && rm constraints.txt.new
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache .mypy_cache .ruff_cache *.egg-info
+	rm -rf $(VENV) $(LS_VENV) demo_out .pytest_cache .mypy_cache .ruff_cache *.egg-info

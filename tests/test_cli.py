@@ -27,7 +27,7 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED = ["annotate", "report"]
+PLANNED = ["report"]
 
 
 def run(*args: str) -> object:
