@@ -275,6 +275,30 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
     assert json.loads(meta["semmap"])["classes"] == list("abcdef")
 
 
+@pytest.mark.parametrize(("score", "topk"), [(0.01, 200), (0.2, 3)])
+def test_postprocess_agrees_with_torchvision_ssd(score: float, topk: int) -> None:
+    """Our post-processing decodes only the candidates above the threshold; torchvision's SSD decodes
+    every anchor. Same boxes, labels and scores."""
+    from toolkit.detector import default_boxes, postprocess
+
+    torch.manual_seed(1)
+    model = build_model(4, "light_l").eval()
+    model.score_thresh, model.nms_thresh, model.topk_candidates, model.detections_per_img = score, 0.45, topk, 50
+    logits = torch.randn(2, 8732, 5) * 3
+    regs = torch.randn(2, 8732, 4)
+    anchors = default_boxes(model, 300)
+    ref = model.postprocess_detections({"cls_logits": logits, "bbox_regression": regs}, [anchors, anchors], [(300, 300)] * 2)
+    ours = postprocess(logits, regs, anchors, [(300, 300)] * 2, 300, score, 0.45, topk, 50)
+
+    def rows(scores: torch.Tensor, labels: torch.Tensor, boxes: torch.Tensor) -> np.ndarray:
+        a = torch.cat([scores[:, None], labels[:, None].float(), boxes], 1).numpy().round(3)
+        return a[np.lexsort(a.T[::-1])]  # order-free: equal scores may come in either order
+
+    for r, (b, lab, sc) in zip(ref, ours, strict=True):
+        assert len(b) == len(r["boxes"]) > 5
+        assert np.allclose(rows(r["scores"], r["labels"], r["boxes"]), rows(sc, lab, b), atol=2e-3)
+
+
 def test_batchnorm_folding_keeps_the_outputs() -> None:
     from toolkit.detector import SSDCore, fuse_batchnorm
 

@@ -335,20 +335,26 @@ def postprocess(
     scores_all = torch.softmax(cls_logits, -1)
     out = []
     for regs, scores, (h, w) in zip(bbox_regression, scores_all, sizes, strict=True):
-        boxes = box_ops.clip_boxes_to_image(coder.decode_single(regs, anchors), (input_size, input_size))
-        bs, ss, ls = [], [], []
-        for label in range(1, scores.shape[-1]):
-            sc = scores[:, label]
-            keep = sc > score_thresh
-            sc, bx = sc[keep], boxes[keep]
-            sc, idx = sc.topk(min(topk, sc.numel()))
-            bs.append(bx[idx])
-            ss.append(sc)
-            ls.append(torch.full_like(sc, label, dtype=torch.int64))
-        b, s_, lab = torch.cat(bs), torch.cat(ss), torch.cat(ls)
-        keep = box_ops.batched_nms(b, s_, lab, nms_thresh)[:max_det]
+        # The same result as decoding every anchor and looping over classes, but only the
+        # (anchor, class) pairs above the threshold are decoded: a few dozen of 8,732 x classes.
+        fg = scores[:, 1:]
+        a_idx, c_idx = torch.nonzero(fg > score_thresh, as_tuple=True)
+        sc = fg[a_idx, c_idx]
+        counts = torch.bincount(c_idx, minlength=fg.shape[1])
+        if bool((counts > topk).any()):  # torchvision keeps the top-k candidates of each class
+            keep_mask = torch.ones_like(sc, dtype=torch.bool)
+            for c in torch.nonzero(counts > topk).flatten().tolist():
+                idx = torch.nonzero(c_idx == c).flatten()
+                drop = torch.ones(len(idx), dtype=torch.bool)
+                drop[sc[idx].topk(topk).indices] = False
+                keep_mask[idx[drop]] = False
+            a_idx, c_idx, sc = a_idx[keep_mask], c_idx[keep_mask], sc[keep_mask]
+        boxes = coder.decode_single(regs[a_idx], anchors[a_idx])
+        boxes = box_ops.clip_boxes_to_image(boxes, (input_size, input_size))
+        lab = c_idx + 1
+        keep = box_ops.batched_nms(boxes, sc, lab, nms_thresh)[:max_det]
         scale = torch.tensor([w / input_size, h / input_size, w / input_size, h / input_size])
-        out.append((b[keep] * scale, lab[keep], s_[keep]))
+        out.append((boxes[keep] * scale, lab[keep], sc[keep]))
     return out
 
 
