@@ -327,7 +327,11 @@ def pull_cmd(
         return
     click.echo(f"project {proj['title']!r} (id {proj['id']}) at {url.rstrip('/')}:")
     _print_dataset(res)
-    click.echo(f"raw export: {res.out / 'labelstudio_export.json'}; train with: semmap train --data {res.out}")
+    click.echo(f"raw export: {res.out / 'labelstudio_export.json'}")
+    if res.images and res.splits.get("val"):
+        click.echo(f"train with: semmap train --data {res.out} --out runs/train/{res.out.name}")
+    else:
+        click.echo("not enough labelled frames for training yet (it needs a train and a val image)")
 
 
 @annotate.command("convert", context_settings=CONTEXT)

@@ -30,6 +30,7 @@ from typing import Any
 from urllib.parse import urljoin, urlsplit
 
 import requests
+import requests.auth
 
 from annotate.errors import LabelStudioAuthError, LabelStudioError, LabelStudioUnreachableError, ProjectNotFoundError
 from toolkit.errors import UsageError
@@ -54,6 +55,20 @@ def key_kind(key: str) -> str:
         if isinstance(payload, dict) and payload.get("token_type") == "refresh":
             return "personal"
     return "legacy"
+
+
+class _HeaderAuth(requests.auth.AuthBase):
+    """Sets the Authorization header (or none); being explicit auth, it keeps requests from using .netrc."""
+
+    def __init__(self, headers: dict[str, str]) -> None:
+        self._headers = headers
+
+    def __call__(self, r: requests.PreparedRequest) -> requests.PreparedRequest:
+        r.headers.update(self._headers)
+        return r
+
+    def __repr__(self) -> str:
+        return "_HeaderAuth(<hidden>)"
 
 
 def _detail(resp: requests.Response) -> str:
@@ -114,7 +129,9 @@ class LabelStudioClient:
         self.backoff_s = float(backoff_s)
         self._sleep = sleep
         self._http = requests.Session()
-        self._http.trust_env = False  # no proxies or .netrc credentials from the environment
+        # Proxies from the environment are honoured, except for a server on this machine; .netrc
+        # never replaces the key because every request carries its own auth (_HeaderAuth).
+        self._http.trust_env = parts.hostname not in ("127.0.0.1", "localhost", "::1")
         self.requests_made = 0
 
     def __repr__(self) -> str:
@@ -161,15 +178,20 @@ class LabelStudioClient:
         return path if path.startswith(("http://", "https://")) else self.url + "/" + path.lstrip("/")
 
     def _once(self, method: str, path: str, auth: bool, files: Any, **kw: Any) -> requests.Response:
-        headers = {"Accept": "application/json"}
-        if auth:
-            headers.update(self._auth_headers())
+        headers = self._auth_headers() if auth else {}
         if files is not None:  # a retried upload starts its files again
             for _, (_, fh, _) in files:
                 fh.seek(0)
         self.requests_made += 1
         return self._http.request(
-            method, self._full(path), files=files, headers=headers, timeout=self.timeout, allow_redirects=False, **kw
+            method,
+            self._full(path),
+            files=files,
+            headers={"Accept": "application/json"},
+            auth=_HeaderAuth(headers),
+            timeout=self.timeout,
+            allow_redirects=False,
+            **kw,
         )
 
     def _send(

@@ -185,13 +185,14 @@ def ensure_local_storage(client: LabelStudioClient, project_id: int, images: Pat
 class _Predictor:
     """The detector's boxes for frames, as Label Studio predictions."""
 
-    def __init__(self, weights: str, device: str, score: float, cfg: LabelConfig, keep: tuple[str, ...]) -> None:
+    def __init__(self, weights: str, device: str, score: float) -> None:
         from toolkit.detector import Detector
 
         self.detector = Detector(weights, device=device, score_threshold=score)
         self.model_version = _model_version(weights)
-        self.cfg = cfg
-        self.keep = keep
+        self.classes = tuple(self.detector.classes)
+        self.cfg = LabelConfig(self.classes)  # the project's, once it is known
+        self.keep = self.classes
         self.boxes = 0
         self.left_out = 0
 
@@ -248,20 +249,14 @@ def push_frames(
     if not records:
         raise UsageError(f"{folder}: the manifest lists no frames")
     storage, root = choose_storage(spec.storage, spec.document_root, folder)
-    from toolkit.detector import load_checkpoint
-
-    det_classes: tuple[str, ...] = ()
-    if spec.weights:
-        _, meta, _ = load_checkpoint(spec.weights)
-        det_classes = tuple(meta["classes"])
-    extra = det_classes if spec.labels is None else ()
+    predictor = _Predictor(spec.weights, spec.device, spec.score_threshold) if spec.weights else None
+    extra = predictor.classes if predictor is not None and spec.labels is None else ()
     project, cfg, created, added = ensure_project(client, spec.project, spec.labels, extra)
     pid = int(project["id"])
     res = PushResult(client.url, pid, str(project["title"]), created, cfg.labels, added, storage, len(records))
-    predictor = None
-    if spec.weights:
-        keep = spec.labels if spec.labels is not None else cfg.labels
-        predictor = _Predictor(spec.weights, spec.device, spec.score_threshold, cfg, tuple(keep))
+    if predictor is not None:
+        predictor.cfg = cfg
+        predictor.keep = spec.labels if spec.labels is not None else cfg.labels
         res.model_version = predictor.model_version
     images = (folder / "images").resolve()
     if storage == "local":

@@ -167,14 +167,18 @@ def test_push_is_idempotent_and_a_failure_half_way_loses_nothing(
         first = tasks[0]
         assert first["data"]["image"].startswith(f"/data/upload/{pid}/")
         c.create_annotation(int(first["id"]), labeller_result([("chair", [10, 20, 60, 90])], 320, 180))
+        c.create_annotation(int(tasks[1]["id"]), [], was_cancelled=True)  # the labeller pressed Skip
+        grown = push_frames(frames, c, PushSpec("idempotent", labels=("sofa", "chair", "lamp"), storage="upload"))
+        assert grown.labels_added == ["lamp"] and grown.labels == ("sofa", "chair", "lamp") and grown.tasks_new == 0
     out = tmp_path / "voc"
     r = run(
         ["annotate", "pull", "--url", ls.url, "--project", "idempotent", "--out", str(out), "--format", "voc"], ls.legacy_token
     )
     assert r.exit_code == 0, r.output
-    assert f"{n} tasks: 1 labelled (0 without boxes, kept as negatives), {n - 1} still unlabelled, 0 skipped" in r.output
+    assert f"{n} tasks: 1 labelled (0 without boxes, kept as negatives), {n - 2} still unlabelled, 1 skipped" in r.output
+    assert "not enough labelled frames for training yet" in r.output
     classes, samples, _ = load_split(out, "train")
-    assert classes == ["sofa", "chair"] and samples[0].labels.tolist() == [2]
+    assert classes == ["sofa", "chair", "lamp"] and samples[0].labels.tolist() == [2]
     np.testing.assert_allclose(samples[0].boxes[0], [10, 20, 60, 90], atol=1.0)
     assert samples[0].image.read_bytes()[:3] == b"\xff\xd8\xff"  # downloaded from the server's uploads
 
