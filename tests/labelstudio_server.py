@@ -10,7 +10,8 @@ Facts it relies on (Label Studio 1.23.2):
   sets the admin's (40 hex characters);
 - local files are served only with ``LOCAL_FILES_SERVING_ENABLED=true`` and ``LOCAL_FILES_DOCUMENT_ROOT``;
 - ``LABEL_STUDIO_BASE_DATA_DIR`` keeps it out of ``~/.local/share/label-studio``;
-  ``LATEST_VERSION_CHECK=false`` and ``COLLECT_ANALYTICS=false`` keep it off the network.
+  ``LATEST_VERSION_CHECK=false`` and ``COLLECT_ANALYTICS=false`` keep it off the network;
+- ``CI`` is taken out of its environment: Label Studio reads ``CI=true`` as its own test setting.
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ def start_server(exe: Path, workdir: Path) -> LabelStudioServer:
         "LATEST_VERSION_CHECK": "false",
         "COLLECT_ANALYTICS": "false",
     }
+    env.pop("CI", None)  # Label Studio reads CI=true as its own CI and adds its migration linter app
     log = workdir / "server.log"
     cmd = [
         str(exe),
