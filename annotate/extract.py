@@ -8,12 +8,14 @@ time, every second by default). A due frame is taken unless it is
   ``min_sharpness``; the next frames stay due until a sharp one comes;
 - a near-duplicate: its 64-bit difference hash is within ``max_dup_bits`` bits of a frame already in
   the folder (from this session or any other); it then counts as taken for the spacing.
-Frames whose key is already in the manifest count as taken, so a re-run with the same options adds
-nothing and a re-run with denser options adds only the frames in between.
+Frames whose key is already in the manifest count as taken (their image is written again if it was
+lost), so a re-run with the same options adds nothing and a re-run with denser options adds only
+the frames in between.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -235,6 +237,7 @@ class ExtractResult:
     duplicates: int = 0
     no_pose: int = 0
     undecodable: int = 0
+    restored: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
     total_in_folder: int = 0
     stopped_at_max: bool = False
@@ -253,6 +256,7 @@ class ExtractResult:
             "duplicates": self.duplicates,
             "no_pose": self.no_pose,
             "undecodable": self.undecodable,
+            "restored": self.restored,
             "reasons": dict(self.reasons),
             "total_in_folder": self.total_in_folder,
             "stopped_at_max": self.stopped_at_max,
@@ -314,6 +318,11 @@ def extract_frames(
                 if key in keys:
                     res.already += 1
                     selector.taken(stamp, T)
+                    image = out / IMAGES / f"{key}.jpg"
+                    if not image.is_file():  # listed but lost: write it again
+                        with contextlib.suppress(DecodeError):
+                            atomic_write_bytes(image, encode_jpeg(color.rgb(msg, obj), spec.jpeg_quality))
+                            res.restored += 1
                     continue
                 if spec.max_frames is not None and len(res.new) >= spec.max_frames:
                     res.stopped_at_max = True

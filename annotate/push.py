@@ -264,6 +264,12 @@ def push_frames(
     have = existing_frames(client, pid, cfg.data_key)
     todo = [r for r in records if r.key not in have]
     res.tasks_existing = len(records) - len(todo)
+    missing = [r for r in todo if not (folder / r.image).is_file()]
+    if missing:
+        raise UsageError(
+            f"{folder / missing[0].image}: listed in the manifest but missing ({len(missing)} images missing); "
+            "re-run 'semmap annotate extract' on their session to write them again"
+        )
     again: list[tuple[int, FrameRecord]] = []
     if predictor is not None:
         for r in records:

@@ -113,8 +113,10 @@ def test_extract_takes_due_frames_and_skips_blurred_and_duplicates(tmp_path: Pat
     img = cv2.imread(str(out / r10.image))
     assert img is not None and img.shape == (48, 64, 3)
 
+    (out / r10.image).unlink()
     again = extract_frames(bag, out, ExtractSpec(every_m=0.5, every_deg=15))
     assert again.new == [] and again.already == 4 and len(read_manifest(out)) == 4
+    assert again.restored == 1 and (out / r10.image).is_file()
 
     denser = extract_frames(bag, out, ExtractSpec(every_m=0.25, every_deg=15))
     keys = [r.key for r in read_manifest(out)]

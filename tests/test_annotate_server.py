@@ -30,6 +30,7 @@ from annotate.propose import MGP_MODEL_VERSION
 from annotate.push import PushSpec, push_frames
 from toolkit.cli.main import cli
 from toolkit.detector import IMAGE_MEAN, IMAGE_STD, build_model, save_checkpoint
+from toolkit.errors import UsageError
 from toolkit.geometry import iou_matrix
 from toolkit.sim.session import KinectRig, SimSpec, simulate_session
 from toolkit.sim.world import CLASSES
@@ -341,3 +342,16 @@ def test_propose_carries_a_labelled_frame_to_its_neighbours(ls: LabelStudioServe
         **env,
     )
     assert "0 new tasks, 0 MGP predictions pushed; left alone: 0 labelled, 2 already proposed" in again.output
+
+
+def test_push_names_a_missing_image_before_sending_anything(
+    ls: LabelStudioServer, session: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    frames = tmp_path / "frames"
+    extract_frames(session[0], frames, ExtractSpec(every_m=0, every_deg=30))
+    lost = read_manifest(frames)[1]
+    (frames / lost.image).unlink()
+    with LabelStudioClient(ls.url, ls.legacy_token) as c:
+        with pytest.raises(UsageError, match=rf"{lost.key}.jpg: listed in the manifest but missing \(1 images missing\)"):
+            push_frames(frames, c, PushSpec("missing", storage="upload"))
+        assert list(c.tasks(int(c.project("missing")["id"]))) == []
