@@ -29,7 +29,7 @@ from toolkit import __version__
 from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text
-from toolkit.fusion import Hit, SemanticFusion, visible_cells
+from toolkit.fusion import Hit, SemanticFusion, sector_cells, seen_in_depth, visible_cells
 from toolkit.geometry import iou_matrix
 from toolkit.localise import localise, to_cell, to_map
 from toolkit.mgp import Propagator, merge
@@ -40,13 +40,21 @@ from toolkit.semantic_map import SemanticMap, extract_objects
 from toolkit.session.reader import open_session
 from toolkit.session.sync import FrameIterator
 
-__all__ = ["ReplayResult", "TruthDetector", "evaluate_map", "replay"]
+__all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "replay"]
 
 DetectFn = Callable[[list[np.ndarray]], list[Detections]]
 
 
+def detectable(o: dict[str, Any], min_visible: float = 0.3, min_pixels: int = 150, plain_pixels: int = 3000) -> bool:
+    """Whether a perfect detector would report a truth object of one frame: at least ``min_pixels``
+    visible, and either ``min_visible`` of it in view or ``plain_pixels`` (a big object cut by the
+    image edge is still plain to see)."""
+    return bool(o["pixels"] >= min_pixels and (o["visible_fraction"] >= min_visible or o["pixels"] >= plain_pixels))
+
+
 class TruthDetector:
-    """Ground-truth boxes of a simulated session as detections (score 1), keyed by the color stamp."""
+    """Ground-truth boxes of a simulated session as detections (score 1), keyed by the color stamp;
+    the objects :func:`detectable` keeps."""
 
     def __init__(self, truth: dict[str, Any], min_visible: float = 0.3, min_pixels: int = 150) -> None:
         self.classes = tuple(truth["classes"])
@@ -58,7 +66,7 @@ class TruthDetector:
         fr = self._by_stamp.get(self.stamp or -1)
         if fr is None:
             return [Detections.empty(self.classes) for _ in images]
-        objs = [o for o in fr["objects"] if o["visible_fraction"] >= self.min_visible and o["pixels"] >= self.min_pixels]
+        objs = [o for o in fr["objects"] if detectable(o, self.min_visible, self.min_pixels)]
         boxes = np.array([o["box"] for o in objs], np.float32).reshape(-1, 4)
         labels = np.array([self.classes.index(o["label"]) for o in objs], np.int64)
         return [Detections(boxes, labels, np.ones(len(objs), np.float32), np.zeros(len(objs), bool), self.classes)]
@@ -85,6 +93,28 @@ def _heading_and_hfov(frame: Frame) -> tuple[tuple[float, float], float, float]:
     w = frame.color.shape[1]
     hfov = 2 * math.atan(w / (2 * frame.K[0, 0]))
     return (float(frame.T_map_cam[0, 3]), float(frame.T_map_cam[1, 3])), heading, hfov
+
+
+def _box_bearings(frame: Frame, box: np.ndarray) -> tuple[float, float]:
+    """Map-frame bearings (radians) of the rays through a box's left and right edges."""
+    assert frame.T_map_cam is not None
+    R = frame.T_map_cam[:3, :3]
+    fx, cx = frame.K[0, 0], frame.K[0, 2]
+    out = []
+    for u in (float(box[0]), float(box[2])):
+        d = R @ np.array([(u - 0.5 - cx) / fx, 0.0, 1.0])
+        out.append(math.atan2(d[1], d[0]))
+    return out[0], out[1]
+
+
+def _raw_fraction(depth_m: np.ndarray, box: np.ndarray) -> float:
+    """Share of a box's pixels with a valid depth in the unrepaired image."""
+    h, w = depth_m.shape
+    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
+    c1, r1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+    if c1 <= c0 or r1 <= r0:
+        return 0.0
+    return float(np.count_nonzero(depth_m[r0:r1, c0:c1])) / ((r1 - r0) * (c1 - c0))
 
 
 STATE_FILE = "state.npz"
@@ -255,8 +285,25 @@ def replay(
             fusion.set_grid(grid)
         hits = []
         records = []
+        xy, heading, hfov = _heading_and_hfov(frame)
+        visible = visible_cells(grid, xy, heading, hfov, cfg.fusion.max_range_m)
+        if cfg.fusion.view_heights_m:
+            fc = cfg.fusion
+            visible = seen_in_depth(
+                visible, grid, frame.T_map_cam, frame.K, e.depth, tuple(fc.view_heights_m), fc.view_tolerance_m
+            )
+        shielded = []
         for b, lab, sc, pr in zip(boxes.boxes_xyxy, boxes.labels, boxes.scores, boxes.propagated, strict=True):
-            p_cam = localise(e.depth, frame.K, b, cfg.localise.method, cfg.localise.min_points)
+            p_cam = None
+            m = cfg.localise.edge_margin_px
+            hh, ww = e.depth.shape
+            cut = m >= 0 and (b[0] <= m or b[1] <= m or b[2] >= ww - m or b[3] >= hh - m)
+            if not cut and _raw_fraction(frame.depth_m, b) >= cfg.localise.min_raw_fraction:
+                p_cam = localise(e.depth, frame.K, b, cfg.localise.method, cfg.localise.min_points)
+            reach = cfg.fusion.max_range_m
+            if p_cam is not None:
+                reach = min(reach, math.hypot(p_cam[0], p_cam[2]) + cfg.fusion.box_margin_m)
+            shielded.append((int(lab), sector_cells(visible, grid, xy, _box_bearings(frame, b), reach)))
             rec: dict[str, Any] = {
                 "box": [round(float(v), 1) for v in b],
                 "label": classes[int(lab)],
@@ -276,8 +323,7 @@ def replay(
             records.append(rec)
         timings["localise"] += time.perf_counter() - t
         t = time.perf_counter()
-        xy, heading, hfov = _heading_and_hfov(frame)
-        fusion.update(hits, visible_cells(grid, xy, heading, hfov, cfg.fusion.max_range_m))
+        fusion.update(hits, visible, shielded)
         timings["fusion"] += time.perf_counter() - t
         fresh_rec = [
             {"box": [round(float(v), 1) for v in b], "label": classes[int(lab)], "score": round(float(sc), 4)}
@@ -347,7 +393,9 @@ def replay(
     session_s = (span[1] - span[0]) / 1e9 * used / (used - 1) if used > 1 else 0.0
     evaluation = None
     if truth is not None:
-        evaluation = evaluate_map(smap, truth, _frame_eval_from(out / "detections.jsonl", classes))
+        evaluation = evaluate_map(
+            smap, truth, _frame_eval_from(out / "detections.jsonl", classes), max_range_m=cfg.fusion.max_range_m
+        )
         atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
         files.append("evaluation.json")
     run = {
@@ -494,17 +542,24 @@ def _rect_distance(rect: tuple[float, float, float, float], p: tuple[float, floa
 
 
 def evaluate_map(
-    smap: SemanticMap, truth: dict[str, Any], frame_eval: list[dict[str, Any]] | None = None, radius_m: float = 0.5
+    smap: SemanticMap,
+    truth: dict[str, Any],
+    frame_eval: list[dict[str, Any]] | None = None,
+    radius_m: float = 0.5,
+    max_range_m: float = 4.5,
 ) -> dict[str, Any]:
     """Object-level precision/recall/F1 per class and position error; frame-level detection recall and
     precision with and without MGP.
 
     Matching rule: a map object matches a true object of the same class whose footprint centre lies
     within ``radius_m`` of the object's rectangle; pairs are taken greedily by that distance, one to
-    one. Only true objects the camera saw (in at least one frame's truth) count. Position error is the
+    one. Only true objects the camera saw count: :func:`detectable` in at least one frame, within
+    ``max_range_m`` (the depth range: farther objects cannot be placed). Position error is the
     distance from the rectangle's centre to the true centre, over matched pairs.
     """
-    seen_ids = {o["id"] for f in truth["frames"] for o in f["objects"] if o["visible_fraction"] >= 0.3 and o["pixels"] >= 150}
+    seen_ids = {
+        o["id"] for f in truth["frames"] for o in f["objects"] if detectable(o) and o.get("distance_m", 0.0) <= max_range_m
+    }
     gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
     classes = list(truth["classes"])
     per: dict[str, Any] = {}
@@ -542,7 +597,8 @@ def evaluate_map(
 
 
 def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> dict[str, Any]:
-    """Detection recall/precision per frame (IoU >= 0.5, same class) for fresh boxes and after MGP."""
+    """Detection recall/precision per frame (IoU >= 0.5, same class) for fresh boxes and after MGP.
+    The truth is the :func:`detectable` objects; a box on a barely visible object is ignored."""
     by = {f["stamp_ns"]: f for f in truth["frames"]}
     classes = list(truth["classes"])
     out = {}
@@ -552,18 +608,23 @@ def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> di
             fr = by.get(fe["stamp_ns"])
             if fr is None:
                 continue
-            gt = [o for o in fr["objects"] if o["visible_fraction"] >= 0.3 and o["pixels"] >= 150]
+            gt = [o for o in fr["objects"] if detectable(o)]
+            # Boxes on objects too hidden to count (like VOC's "difficult") are neither right nor wrong.
+            hard = [o for o in fr["objects"] if not detectable(o)]
             gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
             gl = np.array([classes.index(o["label"]) for o in gt], int)
+            hb = np.array([o["box"] for o in hard], np.float64).reshape(-1, 4)
+            hl = np.array([classes.index(o["label"]) for o in hard], int)
             d: Detections = fe[key]
             ious = iou_matrix(d.boxes_xyxy.astype(np.float64), gb)
+            hious = iou_matrix(d.boxes_xyxy.astype(np.float64), hb)
             used = np.zeros(len(gb), bool)
             for k in np.argsort(-d.scores, kind="stable"):
                 cand = np.where((gl == d.labels[k]) & ~used, ious[k], 0.0) if len(gb) else np.zeros(0)
                 if cand.size and cand.max() >= 0.5:
                     used[int(np.argmax(cand))] = True
                     tp += 1
-                else:
+                elif not (len(hb) and np.any((hl == d.labels[k]) & (hious[k] >= 0.5))):
                     fp += 1
             fn += int((~used).sum())
         out["without_mgp" if key == "fresh" else "with_mgp"] = {

@@ -150,3 +150,63 @@ def test_bench_fusion_writes_json(tmp_path) -> None:  # type: ignore[no-untyped-
     data = json.loads(out.read_text())
     assert data["visible_cells_per_frame"] > 100
     assert data["updates_per_s"] > 0
+
+
+def test_cells_in_a_boxs_sector_get_no_miss_of_its_class() -> None:
+    f = SemanticFusion(CLASSES)
+    g = _room()
+    f.set_grid(g)
+    vis = (np.array([25, 25, 25]), np.array([40, 41, 42]))
+    f.update([], vis, shielded=[(0, np.array([25 * g.width + 41]))])
+    assert f.logodds[0, 25, 41] == pytest.approx(f.l0)  # shielded for the sofa
+    assert f.logodds[0, 25, 42] < f.l0 and f.logodds[1, 25, 41] < f.l0  # but not elsewhere or for the chair
+
+
+@pytest.mark.parametrize("on_miss", [True, False])
+def test_the_geometric_channel_on_misses_is_a_switch(on_miss: bool) -> None:
+    f = SemanticFusion(CLASSES, FusionConfig(geometry_on_miss=on_miss))
+    f.set_grid(_room())
+    f.update([], (np.array([25, 25]), np.array([40, 55])))  # a free cell and an obstacle cell
+    free, obstacle = f.logodds[0, 25, 40] - f.l0, f.logodds[0, 25, 55] - f.l0
+    assert free < 0 and obstacle < 0
+    assert (abs(free - obstacle) > 0.1) == on_miss
+
+
+def test_sector_cells_keep_the_view_between_the_bearings_and_within_reach() -> None:
+    from toolkit.fusion import sector_cells
+
+    d = np.zeros((100, 100), np.int8)
+    g = OccupancyGrid(d, 0.05, (-2.5, -2.5, 0.0), "map", 0)
+    vis = visible_cells(g, (0.0, 0.0), 0.0, math.radians(60), 2.0)
+    lin = sector_cells(vis, g, (0.0, 0.0), (-0.1, 0.1), 1.5)
+    rows, cols = lin // g.width, lin % g.width
+    x, y = -2.5 + (cols + 0.5) * 0.05, -2.5 + (rows + 0.5) * 0.05
+    assert len(lin) > 20
+    assert np.all(np.hypot(x, y) <= 1.5) and np.all(np.abs(np.arctan2(y, x)) <= 0.1 + math.atan2(0.036, 0.05))
+    ahead = (int((0 + 2.5) / 0.05), int((1.0 + 2.5) / 0.05))  # (row, col) 1 m straight ahead
+    assert ahead[0] * g.width + ahead[1] in set(lin.tolist())
+    other = sector_cells(vis, g, (0.0, 0.0), (0.4, 0.5), 1.5)
+    far = set(lin[np.hypot(x, y) > 0.5].tolist())  # near the camera a cell spans a wide angle
+    assert len(other) > 0 and len(far) > 10 and not far & set(other.tolist())
+
+
+def test_seen_in_depth_drops_cells_behind_a_wall_below_the_image_or_in_holes() -> None:
+    from toolkit.fusion import seen_in_depth
+
+    g = OccupancyGrid(np.zeros((60, 100), np.int8), 0.05, (-0.5, -1.5, 0.0), "map", 0)
+    # A camera 0.5 m above the floor at the map origin looking along +x (optical z = map x, x = -y, y = -z).
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
+    T[2, 3] = 0.5
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    depth = np.full((240, 320), 2.0, np.float32)  # a wall 2 m ahead
+    depth[:, 200:] = 0.0  # a hole on the right part of the image (map -y side)
+    rows, cols = np.mgrid[0:60, 0:100]
+    sr, sc = seen_in_depth((rows.ravel(), cols.ravel()), g, T, K, depth)
+    x, y = -0.5 + (sc + 0.5) * 0.05, -1.5 + (sr + 0.5) * 0.05
+    assert len(sr) > 50
+    assert np.all(x <= 2.0 + 0.15 + 0.05)  # nothing behind the wall
+    assert np.all(x > 0.3)  # the floor right in front of the camera is below the image
+    assert np.all(y > -0.2 * x)  # the hole on the right hides its cells (column 200 is 40 px right of centre)
+    near = np.any((np.abs(x - 1.0) < 0.03) & (np.abs(y) < 0.03))
+    assert near  # 1 m straight ahead is seen

@@ -181,6 +181,15 @@ class LocaliseConfig:
         choices=("centroid", "cluster"),
     )
     min_points: int = param(20, "a box with fewer valid depth points is not localised", min=1, max=1000000)
+    edge_margin_px: int = param(
+        -1, "a box this close to the image border is cut off and not localised (-1: localise every box)", min=-1, max=1000
+    )
+    min_raw_fraction: float = param(
+        0.1,
+        "a box whose share of valid depth before repair is below this is not localised (the repair only invents its depth)",
+        min=0.0,
+        max=1.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -208,10 +217,23 @@ class FusionConfig:
         metadata={"help": "P(M|not L) per geometric class"},
     )
     near_m: float = param(0.2, "a free cell this close to an obstacle is M3", min=0.0, max=10.0)
+    geometry_on_miss: bool = param(
+        False, "also apply P(M|L)/P(M|~L) on a miss (the paper's eq. 13 read literally: the same static evidence every frame)"
+    )
     clamp_min: float = param(0.12, "lowest stored probability (clamped log-odds)", min=0.001, max=0.5)
     clamp_max: float = param(0.97, "highest stored probability (clamped log-odds)", min=0.5, max=0.999)
     threshold: float = param(0.7, "a cell holds the object when P(L) ends above this", min=0.0, max=1.0)
     max_range_m: float = param(4.5, "misses are counted only up to this depth", min=0.1, max=50.0)
+    view_heights_m: list[float] = param(
+        [0.3, 0.7],
+        "a cell counts as looked at when its centre at one of these heights is seen in the depth image",
+        min=0.0,
+        max=10.0,
+    )
+    view_tolerance_m: float = param(0.15, "depth may fall this short of a cell and still see it", min=0.0, max=5.0)
+    box_margin_m: float = param(
+        1.0, "cells in a box's viewing sector up to this far behind its point get no miss of its class", min=0.0, max=50.0
+    )
 
 
 @dataclass(frozen=True)

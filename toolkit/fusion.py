@@ -10,6 +10,8 @@ becomes, in log-odds,
 
 A miss is applied to the cells of a class that lie in the camera's field this frame (horizontal field
 of view, up to ``max_range_m``, not behind an obstacle in the grid) and got no observation of it.
+Cells inside the viewing sector of a box of that class (up to ``box_margin_m`` behind its point) get
+no miss either: the box says the object is in there, the point only says where its mean lies.
 Each cell changes at most once per class and frame. Values are clamped to
 [``clamp_min``, ``clamp_max``] so that evidence can always be overturned.
 
@@ -29,7 +31,18 @@ from numpy.typing import NDArray
 from toolkit.config import FusionConfig
 from toolkit.records import OccupancyGrid
 
-__all__ = ["GEO_FREE", "GEO_NEAR", "GEO_OBSTACLE", "GEO_UNKNOWN", "SemanticFusion", "geometric_classes", "visible_cells"]
+__all__ = [
+    "GEO_FREE",
+    "GEO_NEAR",
+    "GEO_OBSTACLE",
+    "GEO_UNKNOWN",
+    "Hit",
+    "SemanticFusion",
+    "geometric_classes",
+    "sector_cells",
+    "seen_in_depth",
+    "visible_cells",
+]
 
 GEO_OBSTACLE, GEO_UNKNOWN, GEO_NEAR, GEO_FREE = 0, 1, 2, 3
 OCCUPIED = 65  # map_server's default occupied threshold (percent)
@@ -82,6 +95,75 @@ def _logit(p: float) -> float:
     return math.log(p / (1 - p))
 
 
+def seen_in_depth(
+    visible: tuple[NDArray[np.int64], NDArray[np.int64]],
+    grid: OccupancyGrid,
+    T_map_cam: NDArray[np.float64],
+    K: NDArray[np.float64],
+    depth_m: NDArray[np.float32],
+    heights_m: tuple[float, ...] = (0.3, 0.7),
+    tolerance_m: float = 0.15,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The ``visible`` cells the camera really looked at this frame: a cell counts when, at one of
+    ``heights_m`` above the map plane, its centre projects into the image and the depth measured
+    there reaches it (at least its depth minus ``tolerance_m``). This drops what the 2-D cast cannot
+    know: cells below the image's lower edge (a low bench right in front of the robot), cells hidden
+    by things the laser grid lacks, and cells where the depth is a hole.
+
+    ``depth_m``: ``(H, W) float32`` metres registered to the color image of ``K``; 0 = invalid."""
+    rows, cols = visible
+    if rows.size == 0:
+        return visible
+    res = grid.resolution_m
+    ox, oy, _ = grid.origin_xy_yaw
+    h, w = depth_m.shape
+    R, t = T_map_cam[:3, :3], T_map_cam[:3, 3]
+    seen = np.zeros(rows.shape, bool)
+    xy = np.stack([ox + (cols + 0.5) * res, oy + (rows + 0.5) * res], 1)
+    for z in heights_m:
+        p_map = np.concatenate([xy, np.full((len(xy), 1), z)], 1)
+        p_cam = (p_map - t) @ R  # R^T (p - t), row-wise
+        zc = p_cam[:, 2]
+        front = zc > 0.1
+        u = np.full(zc.shape, -1, np.int64)
+        v = np.full(zc.shape, -1, np.int64)
+        u[front] = np.floor(K[0, 0] * p_cam[front, 0] / zc[front] + K[0, 2] + 0.5).astype(np.int64)
+        v[front] = np.floor(K[1, 1] * p_cam[front, 1] / zc[front] + K[1, 2] + 0.5).astype(np.int64)
+        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.zeros(zc.shape, np.float32)
+        d[ok] = depth_m[v[ok], u[ok]]
+        seen |= ok & (d > 0) & (d >= zc - tolerance_m)
+    return rows[seen], cols[seen]
+
+
+def sector_cells(
+    visible: tuple[NDArray[np.int64], NDArray[np.int64]],
+    grid: OccupancyGrid,
+    cam_xy: tuple[float, float],
+    bearings: tuple[float, float],
+    max_dist_m: float,
+) -> NDArray[np.int64]:
+    """Linear indices (``row * width + col``) of the ``visible`` cells whose centre lies between the two
+    ``bearings`` (radians in the map, seen from ``cam_xy``) and within ``max_dist_m`` of the camera:
+    the part of the view a detection box covers. A box says its object is somewhere in there, so
+    those cells must not count as a miss of its class."""
+    rows, cols = visible
+    if rows.size == 0:
+        return rows
+    res = grid.resolution_m
+    ox, oy, _ = grid.origin_xy_yaw
+    dx = ox + (cols + 0.5) * res - cam_xy[0]
+    dy = oy + (rows + 0.5) * res - cam_xy[1]
+    lo, hi = bearings
+    mid = (lo + hi) / 2
+    half = abs(math.remainder(hi - lo, 2 * math.pi)) / 2
+    off = np.abs(np.remainder(np.arctan2(dy, dx) - mid + math.pi, 2 * math.pi) - math.pi)
+    # A cell is in the sector when any part of it is: widen by the angle a half cell subtends.
+    dist = np.hypot(dx, dy)
+    inside = (off <= half + np.arctan2(0.71 * res, np.maximum(dist, res))) & (dist <= max_dist_m)
+    return (rows[inside] * grid.width + cols[inside]).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class Hit:
     """One observation in the grid: class index, cell ``(row, col)``, whether it came from MGP."""
@@ -109,7 +191,8 @@ class SemanticFusion:
             np.float32,
         )
         self.l_hit = (math.log(c.p_detect_given_object / c.p_detect_given_empty) + geo_ratio).astype(np.float32)
-        self.l_miss = (math.log((1 - c.p_detect_given_object) / (1 - c.p_detect_given_empty)) + geo_ratio).astype(np.float32)
+        miss_geo = geo_ratio if c.geometry_on_miss else np.zeros_like(geo_ratio)
+        self.l_miss = (math.log((1 - c.p_detect_given_object) / (1 - c.p_detect_given_empty)) + miss_geo).astype(np.float32)
         self.l0 = _logit(c.prior)
         self.lo, self.hi = _logit(c.clamp_min), _logit(c.clamp_max)
         self.grid: OccupancyGrid | None = None
@@ -195,8 +278,15 @@ class SemanticFusion:
         return out
 
     # ------------------------------------------------------------------------------------------ update
-    def update(self, hits: list[Hit], visible: tuple[NDArray[np.int64], NDArray[np.int64]] | None) -> None:
-        """One frame: raise the hit cells of their class, lower the visible cells of each class that got no hit."""
+    def update(
+        self,
+        hits: list[Hit],
+        visible: tuple[NDArray[np.int64], NDArray[np.int64]] | None,
+        shielded: list[tuple[int, NDArray[np.int64]]] | None = None,
+    ) -> None:
+        """One frame: raise the hit cells of their class, lower the visible cells of each class that got
+        no hit. ``shielded``: ``(class, linear cell indices)`` that get no miss of that class this frame
+        (the cells in the viewing sector of a box of that class, see :func:`sector_cells`)."""
         if self.grid is None or self.geo is None:
             raise RuntimeError("SemanticFusion.update before set_grid")
         self.frames += 1
@@ -212,12 +302,15 @@ class SemanticFusion:
         geo = self.geo.reshape(-1)
         hit_idx = [np.fromiter(cells, np.int64, len(cells)) for cells in hit_sets]
         saved = [flat[idx, k] for k, idx in enumerate(hit_idx)]
+        keep = [(k, idx, flat[idx, k]) for k, idx in (shielded or []) if idx.size and visible is not None]
         if visible is not None and visible[0].size:
             # Misses for every class over the whole view in one gather/scatter ...
             vis = visible[0] * w + visible[1]
             flat[vis] = np.clip(flat[vis] + self.l_miss[geo[vis]][:, None], self.lo, self.hi)
+        for k, idx, before in keep:  # ... shielded cells get their pre-miss value back ...
+            flat[idx, k] = before
         for k, idx in enumerate(hit_idx):
-            if idx.size:  # ... then the hit cells get their pre-miss value back plus the hit update.
+            if idx.size:  # ... and the hit cells their pre-miss value plus the hit update.
                 flat[idx, k] = np.clip(saved[k] + self.l_hit[geo[idx]], self.lo, self.hi)
 
     # ------------------------------------------------------------------------------------------ results
