@@ -598,7 +598,8 @@ def evaluate_map(
 
 def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> dict[str, Any]:
     """Detection recall/precision per frame (IoU >= 0.5, same class) for fresh boxes and after MGP.
-    The truth is the :func:`detectable` objects; a box on a barely visible object is ignored."""
+    The truth is the objects at least 30 % in view with 150 pixels; an unmatched box whose area lies at
+    least half on a less visible object of its class is ignored."""
     by = {f["stamp_ns"]: f for f in truth["frames"]}
     classes = list(truth["classes"])
     out = {}
@@ -608,16 +609,17 @@ def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> di
             fr = by.get(fe["stamp_ns"])
             if fr is None:
                 continue
-            gt = [o for o in fr["objects"] if detectable(o)]
-            # Boxes on objects too hidden to count (like VOC's "difficult") are neither right nor wrong.
-            hard = [o for o in fr["objects"] if not detectable(o)]
+            # Objects less than 30 % in view (cut by the image edge or hidden) are like VOC's
+            # "difficult": a box lying mostly on one (COCO's ignore rule) is neither right nor wrong.
+            gt = [o for o in fr["objects"] if detectable(o, plain_pixels=1 << 62)]
+            hard = [o for o in fr["objects"] if not detectable(o, plain_pixels=1 << 62)]
             gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
             gl = np.array([classes.index(o["label"]) for o in gt], int)
             hb = np.array([o["box"] for o in hard], np.float64).reshape(-1, 4)
             hl = np.array([classes.index(o["label"]) for o in hard], int)
             d: Detections = fe[key]
             ious = iou_matrix(d.boxes_xyxy.astype(np.float64), gb)
-            hious = iou_matrix(d.boxes_xyxy.astype(np.float64), hb)
+            hious = iou_matrix(d.boxes_xyxy.astype(np.float64), hb, over_a=True)
             used = np.zeros(len(gb), bool)
             for k in np.argsort(-d.scores, kind="stable"):
                 cand = np.where((gl == d.labels[k]) & ~used, ious[k], 0.0) if len(gb) else np.zeros(0)

@@ -86,7 +86,8 @@ def test_fast_propagation_agrees_with_the_literal_algorithm_on_real_frames(reald
     b = cv2.cvtColor(cv2.imread(str(d / "2.png")), cv2.COLOR_BGR2RGB)
     boxes = [[80, 60, 260, 220], [300, 100, 460, 300], [420, 200, 600, 400], [150, 250, 330, 450]]
     dets = _dets(boxes, [0, 1, 2, 0])
-    p = Propagator(MgpConfig(max_corners_per_box=50, track_scale=1.0, lk_window_px=15, pyramid_levels=3))
+    # The literal algorithm moves boxes by the mean flow only, so the fast one is compared without scaling.
+    p = Propagator(MgpConfig(max_corners_per_box=50, track_scale=1.0, lk_window_px=15, pyramid_levels=3, max_scale_step=1.0))
     p.step(a, dets)
     fast = p.step(b, Detections.empty(CLASSES))
     slow = propagate_per_box(a, b, dets, MgpConfig(max_corners_per_box=50, lk_window_px=15, pyramid_levels=3))
@@ -104,7 +105,7 @@ def test_fast_propagation_agrees_with_the_literal_algorithm_on_real_frames(reald
     moved = q.step(np.ascontiguousarray(y), Detections.empty(CLASSES))
     assert len(moved) == len(boxes)
     assert np.abs(moved.boxes_xyxy - np.array(boxes) - np.array([7, -4, 7, -4])).max() < 0.5
-    r = Propagator()
+    r = Propagator(MgpConfig(max_scale_step=1.0))
     r.step(a, dets)
     default = r.step(b, Detections.empty(CLASSES))
     assert len(default) >= 3
@@ -143,3 +144,38 @@ def test_bench_mgp_writes_json(realdata: Path, tmp_path: Path, monkeypatch: pyte
     data = json.loads(out.read_text())
     assert data["boxes"] == 10 and data["size"] == "640x480"
     assert data["literal_per_box_ms_per_frame"] > data["propagator_ms_per_frame"] > 0
+
+
+def test_a_box_scales_with_its_content_and_keeps_a_side_at_the_border() -> None:
+    base = _textured(5)
+    h, w = 480, 640
+    a = np.ascontiguousarray(base[:h, :w])
+    # The content grows by 6 % about (320, 240): the robot drives towards it.
+    M = np.array([[1.06, 0, -0.06 * 320], [0, 1.06, -0.06 * 240]])
+    b = cv2.warpAffine(a, M, (w, h), flags=cv2.INTER_LINEAR)
+    box = [220.0, 160.0, 380.0, 300.0]
+    p = Propagator()
+    p.step(a, _dets([box]))
+    out = p.step(b, Detections.empty(CLASSES))
+    want = M @ np.array([[box[0], box[2]], [box[1], box[3]], [1, 1]])  # corners moved by the zoom
+    assert np.abs(out.boxes_xyxy[0] - [want[0, 0], want[1, 0], want[0, 1], want[1, 1]]).max() < 1.5
+    still = Propagator(MgpConfig(max_scale_step=1.0)).carry_between(a, b, _dets([box]))
+    width = still.boxes_xyxy[0, 2] - still.boxes_xyxy[0, 0]
+    assert abs(width - 160) < 0.5  # move-only keeps the size
+    # A box cut by the left border while the content moves right keeps its left side at 0.
+    shifted = np.ascontiguousarray(base[:h, 52 : 52 + w])  # content moves by +8 px
+    p0 = np.ascontiguousarray(base[:h, 60 : 60 + w])
+    cut = Propagator().carry_between(p0, shifted, _dets([[0.0, 100.0, 120.0, 260.0]]))
+    assert cut.boxes_xyxy[0, 0] == 0.0 and abs(cut.boxes_xyxy[0, 2] - 128) < 1.0
+    loose = Propagator(MgpConfig(keep_border=False)).carry_between(p0, shifted, _dets([[0.0, 100.0, 120.0, 260.0]]))
+    assert abs(loose.boxes_xyxy[0, 0] - 8) < 1.0
+
+
+def test_decayed_boxes_below_the_floor_are_dropped() -> None:
+    base = _textured(6)
+    seq = [np.ascontiguousarray(base[20 + k : 500 + k, 30 + k : 670 + k]) for k in range(5)]
+    p = Propagator(MgpConfig(score_decay=0.9, min_score=0.6))
+    p.step(seq[0], _dets([[100, 100, 220, 200], [300, 100, 420, 200]], scores=[0.9, 0.7]))
+    alive = [len(p.step(s, Detections.empty(CLASSES))) for s in seq[1:]]
+    # 0.9 -> .81 .73 .66 .59 (dropped at the fourth step); 0.7 -> .63 (dropped at the second).
+    assert alive == [2, 1, 1, 0]

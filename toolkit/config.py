@@ -165,6 +165,11 @@ class MgpConfig:
         1.0, "a corner counts as tracked when tracking it back lands this close (0 = LK status only)", min=0.0, max=100.0
     )
     score_decay: float = param(1.0, "a propagated box's score is multiplied by this per frame", min=0.0, max=1.0)
+    min_score: float = param(0.0, "a propagated box whose decayed score falls below this is dropped", min=0.0, max=1.0)
+    max_scale_step: float = param(
+        1.1, "a box also scales by its corners' spread, by at most this factor per frame (1 = move only)", min=1.0, max=2.0
+    )
+    keep_border: bool = param(True, "a box side at the image border stays at the border when the box moves")
     nms_iou: float = param(0.5, "IoU for merging propagated and fresh boxes", min=0.0, max=1.0)
     backward_frames: int = param(
         3, "direction backward/both: boxes of up to this many later frames are carried back to each frame", min=1, max=100

@@ -128,8 +128,9 @@ def transform_points(T_a_b: Array, points_b: NDArray[np.floating]) -> NDArray[np
     return pts @ T_a_b[:3, :3].T + T_a_b[:3, 3]
 
 
-def iou_matrix(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.float64]:
-    """IoU ``(len(a), len(b))`` of XYXY boxes."""
+def iou_matrix(a: NDArray[np.floating], b: NDArray[np.floating], over_a: bool = False) -> NDArray[np.float64]:
+    """IoU ``(len(a), len(b))`` of XYXY boxes; with ``over_a``, the intersection over the area of the
+    ``a`` box instead (COCO's rule for matching a detection to an ignore region)."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)))
     ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
@@ -139,5 +140,7 @@ def iou_matrix(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.f
     inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
     area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    if over_a:
+        return np.where(area_a[:, None] > 0, inter / np.maximum(area_a[:, None], 1e-12), 0.0)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)

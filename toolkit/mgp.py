@@ -18,6 +18,8 @@ through one LK call (OpenCV's Python binding does not take prebuilt pyramids, so
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -91,6 +93,11 @@ class Propagator:
             return None
         return self.move(self._prev, small, self._boxes, self._full_size)
 
+    def carry_between(self, rgb_src: NDArray[np.uint8], rgb_dst: NDArray[np.uint8], boxes: Detections) -> Detections:
+        """``boxes`` of the image ``rgb_src`` moved into ``rgb_dst`` (no state kept)."""
+        size = (rgb_src.shape[1], rgb_src.shape[0])
+        return self.move(self.tracking_image(rgb_src), self.tracking_image(rgb_dst), boxes, size)
+
     def move(self, src: np.ndarray, dst: np.ndarray, boxes: Detections, full_size: tuple[int, int]) -> Detections:
         """``boxes`` of the frame whose tracking image is ``src`` moved into the frame of ``dst`` (either
         direction in time); ``full_size`` is the full-resolution ``(width, height)`` they are in."""
@@ -141,9 +148,27 @@ class Propagator:
                 continue
             d = flow[tracked].mean(0)
             moved[k] += np.array([d[0], d[1], d[0], d[1]], np.float32)
+            if cfg.max_scale_step > 1.0 and tracked.sum() >= 3:
+                # The corners' spread about their mean says how much the object grew or shrank.
+                a = p0f[tracked]
+                b = a + flow[tracked]
+                s0 = float(((a - a.mean(0)) ** 2).sum())
+                if s0 > 1.0:
+                    g = math.sqrt(float(((b - b.mean(0)) ** 2).sum()) / s0)
+                    g = min(max(g, 1.0 / cfg.max_scale_step), cfg.max_scale_step)
+                    cxy = (moved[k, :2] + moved[k, 2:]) / 2
+                    half = (moved[k, 2:] - moved[k, :2]) / 2 * g
+                    moved[k] = np.concatenate([cxy - half, cxy + half])
             keep[k] = True
+        if cfg.keep_border:
+            # A side at the image border stays there: the part of the object beyond it is still there.
+            src = boxes.boxes_xyxy
+            for j, limit in ((0, 0.0), (1, 0.0), (2, float(full_w)), (3, float(full_h))):
+                at = np.abs(src[:, j] - limit) <= 1.0
+                moved[at, j] = limit
         _clip_boxes(moved, full_w, full_h)
         keep &= (moved[:, 2] - moved[:, 0] >= 2) & (moved[:, 3] - moved[:, 1] >= 2)
+        keep &= boxes.scores * cfg.score_decay >= cfg.min_score
         self.stats["propagated"] += int(keep.sum())
         self.stats["dropped"] += int((~keep).sum())
         return _propagated(boxes, moved, keep, cfg.score_decay)
@@ -198,7 +223,13 @@ def _clip_boxes(boxes: NDArray[np.float32], width: int, height: int) -> None:
     boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, height)
 
 
-def _propagated(boxes: Detections, moved: NDArray[np.float32], keep: NDArray[np.bool_], decay: float) -> Detections:
-    """The kept boxes at their moved positions, flagged propagated, scores times ``decay``."""
+def _propagated(
+    boxes: Detections, moved: NDArray[np.float32], keep: NDArray[np.bool_], decay: float, min_score: float = 0.0
+) -> Detections:
+    """The kept boxes at their moved positions, flagged propagated, scores times ``decay``; boxes whose
+    decayed score falls below ``min_score`` are dropped (so a box lives a number of frames that grows
+    with its confidence)."""
+    scores = boxes.scores * decay
+    keep = keep & (scores >= min_score)
     n = int(keep.sum())
-    return Detections(moved[keep], boxes.labels[keep], boxes.scores[keep] * decay, np.ones(n, bool), boxes.classes)
+    return Detections(moved[keep], boxes.labels[keep], scores[keep], np.ones(n, bool), boxes.classes)
