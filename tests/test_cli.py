@@ -6,7 +6,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import click
-import pytest
 from click.testing import CliRunner
 
 from toolkit.cli.main import cli
@@ -27,7 +26,7 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED = ["report"]
+PLANNED: list[str] = []
 
 
 def run(*args: str) -> object:
@@ -57,13 +56,6 @@ def test_every_command_has_help_with_an_example() -> None:
     for path, cmd in _walk(cli):
         assert cmd.help and cmd.help.strip(), f"{path} has no help"
         assert "Example" in cmd.help and "semmap " in cmd.help.split("Example", 1)[1], f"{path} help lacks an example"
-
-
-@pytest.mark.parametrize("command", PLANNED)
-def test_planned_commands_say_so_and_exit_2(command: str) -> None:
-    r = run(*command.split(), "--anything", "x")
-    assert r.exit_code == 2
-    assert f"'semmap {command}' is not built yet" in r.output
 
 
 def test_inspect_human_and_json(make_session: Callable[..., Path]) -> None:

@@ -1,0 +1,634 @@
+"""semmap report: tables checked number by number against their source files, figures checked as PNGs
+of the expected size, the HTML loaded in headless Chromium, bad inputs refused in one line.
+
+One ``semmap report paper --quick`` run (module fixture) provides the replay runs, benchmarks and
+evaluations; a tiny training run and an oracle ``bench replay`` are added for the inputs the paper
+run does not make.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html.parser
+import io
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner
+
+from toolkit.cli.main import cli
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def run(*args: str) -> Any:
+    return CliRunner().invoke(cli, list(args), catch_exceptions=False)
+
+
+# ------------------------------------------------------------------------------------------------ readers
+class _ReportParser(html.parser.HTMLParser):
+    """The data tables (header and cells with their attributes), the sources table and the images."""
+
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.tables: list[dict[str, Any]] = []
+        self.sources: dict[str, dict[str, str]] = {}
+        self.images: list[dict[str, str]] = []
+        self._table: dict[str, Any] | None = None
+        self._cell: dict[str, Any] | None = None
+        self._row: list[dict[str, Any]] | None = None
+        self._in_sources = False
+        self.refs_seen = 0
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = {k: v or "" for k, v in attrs}
+        if tag == "table":
+            cls = a.get("class", "")
+            self._in_sources = cls == "sources"
+            self._table = {"id": a.get("id"), "rows": []} if cls == "data" else None
+        elif tag == "tr":
+            self._row = []
+            if self._in_sources and "data-id" in a:
+                self.sources[a["data-id"]] = {"path": a["data-path"], "kind": a["data-kind"]}
+        elif tag in ("td", "th") and self._table is not None and self._row is not None:
+            self._cell = {"tag": tag, "attrs": a, "text": ""}
+        elif tag == "img":
+            self.images.append(a)
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell["text"] += data
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._cell is not None and self._row is not None:
+            self._row.append(self._cell)
+            self._cell = None
+        elif tag == "tr" and self._table is not None and self._row is not None:
+            self._table["rows"].append(self._row)
+            self._row = None
+        elif tag == "table":
+            if self._table is not None:
+                self.tables.append(self._table)
+            self._table = None
+            self._in_sources = False
+
+
+def parse_report(path: Path) -> _ReportParser:
+    p = _ReportParser()
+    p.feed(path.read_text(encoding="utf-8"))
+    return p
+
+
+def _csv_rows(path: Path) -> list[dict[str, Any]]:
+    def conv(v: str) -> Any:
+        if re.fullmatch(r"-?\d+", v):
+            return int(v)
+        try:
+            return float(v)
+        except ValueError:
+            return v
+
+    with path.open(newline="") as f:
+        return [{k: conv(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def load_source(src: dict[str, str]) -> Any:
+    path = Path(src["path"])
+    if src["kind"] == "json":
+        return json.loads(path.read_text())
+    if src["kind"] == "csv":
+        return _csv_rows(path)
+    if src["kind"] == "checkpoint":
+        import torch
+
+        return json.loads(json.dumps(torch.load(path, map_location="cpu", weights_only=True)["meta"], default=str))
+    if src["kind"] == "paper":
+        from reports.paper_values import PAPER
+
+        return PAPER
+    raise AssertionError(f"unknown source kind {src['kind']}")
+
+
+def lookup(data: Any, ptr: str) -> Any:
+    cur = data
+    for tok in ptr.lstrip("/").split("/") if ptr not in ("", "/") else []:
+        tok = tok.replace("~1", "/").replace("~0", "~")
+        cur = cur[int(tok)] if isinstance(cur, list) else cur[tok]
+    return cur
+
+
+def shown(value: Any, fmt: str) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if fmt and isinstance(value, (int, float)):
+        return format(value, fmt)
+    return str(value)
+
+
+def check_tables_against_sources(report_dir: Path) -> int:
+    """Every data cell: its referenced values, combined by its operation, equal its data-value and
+    print as its text; every cell holding a digit has references. Returns the number of cells checked."""
+    rep = parse_report(report_dir / "report.html")
+    assert rep.tables, "no data tables"
+    cache: dict[str, Any] = {}
+    checked = 0
+    for t in rep.tables:
+        for row in t["rows"]:
+            for cell in row:
+                if cell["tag"] != "td":
+                    continue
+                a, txt = cell["attrs"], cell["text"]
+                if "data-refs" not in a:
+                    assert not re.search(r"\d", txt), f"table {t['id']}: cell {txt!r} shows a number without a source"
+                    continue
+                vals = []
+                for sid, ptr in json.loads(a["data-refs"]):
+                    if sid not in cache:
+                        cache[sid] = load_source(rep.sources[sid])
+                    vals.append(lookup(cache[sid], ptr))
+                op = a["data-op"]
+                if op == "value":
+                    v = vals[0]
+                elif op == "sub":
+                    v = vals[0] - vals[1]
+                elif op == "div":
+                    v = vals[0] / vals[1]
+                else:
+                    assert op == "sum", op
+                    v = sum(vals)
+                recorded = json.loads(a["data-value"])
+                if op == "value":
+                    assert recorded == v, f"table {t['id']}: {a['data-refs']} is {v!r} in the source, {recorded!r} in the report"
+                else:
+                    assert math.isclose(recorded, v, rel_tol=1e-12, abs_tol=1e-12), (t["id"], a["data-refs"], v, recorded)
+                assert txt == shown(v, a["data-fmt"]), f"table {t['id']}: {txt!r} printed for {v!r} (format {a['data-fmt']!r})"
+                checked += 1
+    return checked
+
+
+def markdown_tables(md: str) -> list[list[list[str]]]:
+    out: list[list[list[str]]] = []
+    cur: list[list[str]] = []
+    for line in [*md.splitlines(), ""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+            if all(re.fullmatch(r"-+", c) for c in cells):
+                continue
+            cur.append([c.replace("\\|", "|").removeprefix("**").removesuffix("**") for c in cells])
+        elif cur:
+            out.append(cur)
+            cur = []
+    return out
+
+
+def check_markdown_matches_html(report_dir: Path) -> None:
+    rep = parse_report(report_dir / "report.html")
+    md = markdown_tables((report_dir / "report.md").read_text())
+    assert md[-1][0] == ["id", "what", "file", "kind"]  # the sources table closes both
+    html_tables = [[[c["text"] for c in row] for row in t["rows"]] for t in rep.tables]
+    assert md[:-1] == html_tables
+
+
+def png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == PNG_MAGIC and data[12:16] == b"IHDR"
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def check_figures(report_dir: Path) -> dict[str, tuple[int, int]]:
+    """Every <img> is a data: URI of a decodable PNG whose size matches its width/height and the
+    figures/ file of the same name (byte for byte); no figure file is left unreferenced."""
+    from PIL import Image
+
+    rep = parse_report(report_dir / "report.html")
+    sizes = {}
+    for img in rep.images:
+        src = img["src"]
+        assert src.startswith("data:image/png;base64,"), src[:40]
+        data = base64.b64decode(src.split(",", 1)[1])
+        w, h = png_size(data)
+        assert (w, h) == (int(img["width"]), int(img["height"]))
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            assert im.size == (w, h)
+        f = report_dir / img["data-file"]
+        assert f.read_bytes() == data
+        sizes[f.name] = (w, h)
+    files = {p.name for p in (report_dir / "figures").glob("*.png")}
+    assert files == set(sizes), files ^ set(sizes)
+    return sizes
+
+
+# ------------------------------------------------------------------------------------------------ chromium
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+class _Cdp:
+    """A DevTools client over Chromium's --remote-debugging-pipe (file descriptors 3 and 4, NUL-separated JSON)."""
+
+    def __init__(self, exe: str, profile: Path) -> None:
+        # The child's ends go above 9 first, so the shell's "3<&N 4>&M" cannot clobber one with the other.
+        r_in, w_in = os.pipe()
+        r_out, w_out = os.pipe()
+        r_in, w_out = (self._high(fd) for fd in (r_in, w_out))
+        self.stderr_path = profile.parent / "chromium-stderr.txt"
+        args = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+                "--remote-debugging-pipe", f"--user-data-dir={profile}", "about:blank"]  # fmt: skip
+        self.proc = subprocess.Popen(
+            ["bash", "-c", f'exec "$0" "$@" 3<&{r_in} 4>&{w_out}', *args],  # bash: dash takes one-digit fds only
+            pass_fds=(r_in, w_out),
+            stdout=subprocess.DEVNULL,
+            stderr=self.stderr_path.open("wb"),
+        )
+        os.close(r_in)
+        os.close(w_out)
+        self.w = os.fdopen(w_in, "wb", buffering=0)
+        self.r = os.fdopen(r_out, "rb", buffering=0)
+        self.buf = b""
+        self.n = 0
+        self.events: list[dict[str, Any]] = []
+
+    @staticmethod
+    def _high(fd: int) -> int:
+        import fcntl
+
+        out = fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10)
+        os.close(fd)
+        return out
+
+    def send(self, method: str, params: dict[str, Any] | None = None, session: str | None = None, timeout: float = 30) -> Any:
+        self.n += 1
+        msg: dict[str, Any] = {"id": self.n, "method": method, "params": params or {}}
+        if session:
+            msg["sessionId"] = session
+        self.w.write(json.dumps(msg).encode() + b"\0")
+        reply = self.wait(lambda m, i=self.n: m.get("id") == i, timeout)
+        assert "error" not in reply, reply
+        return reply.get("result", {})
+
+    def wait(self, pred: Any, timeout: float = 30) -> dict[str, Any]:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            while b"\0" in self.buf:
+                raw, self.buf = self.buf.split(b"\0", 1)
+                m = json.loads(raw)
+                if pred(m):
+                    return m
+                self.events.append(m)
+            chunk = self.r.read(1 << 16)
+            if not chunk:
+                self.proc.wait(timeout=10)
+                tail = self.stderr_path.read_text(errors="replace")[-800:]
+                raise AssertionError(f"chromium closed the DevTools pipe (exit {self.proc.returncode}): {tail}")
+            self.buf += chunk
+        raise AssertionError("chromium did not answer in time")
+
+    def close(self) -> None:
+        try:
+            self.n += 1
+            self.w.write(json.dumps({"id": self.n, "method": "Browser.close"}).encode() + b"\0")
+            self.proc.wait(timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        finally:
+            self.w.close()
+            self.r.close()
+
+
+def load_in_chromium(page: Path, tmp: Path, width: int = 1280, height: int = 1600) -> dict[str, Any]:
+    """Open ``page`` in headless Chromium: the requests it made, those that failed, console errors, the
+    images' loaded sizes, the page height and a PNG screenshot of the first ``width`` x ``height``."""
+    exe = _chromium()
+    if exe is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed (make test installs it with apt-get install -y chromium)")
+        pytest.skip("chromium is not installed (apt-get install -y chromium; make test does it)")
+    cdp = _Cdp(exe, tmp / "chromium-profile")
+    try:
+        target = cdp.send("Target.createTarget", {"url": "about:blank"})["targetId"]
+        sid = cdp.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+        for m in ("Network.enable", "Page.enable", "Runtime.enable", "Log.enable"):
+            cdp.send(m, session=sid)
+        cdp.send(
+            "Emulation.setDeviceMetricsOverride", {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False}, sid
+        )
+        cdp.send("Page.navigate", {"url": page.resolve().as_uri()}, sid)
+        cdp.wait(lambda m: m.get("method") == "Page.loadEventFired", 60)
+        expr = "JSON.stringify({imgs: Array.from(document.images).map(i => [i.complete, i.naturalWidth, i.naturalHeight]), h: document.documentElement.scrollHeight})"
+        info = json.loads(cdp.send("Runtime.evaluate", {"expression": expr, "returnByValue": True}, sid)["result"]["value"])
+        shot = base64.b64decode(cdp.send("Page.captureScreenshot", {"format": "png"}, sid)["data"])
+    finally:
+        cdp.close()
+    ev = cdp.events
+    return {
+        "requests": [e["params"]["request"]["url"] for e in ev if e.get("method") == "Network.requestWillBeSent"],
+        "failed": [e["params"] for e in ev if e.get("method") == "Network.loadingFailed"],
+        "bad_status": [e["params"]["response"]["url"] for e in ev if e.get("method") == "Network.responseReceived" and e["params"]["response"].get("status", 200) >= 400],
+        "errors": [e["params"] for e in ev if e.get("method") in ("Runtime.exceptionThrown",) or (e.get("method") == "Log.entryAdded" and e["params"]["entry"]["level"] == "error")],
+        "images": info["imgs"],
+        "height": info["h"],
+        "screenshot": shot,
+    }  # fmt: skip
+
+
+def check_in_chromium(report_dir: Path, tmp: Path) -> dict[str, Any]:
+    from PIL import Image
+
+    page = report_dir / "report.html"
+    res = load_in_chromium(page, tmp)
+    (tmp / "screenshot.png").write_bytes(res["screenshot"])  # kept in pytest's tmp folder for a look
+    assert res["failed"] == [] and res["bad_status"] == [] and res["errors"] == [], (
+        res["failed"],
+        res["bad_status"],
+        res["errors"],
+    )
+    assert res["requests"][0] == page.resolve().as_uri()
+    assert all(u.startswith("data:image/png;base64,") for u in res["requests"][1:]), "the page requested something besides itself"
+    n_img = len(parse_report(page).images)
+    assert len(res["images"]) == n_img > 0
+    assert all(ok and w > 0 and h > 0 for ok, w, h in res["images"]), res["images"]
+    with Image.open(io.BytesIO(res["screenshot"])) as im:
+        rgb = im.convert("RGB")
+        assert rgb.size == (1280, 1600)
+        colours = rgb.getcolors(maxcolors=1 << 20) or []
+        assert len(colours) > 50, "the screenshot is (nearly) one colour"
+        background = max(colours)[0]
+        assert background < 0.97 * rgb.size[0] * rgb.size[1], "the screenshot is blank"
+    return res
+
+
+# ------------------------------------------------------------------------------------------------ fixtures
+def _realdata_env() -> None:
+    root = Path(os.environ.get("SEMMAP_REALDATA", Path(__file__).resolve().parents[2] / "shared" / "realdata"))
+    if root.is_dir():
+        os.environ["SEMMAP_REALDATA"] = str(root)
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """One quick reproduction (the bundled weights when this checkout has them, else the oracle)."""
+    _realdata_env()
+    out = tmp_path_factory.mktemp("paper") / "report"
+    t0 = time.perf_counter()
+    r = run("report", "paper", "--out", str(out), "--quick")
+    return {"out": out, "result": r, "seconds": time.perf_counter() - t0}
+
+
+@pytest.fixture(scope="module")
+def extra(paper: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Inputs the paper run does not make: a two-epoch training run and an oracle bench replay."""
+    from replay.bench import bench_replay
+
+    root = tmp_path_factory.mktemp("extra")
+    data = paper["out"] / "work" / "dataset"
+    tr = root / "train_tiny"
+    r = run(
+        "train",
+        "--data",
+        str(data),
+        "--out",
+        str(tr),
+        "--epochs",
+        "2",
+        "--batch",
+        "2",
+        "--workers",
+        "0",
+        "--limit",
+        "4",
+        "--warmup-iters",
+        "2",
+    )
+    assert r.exit_code == 0, r.output
+    session = paper["out"] / "work" / "sessions" / "apartment.bag"
+    bench = bench_replay(session, detector_kind="truth", cases=((1, "forward"), (3, "off")), limit=12)
+    bpath = root / "bench_replay.json"
+    bpath.write_text(json.dumps(bench))
+    return {"train": tr, "bench_replay": bpath}
+
+
+# ------------------------------------------------------------------------------------------------ paper
+def test_report_paper_quick_writes_every_section(paper: dict[str, Any]) -> None:
+    from toolkit.detector import BUNDLED_WEIGHTS
+
+    r = paper["result"]
+    assert r.exit_code == 0, r.output
+    out = paper["out"]
+    md = (out / "report.md").read_text()
+    for title in ("Reproduction setup", "Depth repair", "Detection", "Motion-guided propagation", "Semantic map", "Timing",
+                  "Comparison of runs", "Environment and provenance"):  # fmt: skip
+        assert f"## {title}" in md, title
+    for caption in ("Table 2 analogue", "The paper's Table 2", "Table 3 analogue", "The paper's Table 3", "Table 4 analogue",
+                    "The paper's Table 4", "Repair quality, masked_real", "Repair quality, matterport"):  # fmt: skip
+        assert caption in md, caption
+    paper_json = json.loads((out / "paper.json").read_text())
+    if BUNDLED_WEIGHTS.exists():
+        assert paper_json["detector"]["kind"] == "model" and "detector: Light_L model" in r.output
+        assert "Per-class average precision" in md and (out / "figures" / "pr_eval_detect.png").exists()
+    else:  # a checkout without the bundled weights says so, and runs the oracle
+        assert paper_json["detector"]["kind"] == "truth" and "detector: ground-truth oracle" in r.output
+        assert "are not in this checkout" in md and paper_json["detect_every"] == 3
+    # the MGP strip: MGP recovered something the detector missed, and the picture was drawn
+    assert "Fig. 10 analogue" in md and any((out / "figures").glob("mgp_strip_*.png"))
+    print(f"report paper --quick: {paper['seconds']:.1f} s")
+
+
+def test_paper_tables_equal_their_sources(paper: dict[str, Any]) -> None:
+    out = paper["out"]
+    assert check_tables_against_sources(out) > 300
+    check_markdown_matches_html(out)
+    # and spot checks read straight from the files, row by row
+    md = (out / "report.md").read_text()
+    for name in ("apartment", "lab"):
+        ev = json.loads((out / "work" / "replay" / f"{name}_mgp" / "evaluation.json").read_text())["frames"]
+        a, b = ev["without_mgp"], ev["with_mgp"]
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name}_mgp | {name}.bag |"))
+        cells = [c.strip() for c in row.split("|")[1:-1]]
+        assert cells[5:10] == [f"{a['recall']:.3f}", f"{b['recall']:.3f}", f"{b['recall'] - a['recall']:+.3f}",
+                               f"{a['precision']:.3f}", f"{b['precision']:.3f}"]  # fmt: skip
+    bd = json.loads((out / "work" / "bench_detect.json").read_text())["models"]
+    row = next(line for line in md.splitlines() if line.startswith("| Light_L · semmap torch · CPU |"))
+    assert (
+        f"| {bd['light_l']['params_total']:,d} | {bd['light_l']['gflops']:.2f} | {bd['light_l']['semmap_torch_cpu_batch1_fps']:.2f} |"
+        in row
+    )
+
+
+def test_paper_figures_are_pngs_of_the_expected_size(paper: dict[str, Any]) -> None:
+    from reports.figures import FIXED_SIZES
+
+    out = paper["out"]
+    sizes = check_figures(out)
+    assert sizes["repair_before_after.png"] == FIXED_SIZES["repair"]
+    for name in ("apartment_mgp", "lab_no_mgp"):
+        src = out / "work" / "replay" / name
+        assert sizes[f"map_{name}.png"] == png_size((src / "semantic_map.png").read_bytes())
+        assert sizes[f"map_raw_{name}.png"] == png_size((src / "semantic_map_raw.png").read_bytes())
+    for f, (w, h) in sizes.items():
+        if f.startswith("mgp_strip_"):  # 5 frames of 320x180 at 300 px wide, two rows
+            assert (w, h) == (22 + 5 * 308, 30 + 2 * 169 + 34 + 34), f
+    assert sizes["timing_stages.png"] == (1100, 110 + 44 * 4)
+
+
+def test_paper_report_loads_in_headless_chromium(paper: dict[str, Any], tmp_path: Path) -> None:
+    res = check_in_chromium(paper["out"], tmp_path)
+    assert res["height"] > 5000  # the whole report is there, not only its first screen
+
+
+def test_paper_run_again_reuses_every_step(paper: dict[str, Any]) -> None:
+    out = paper["out"]
+    before = json.loads((out / "work" / "steps.json").read_text())
+    r = run("report", "paper", "--out", str(out), "--quick")
+    assert r.exit_code == 0, r.output
+    n = len(before)
+    assert f"({n} of {n} steps reused)" in r.output
+    assert json.loads((out / "work" / "steps.json").read_text()) == before
+
+
+# ------------------------------------------------------------------------------------------------ report INPUT...
+def test_report_of_runs_training_and_benchmarks(paper: dict[str, Any], extra: dict[str, Path], tmp_path: Path) -> None:
+    w = paper["out"] / "work"
+    out = tmp_path / "rep"
+    inputs = [
+        w / "replay" / "lab_no_mgp",
+        w / "replay" / "lab_mgp",
+        extra["train"],
+        extra["bench_replay"],
+        w / "bench_fusion.json",
+    ]
+    r = run("report", *map(str, inputs), "--out", str(out), "--title", "two lab runs")
+    assert r.exit_code == 0, r.output
+    md = (out / "report.md").read_text()
+    assert md.startswith("# two lab runs")
+    assert "## Depth repair" not in md  # no repair input, no repair section
+    assert "Training run train_tiny: metrics.csv" in md and "semmap bench replay" in md
+    assert check_tables_against_sources(out) > 100
+    check_markdown_matches_html(out)
+    sizes = check_figures(out)
+    from reports.figures import FIXED_SIZES
+
+    assert sizes["training_train_tiny.png"] == FIXED_SIZES["training"]
+    # the comparison shows what MGP changed, as the difference of the two evaluations
+    a = json.loads((w / "replay" / "lab_no_mgp" / "evaluation.json").read_text())
+    b = json.loads((w / "replay" / "lab_mgp" / "evaluation.json").read_text())
+    row = next(line for line in md.splitlines() if line.startswith("| frame recall of the fused boxes |"))
+    assert row.split("|")[-2].strip() == f"{b['frames']['with_mgp']['recall'] - a['frames']['with_mgp']['recall']:+.3f}"
+    assert "| MGP (replay option) | off | " in md
+    # 'report build' is the same command
+    r2 = run("report", "build", *map(str, inputs), "--out", str(tmp_path / "rep2"), "--title", "two lab runs")
+    assert r2.exit_code == 0
+    strip = re.compile(r"Built .* UTC")
+    assert strip.sub("", (tmp_path / "rep2" / "report.md").read_text()).replace(str(tmp_path / "rep2"), "X") == strip.sub(
+        "", md
+    ).replace(str(out), "X")
+
+
+def test_small_report_loads_in_chromium(paper: dict[str, Any], extra: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "rep"
+    assert run("report", str(extra["train"]), str(paper["out"] / "work" / "eval_repair.json"), "--out", str(out)).exit_code == 0
+    check_in_chromium(out, tmp_path)
+
+
+# ------------------------------------------------------------------------------------------------ bad inputs
+def test_bad_inputs_fail_in_one_line_naming_the_file(tmp_path: Path) -> None:
+    out = str(tmp_path / "out")
+    cases = []
+    f = tmp_path / "list.json"
+    f.write_text("[1, 2]")
+    cases.append((f, 1, f"Error: {f}: a JSON list, not a semmap benchmark or evaluation object"))
+    f = tmp_path / "broken.json"
+    f.write_text('{"benchmark": ')
+    cases.append((f, 1, f"Error: {f}: not valid JSON (line 1, column 15: Expecting value)"))
+    f = tmp_path / "other.json"
+    f.write_text('{"benchmark": "teleport", "x": 1}')
+    cases.append((f, 1, f"Error: {f}: unknown benchmark 'teleport' (known: repair, detect, mgp, fusion, replay, read, simulate)"))
+    f = tmp_path / "plain.json"
+    f.write_text('{"a": 1}')
+    cases.append((f, 1, f"Error: {f}: not a semmap benchmark or evaluation (no 'benchmark' key"))
+    d = tmp_path / "empty_dir"
+    d.mkdir()
+    cases.append((d, 1, f"Error: {d}: not a replay run (no run.json), a training run (no metrics.csv) or a report paper folder"))
+    d = tmp_path / "bad_run"
+    d.mkdir()
+    (d / "run.json").write_text('{"semmap": "0.1.0"}')
+    cases.append((d, 1, f"Error: {d / 'run.json'}: not a semmap replay record (no frames_used/timings_ms_per_frame)"))
+    d = tmp_path / "bad_train"
+    d.mkdir()
+    (d / "metrics.csv").write_text("epoch,loss\n1,2.5\n")
+    cases.append((d, 1, f"Error: {d / 'metrics.csv'}: not a semmap training log"))
+    f = tmp_path / "notes.txt"
+    f.write_text("x")
+    cases.append((f, 1, f"Error: {f}: not a JSON file, a replay run folder or a training run folder"))
+    for path, code, message in cases:
+        r = run("report", str(path), "--out", out)
+        assert r.exit_code == code, (path, r.output)
+        assert len(r.output.strip().splitlines()) == 1 and r.output.startswith(message), r.output
+    r = run("report", str(tmp_path / "missing.json"), "--out", out)
+    assert r.exit_code == 2 and "does not exist" in r.output
+    assert not (tmp_path / "out" / "report.html").exists()
+
+
+def test_a_missing_key_names_the_file_and_the_key(paper: dict[str, Any], tmp_path: Path) -> None:
+    src = paper["out"] / "work" / "replay" / "lab_mgp"
+    run_dir = tmp_path / "lab_mgp"
+    shutil.copytree(src, run_dir)
+    ev = json.loads((run_dir / "evaluation.json").read_text())
+    del ev["frames"]["with_mgp"]["recall"]
+    (run_dir / "evaluation.json").write_text(json.dumps(ev))
+    r = run("report", str(run_dir), "--out", str(tmp_path / "out"))
+    assert r.exit_code == 1
+    assert (
+        r.output.strip()
+        == f"Error: {run_dir / 'evaluation.json'}: missing key '/frames/with_mgp/recall' (replay run lab_mgp: evaluation)"
+    )
+
+
+# ------------------------------------------------------------------------------------------------ units
+def _rec(i: int, fresh: list[list[float]], boxes: list[tuple[list[float], bool]]) -> dict[str, Any]:
+    return {
+        "index": i,
+        "stamp_ns": 1000 + i,
+        "fresh": [{"box": b, "label": "desk", "score": 0.9} for b in fresh],
+        "boxes": [{"box": b, "label": "desk", "score": 0.9, "propagated": p} for b, p in boxes],
+    }
+
+
+def test_find_recovery_picks_the_missed_frames_between_hits() -> None:
+    from reports.strip import find_recovery
+
+    box = [10.0, 10.0, 50.0, 50.0]
+    far = [200.0, 200.0, 240.0, 240.0]
+    records = [_rec(0, [box], [(box, False)]), _rec(1, [box], [(box, False)]), _rec(2, [], [(box, True)]),
+               _rec(3, [], [(box, True)]), _rec(4, [box], [(box, False)]), _rec(5, [], [(far, True)]),
+               _rec(6, [box], [(box, False)])]  # fmt: skip
+    truth = {
+        "classes": ["desk"],
+        "frames": [{"stamp_ns": 1000 + i, "objects": [{"id": 7, "label": "desk", "box": box, "pixels": 5000, "visible_fraction": 1.0}]} for i in range(7)],
+    }  # fmt: skip
+    rec = find_recovery(records, truth)
+    assert rec is not None and rec.confirmed and rec.object_id == 7
+    assert (rec.run_start, rec.run_length) == (2, 2)
+    assert rec.window == (1, 2, 3, 4, 5) and rec.recovered == (False, True, True, False, False)
+    # frame 5's propagated box is elsewhere: the object counts as missed there, not recovered
+    # without the truth, any propagated box with no fresh box beside it counts, unconfirmed
+    rec2 = find_recovery(records, None)
+    assert rec2 is not None and not rec2.confirmed and rec2.object_id is None
+    assert (rec2.run_start, rec2.run_length) == (2, 2)
+    # nothing propagated: nothing to show
+    assert find_recovery([_rec(0, [box], [(box, False)])], truth) is None
