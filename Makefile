@@ -11,7 +11,7 @@ LS_STAMP := $(LS_VENV)/.installed
 SEMMAP_LABEL_STUDIO ?= $(abspath $(LS_VENV))/bin/label-studio
 export SEMMAP_LABEL_STUDIO
 
-.PHONY: install labelstudio demo test lint typecheck pytest freeze clean
+.PHONY: install labelstudio chromium demo test lint typecheck pytest freeze clean
 
 install: $(STAMP)
 
@@ -34,6 +34,14 @@ $(LS_STAMP): tests/labelstudio_constraints.txt
 	$(LS_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -c tests/labelstudio_constraints.txt label-studio
 	@touch $(LS_STAMP)
 
+# Headless Chromium for the report tests (they load report.html in it), installed only when missing.
+chromium:
+	@if ! command -v chromium >/dev/null 2>&1; then \
+		echo "installing chromium (the report tests load the HTML report in it)"; \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null || \
+		{ echo "could not install chromium: run 'apt-get install -y chromium' as root"; exit 1; }; \
+	fi
+
 demo: install
 	$(BIN)/semmap demo --out demo_out
 
@@ -44,7 +52,7 @@ lint: install
 typecheck: install
 	$(BIN)/mypy toolkit
 
-pytest: install labelstudio
+pytest: install labelstudio chromium
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
