@@ -22,7 +22,7 @@ from pathlib import Path
 
 from reports import paper_values
 from reports.collect import Inputs, collect_inputs
-from reports.document import Figure, Section
+from reports.document import Figure, Para, Section, Table
 from reports.render import render_html, render_markdown
 from reports.sections import BuildContext, build_sections
 from toolkit import __version__
@@ -90,8 +90,8 @@ def build_report(
     html_path, md_path = out / "report.html", out / "report.md"
     atomic_write_text(html_path, render_html(title, meta, sections, inp.sources.sources, out))
     atomic_write_text(md_path, render_markdown(title, meta, sections, inp.sources.sources, out))
-    n_tables = sum(1 for s in sections for b in s.blocks if type(b).__name__ == "Table")
-    notes = [b.text for s in sections for b in s.blocks if type(b).__name__ == "Para" and getattr(b, "note", False)]
+    n_tables = sum(1 for s in sections for b in s.blocks if isinstance(b, Table))
+    notes = [b.text for s in sections for b in s.blocks if isinstance(b, Para) and b.note]
     return ReportResult(
         out, html_path, md_path, list(ctx.figures), [s.title for s in sections], n_tables, len(inp.sources.sources), notes,
         time.perf_counter() - t0,

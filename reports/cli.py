@@ -14,7 +14,7 @@ class ReportGroup(click.Group):
     ``semmap report RUN… --out DIR`` works as well as ``semmap report build RUN… --out DIR``."""
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
-        if args and args[0] not in self.commands and args[0] not in CONTEXT["help_option_names"]:
+        if args and args[0] not in self.commands and args[0] not in ("-h", "--help"):
             args = ["build", *args]
         return super().parse_args(ctx, args)
 

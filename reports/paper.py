@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -146,7 +147,15 @@ class _Steps:
         self.progress, self.total, self.k = progress, total, 0
         self.log: list[dict[str, Any]] = []
 
-    def run(self, name: str, params: dict[str, Any], outputs: list[Path], fn: Callable[[], None]) -> None:
+    def json_step(self, name: str, params: dict[str, Any], path: Path, make: Callable[[], dict[str, Any]]) -> None:
+        """A step whose output is one JSON file, the dict ``make`` returns."""
+
+        def write() -> None:
+            _write_json(path, make())
+
+        self.run(name, params, [path], write)
+
+    def run(self, name: str, params: dict[str, Any], outputs: list[Path], fn: Callable[[], object]) -> None:
         self.k += 1
         params = json.loads(json.dumps(params, default=str))
         rec = self.done.get(name)
@@ -295,7 +304,8 @@ def run_paper(
         )
 
         def sim(path: Path = path, spec: SimSpec = spec) -> None:
-            simulate_session(path, "ros1", spec, overwrite=True)
+            with _Bar(f"simulate {path.stem}", "frame") as bar:
+                simulate_session(path, "ros1", spec, overwrite=True, progress=bar)
 
         steps.run(f"simulate session {sp.name}", dataclasses.asdict(sp), [path, truth_path(path)], sim)
         sessions.append((sp, path))
@@ -303,37 +313,34 @@ def run_paper(
     ds_spec = DatasetSpec(
         images=plan.dataset_images, seed=plan.dataset_seed, size=plan.dataset_size, per_world=plan.dataset_per_world
     )
-    steps.run(
-        "simulate dataset",
-        dataclasses.asdict(ds_spec),
-        [ds_dir / "dataset.json"],
-        lambda: simulate_dataset(ds_dir, ds_spec, overwrite=True, command="semmap report paper"),
-    )
+
+    def dataset() -> None:
+        with _Bar("simulate dataset", "image") as bar:
+            simulate_dataset(ds_dir, ds_spec, overwrite=True, progress=bar, command="semmap report paper")
+
+    steps.run("simulate dataset", dataclasses.asdict(ds_spec), [ds_dir / "dataset.json"], dataset)
 
     # 2. repair
     from toolkit.repair_eval import bench_repair, evaluate_repair
 
-    f = work / "bench_repair.json"
-    steps.run("bench repair", {"batch": plan.repair_batch, "min_s": plan.repair_min_s}, [f],
-              lambda f=f: _write_json(f, bench_repair(RepairConfig(), plan.repair_batch, plan.repair_min_s, reference=False)))  # fmt: skip
-    inputs.append("work/bench_repair.json")
-    f = work / "eval_repair.json"
-    steps.run(
-        "eval repair", {"realdata": str(realdata)}, [f], lambda f=f: _write_json(f, evaluate_repair(realdata, RepairConfig()))
+    rcfg = RepairConfig()
+    steps.json_step("bench repair", {"batch": plan.repair_batch, "min_s": plan.repair_min_s}, work / "bench_repair.json",
+               partial(bench_repair, rcfg, plan.repair_batch, plan.repair_min_s, reference=False))  # fmt: skip
+    steps.json_step(
+        "eval repair", {"realdata": str(realdata)}, work / "eval_repair.json", partial(evaluate_repair, realdata, rcfg)
     )
-    inputs.append("work/eval_repair.json")
+    inputs += ["work/bench_repair.json", "work/eval_repair.json"]
 
     # 3. detector
     from training.bench import bench_detect
 
-    f = work / "bench_detect.json"
-    steps.run("bench detect", {"weights": str(wpath), "checksum": wsum, "batch": plan.detect_batch, "min_s": plan.detect_min_s}, [f],
-              lambda f=f: _write_json(f, bench_detect(wpath, plan.detect_batch, plan.detect_min_s, vgg=True)))  # fmt: skip
+    wp = {"weights": str(wpath), "checksum": wsum}
+    steps.json_step("bench detect", {**wp, "batch": plan.detect_batch, "min_s": plan.detect_min_s}, work / "bench_detect.json",
+               partial(bench_detect, wpath, plan.detect_batch, plan.detect_min_s, vgg=True))  # fmt: skip
     inputs.append("work/bench_detect.json")
     if wpath is not None:
-        f = work / "eval_detect.json"
-        steps.run("eval detect", {"weights": str(wpath), "checksum": wsum, "data": dataclasses.asdict(ds_spec)}, [f],
-                  lambda f=f: _write_json(f, evaluate_detector(wpath, ds_dir, "test")))  # fmt: skip
+        steps.json_step("eval detect", {**wp, "data": dataclasses.asdict(ds_spec)}, work / "eval_detect.json",
+                   partial(evaluate_detector, wpath, ds_dir, "test"))  # fmt: skip
         inputs.append("work/eval_detect.json")
     else:
         steps.k += 1
@@ -342,18 +349,11 @@ def run_paper(
     from toolkit.fusion_bench import bench_fusion
     from toolkit.mgp_bench import bench_mgp
 
-    f = work / "bench_mgp.json"
-    steps.run(
-        "bench mgp",
-        {"min_s": plan.mgp_min_s, "realdata": str(realdata)},
-        [f],
-        lambda f=f: _write_json(f, bench_mgp(realdata, 10, plan.mgp_min_s)),
-    )
-    inputs.append("work/bench_mgp.json")
-    f = work / "bench_fusion.json"
-    steps.run("bench fusion", {"size": plan.fusion_size, "frames": plan.fusion_frames}, [f],
-              lambda f=f: _write_json(f, bench_fusion(plan.fusion_size, 10, plan.fusion_frames)))  # fmt: skip
-    inputs.append("work/bench_fusion.json")
+    steps.json_step("bench mgp", {"min_s": plan.mgp_min_s, "realdata": str(realdata)}, work / "bench_mgp.json",
+               partial(bench_mgp, realdata, 10, plan.mgp_min_s))  # fmt: skip
+    steps.json_step("bench fusion", {"size": plan.fusion_size, "frames": plan.fusion_frames}, work / "bench_fusion.json",
+               partial(bench_fusion, plan.fusion_size, 10, plan.fusion_frames))  # fmt: skip
+    inputs += ["work/bench_mgp.json", "work/bench_fusion.json"]
 
     # 5. replays
     base_cfg = PipelineConfig()
@@ -387,10 +387,10 @@ def run_paper(
     if plan.bench_replay_limit:
         from replay.bench import bench_replay
 
-        f = work / "bench_replay.json"
         sp, path = sessions[0]
-        steps.run("bench replay", {"session": dataclasses.asdict(sp), "detector": kind, "weights": wsum, "limit": plan.bench_replay_limit}, [f],
-                  lambda f=f, path=path: _write_json(f, bench_replay(path, base_cfg, str(wpath) if wpath else None, kind, limit=plan.bench_replay_limit)))  # fmt: skip
+        steps.json_step("bench replay", {"session": dataclasses.asdict(sp), "detector": kind, "weights": wsum, "limit": plan.bench_replay_limit},
+                   work / "bench_replay.json",
+                   partial(bench_replay, path, base_cfg, str(wpath) if wpath else None, kind, limit=plan.bench_replay_limit))  # fmt: skip
         inputs.append("work/bench_replay.json")
 
     # 6. the record and the report
@@ -430,17 +430,28 @@ def run_paper(
     )
 
 
+class _Bar:
+    """A tqdm bar as a ``(done, total)`` progress callback, closed on exit."""
+
+    def __init__(self, desc: str, unit: str) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(desc=desc, unit=unit, leave=False, dynamic_ncols=True)
+
+    def __call__(self, done: int, total: int) -> None:
+        if total and self.bar.total != total:
+            self.bar.total = total
+        self.bar.update(done - self.bar.n)
+
+    def __enter__(self) -> _Bar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.close()
+
+
 def _replay_with_bar(
     replay: Any, path: Path, rdir: Path, cfg: Any, det: Any, classes: Any, truth: Any, mgp: bool, resume: bool
 ) -> None:
-    from tqdm import tqdm
-
-    bar = tqdm(desc=f"replay {path.stem}{'' if mgp else ' (no MGP)'}", unit="frame", leave=False, dynamic_ncols=True)
-
-    def progress(done: int, _total: int) -> None:
-        bar.update(done - bar.n)
-
-    try:
-        replay(path, rdir, cfg, det, classes, truth=truth, mgp=mgp, progress=progress, resume=resume)
-    finally:
-        bar.close()
+    with _Bar(f"replay {path.stem}{'' if mgp else ' (no MGP)'}", "frame") as bar:
+        replay(path, rdir, cfg, det, classes, truth=truth, mgp=mgp, progress=bar, resume=resume)

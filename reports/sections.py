@@ -547,8 +547,8 @@ def mgp_section(ctx: BuildContext) -> Section | None:
         for r in stats:
             for d in ("forward", "backward"):
                 if isinstance(r.run.data["mgp_stats"].get(d), dict):
-                    b = pointer("mgp_stats", d)
-                    t.add(r.name, [text(d), num(r.run, b + "/propagated", "d"), num(r.run, b + "/dropped", "d"), num(r.run, b + "/kept_after_nms", "d", optional=True)])  # fmt: skip
+                    ms = pointer("mgp_stats", d)
+                    t.add(r.name, [text(d), num(r.run, ms + "/propagated", "d"), num(r.run, ms + "/dropped", "d"), num(r.run, ms + "/kept_after_nms", "d", optional=True)])  # fmt: skip
         s.blocks.append(t)
     for b in benches:
         t = ctx.table(f"MGP speed (semmap bench mgp): {b.data.get('frames', '?')}, {b.data.get('size', '?')}", ["case", "value"])

@@ -380,6 +380,12 @@ def _realdata_env() -> None:
         os.environ["SEMMAP_REALDATA"] = str(root)
 
 
+def _has_realdata() -> bool:
+    """Whether the real depth frames are there (CI always has them: .ci/run refuses to start without)."""
+    root = os.environ.get("SEMMAP_REALDATA")
+    return bool(root and Path(root).is_dir()) or bool(os.environ.get("CI"))
+
+
 @pytest.fixture(scope="module")
 def paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One quick reproduction (the bundled weights when this checkout has them, else the oracle)."""
@@ -435,8 +441,12 @@ def test_report_paper_quick_writes_every_section(paper: dict[str, Any]) -> None:
                   "Comparison of runs", "Environment and provenance"):  # fmt: skip
         assert f"## {title}" in md, title
     for caption in ("Table 2 analogue", "The paper's Table 2", "Table 3 analogue", "The paper's Table 3", "Table 4 analogue",
-                    "The paper's Table 4", "Repair quality, masked_real", "Repair quality, matterport"):  # fmt: skip
+                    "The paper's Table 4", "Repair quality, simulated"):  # fmt: skip
         assert caption in md, caption
+    if _has_realdata():
+        assert "Repair quality, masked_real" in md and "Repair quality, matterport" in md and "Fig. 8 analogue" in md
+    else:
+        assert "Before/after depth pictures (Fig. 8) not drawn" in md
     paper_json = json.loads((out / "paper.json").read_text())
     if BUNDLED_WEIGHTS.exists():
         assert paper_json["detector"]["kind"] == "model" and "detector: Light_L model" in r.output
@@ -475,7 +485,8 @@ def test_paper_figures_are_pngs_of_the_expected_size(paper: dict[str, Any]) -> N
 
     out = paper["out"]
     sizes = check_figures(out)
-    assert sizes["repair_before_after.png"] == FIXED_SIZES["repair"]
+    if _has_realdata():
+        assert sizes["repair_before_after.png"] == FIXED_SIZES["repair"]
     for name in ("apartment_mgp", "lab_no_mgp"):
         src = out / "work" / "replay" / name
         assert sizes[f"map_{name}.png"] == png_size((src / "semantic_map.png").read_bytes())
