@@ -11,7 +11,8 @@ everything), and an interrupted replay resumes from its saved state:
    with the per-class precision-recall curves;
 4. ``bench mgp`` and ``bench fusion``;
 5. every session replayed with MGP and without it (full mode: also ``bench replay``);
-6. ``OUT/paper.json`` (the setup, the steps and their times, the machine), then the report.
+6. ``OUT/paper.json`` (the setup, the steps and their times, the machine), then the report; when the
+   weights lie in a training run folder (``metrics.csv`` beside them), that run is reported too.
 
 The detector is ``--weights``, else the bundled model. Without either, ``detector="auto"`` replays
 with the simulator's ground-truth boxes as an oracle (every third frame, so MGP has gaps to fill),
@@ -392,6 +393,9 @@ def run_paper(
                    work / "bench_replay.json",
                    partial(bench_replay, path, base_cfg, str(wpath) if wpath else None, kind, limit=plan.bench_replay_limit))  # fmt: skip
         inputs.append("work/bench_replay.json")
+
+    if wpath is not None and (wpath.parent / "metrics.csv").exists():
+        inputs.append(str(wpath.parent.resolve()))  # the weights' own training run: its curves and checkpoint
 
     # 6. the record and the report
     paper = {
