@@ -14,6 +14,7 @@ training command, the dataset fingerprint and the semmap version.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, ClassVar
@@ -315,10 +316,58 @@ def preprocess(images: list[np.ndarray], size: int, mean: list[float], std: list
     return out
 
 
+BOX_CODER_WEIGHTS = (10.0, 10.0, 5.0, 5.0)  # torchvision SSD's
+BOX_XFORM_CLIP = math.log(1000.0 / 16)
+
+
+def _decode(rel: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """torchvision's ``BoxCoder.decode_single`` in numpy: ``(N, 4)`` offsets on ``(N, 4)`` XYXY anchors."""
+    wx, wy, ww, wh = BOX_CODER_WEIGHTS
+    w = anchors[:, 2] - anchors[:, 0]
+    h = anchors[:, 3] - anchors[:, 1]
+    cx = anchors[:, 0] + 0.5 * w
+    cy = anchors[:, 1] + 0.5 * h
+    dw = np.minimum(rel[:, 2] / ww, BOX_XFORM_CLIP)
+    dh = np.minimum(rel[:, 3] / wh, BOX_XFORM_CLIP)
+    pcx, pcy = rel[:, 0] / wx * w + cx, rel[:, 1] / wy * h + cy
+    pw, ph = np.exp(dw) * w, np.exp(dh) * h
+    return np.stack([pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw, pcy + 0.5 * ph], 1)
+
+
+def _batched_nms(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou: float) -> np.ndarray:
+    """Indices kept by class-wise NMS, by decreasing score (torchvision's ``batched_nms``: a box is
+    suppressed by a higher-scored one of its class with IoU above ``iou``)."""
+    if len(boxes) == 0:
+        return np.zeros(0, np.int64)
+    # One NMS over all classes, with each class moved to its own region of the plane.
+    off = labels.astype(np.float64)[:, None] * (float(boxes.max()) + 1.0)
+    b = boxes.astype(np.float64) + off
+    order = np.argsort(-scores, kind="stable")
+    b = b[order]
+    area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    keep = []
+    alive = np.ones(len(b), bool)
+    for i in range(len(b)):
+        if not alive[i]:
+            continue
+        keep.append(i)
+        rest = np.nonzero(alive[i + 1 :])[0] + i + 1
+        if rest.size == 0:
+            break
+        ix0 = np.maximum(b[i, 0], b[rest, 0])
+        iy0 = np.maximum(b[i, 1], b[rest, 1])
+        ix1 = np.minimum(b[i, 2], b[rest, 2])
+        iy1 = np.minimum(b[i, 3], b[rest, 3])
+        inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+        ov = inter / np.maximum(area[i] + area[rest] - inter, 1e-12)
+        alive[rest[ov > iou]] = False
+    return order[np.array(keep, np.int64)]
+
+
 def postprocess(
-    cls_logits: torch.Tensor,
-    bbox_regression: torch.Tensor,
-    anchors: torch.Tensor,
+    cls_logits: torch.Tensor | np.ndarray,
+    bbox_regression: torch.Tensor | np.ndarray,
+    anchors: torch.Tensor | np.ndarray,
     sizes: list[tuple[int, int]],
     input_size: int,
     score_thresh: float = 0.01,
@@ -326,35 +375,39 @@ def postprocess(
     topk: int = 200,
     max_det: int = 200,
 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """torchvision SSD's post-processing: decode, softmax, per-class threshold and top-k, batched NMS;
-    boxes scaled from the network input to each image's ``(height, width)``."""
-    from torchvision.models.detection import _utils as det_utils
-    from torchvision.ops import boxes as box_ops
+    """torchvision SSD's post-processing: softmax, per-class threshold and top-k, decode, batched NMS;
+    boxes scaled from the network input to each image's ``(height, width)``.
 
-    coder = det_utils.BoxCoder(weights=(10.0, 10.0, 5.0, 5.0))
-    scores_all = torch.softmax(cls_logits, -1)
+    Done in numpy (single-threaded, no torch thread pool to wake, which matters beside ONNX
+    Runtime's threads), and only the (anchor, class) pairs above the threshold are decoded: a few
+    dozen of 8,732 x classes. The test suite checks it against torchvision's ``postprocess_detections``."""
+    logits_all = np.asarray(cls_logits, np.float32)
+    regs_all = np.asarray(bbox_regression, np.float32)
+    anc = np.asarray(anchors, np.float32)
     out = []
-    for regs, scores, (h, w) in zip(bbox_regression, scores_all, sizes, strict=True):
-        # The same result as decoding every anchor and looping over classes, but only the
-        # (anchor, class) pairs above the threshold are decoded: a few dozen of 8,732 x classes.
-        fg = scores[:, 1:]
-        a_idx, c_idx = torch.nonzero(fg > score_thresh, as_tuple=True)
+    for regs, logits, (h, w) in zip(regs_all, logits_all, sizes, strict=True):
+        e = np.exp(logits - logits.max(1, keepdims=True))
+        fg = (e / e.sum(1, keepdims=True))[:, 1:]
+        a_idx, c_idx = np.nonzero(fg > score_thresh)
         sc = fg[a_idx, c_idx]
-        counts = torch.bincount(c_idx, minlength=fg.shape[1])
-        if bool((counts > topk).any()):  # torchvision keeps the top-k candidates of each class
-            keep_mask = torch.ones_like(sc, dtype=torch.bool)
-            for c in torch.nonzero(counts > topk).flatten().tolist():
-                idx = torch.nonzero(c_idx == c).flatten()
-                drop = torch.ones(len(idx), dtype=torch.bool)
-                drop[sc[idx].topk(topk).indices] = False
-                keep_mask[idx[drop]] = False
+        counts = np.bincount(c_idx, minlength=fg.shape[1])
+        if (counts > topk).any():  # torchvision keeps the top-k candidates of each class
+            keep_mask = np.ones(len(sc), bool)
+            for c in np.nonzero(counts > topk)[0]:
+                idx = np.nonzero(c_idx == c)[0]
+                keep_mask[idx[np.argsort(-sc[idx], kind="stable")[topk:]]] = False
             a_idx, c_idx, sc = a_idx[keep_mask], c_idx[keep_mask], sc[keep_mask]
-        boxes = coder.decode_single(regs[a_idx], anchors[a_idx])
-        boxes = box_ops.clip_boxes_to_image(boxes, (input_size, input_size))
-        lab = c_idx + 1
-        keep = box_ops.batched_nms(boxes, sc, lab, nms_thresh)[:max_det]
-        scale = torch.tensor([w / input_size, h / input_size, w / input_size, h / input_size])
-        out.append((boxes[keep] * scale, lab[keep], sc[keep]))
+        boxes = np.clip(_decode(regs[a_idx], anc[a_idx]), 0.0, float(input_size))
+        lab = (c_idx + 1).astype(np.int64)
+        keep = _batched_nms(boxes, sc, lab, nms_thresh)[:max_det]
+        scale = np.array([w / input_size, h / input_size, w / input_size, h / input_size], np.float32)
+        out.append(
+            (
+                torch.from_numpy((boxes[keep] * scale).astype(np.float32)),
+                torch.from_numpy(lab[keep]),
+                torch.from_numpy(sc[keep].astype(np.float32)),
+            )
+        )
     return out
 
 
@@ -419,7 +472,7 @@ class Detector:
         self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
         self.score_threshold = score_threshold
         self.nms_iou, self.max_detections = nms_iou, max_detections
-        self.anchors = default_boxes(model, self.size)
+        self.anchors = default_boxes(model, self.size).numpy()
         self.runtime = runtime
         self.device = torch.device(dev)
         if runtime == "torch":
@@ -433,6 +486,8 @@ class Detector:
                 export_onnx(path, onnx_path)
             opts = ort.SessionOptions()
             opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            # ORT threads spin-wait after a run and then starve the torch ops of the post-processing.
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
             self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
         else:
             raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
@@ -446,10 +501,9 @@ class Detector:
         x = preprocess(images, self.size, self.mean, self.std)
         if self.runtime == "torch":
             t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
-            logits, regs = (o.float().cpu() for o in self.core(t))
+            logits, regs = (o.float().cpu().numpy() for o in self.core(t))
         else:
-            lo, rg = self.session.run(None, {"images": x})
-            logits, regs = torch.from_numpy(lo), torch.from_numpy(rg)
+            logits, regs = self.session.run(None, {"images": x})
         sizes = [im.shape[:2] for im in images]
         return postprocess(logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections)
 
