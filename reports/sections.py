@@ -79,6 +79,14 @@ def setup_section(ctx: BuildContext) -> Section | None:
     )
     if det.get("note"):
         s.blocks.append(Para(str(det["note"]), note=True))
+    if p.get("/quick"):
+        s.blocks.append(
+            Para(
+                "Quick mode times each benchmark case for a fraction of a second and replays 2-second sessions: its speeds are "
+                "rough and its recall figures rest on few frames. Run without --quick for the full-size figures.",
+                note=True,
+            )
+        )
     t = ctx.table("Detector used by the replays", ["item", "value"])
     t.add("kind", [num(p, "/detector/kind")])
     t.add("weights", [num(p, "/detector/weights", optional=True)])

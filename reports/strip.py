@@ -24,7 +24,7 @@ import numpy as np
 from reports.figures import StripFrame
 from toolkit.geometry import iou_matrix
 
-__all__ = ["Recovery", "find_recovery", "read_detections", "strip_frames"]
+__all__ = ["Recovery", "counted", "find_recovery", "read_detections", "strip_frames"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,14 @@ def read_detections(path: Path) -> list[dict[str, Any]]:
     return out
 
 
+def counted(o: dict[str, Any]) -> bool:
+    """Whether a true object of a frame counts for the frame-level recall: the rule of
+    ``replay.run._frame_scores`` (at least 30 % in view and 150 pixels)."""
+    from replay.run import detectable
+
+    return detectable(o, plain_pixels=1 << 62)
+
+
 def _hit(boxes: list[dict[str, Any]], label: str, box: list[float]) -> bool:
     cand = [b["box"] for b in boxes if b["label"] == label]
     if not cand:
@@ -63,14 +71,12 @@ def _states(records: list[dict[str, Any]], truth: dict[str, Any] | None) -> list
     """Per record: object key -> (state, the box to outline)."""
     out: list[dict[Any, tuple[str, list[float]]]] = []
     if truth is not None:
-        from replay.run import detectable
-
         by_stamp = {f["stamp_ns"]: f for f in truth["frames"]}
         for r in records:
             fr = by_stamp.get(r["stamp_ns"])
             st: dict[Any, tuple[str, list[float]]] = {}
             for o in fr["objects"] if fr else []:
-                if not detectable(o):
+                if not counted(o):
                     continue
                 if _hit(r["fresh"], o["label"], o["box"]):
                     st[(o["id"], o["label"])] = ("hit", o["box"])

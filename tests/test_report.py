@@ -426,7 +426,10 @@ def extra(paper: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> di
     bench = bench_replay(session, detector_kind="truth", cases=((1, "forward"), (3, "off")), limit=12)
     bpath = root / "bench_replay.json"
     bpath.write_text(json.dumps(bench))
-    return {"train": tr, "bench_replay": bpath}
+    oracle = root / "oracle_every3"
+    r = run("replay", str(session), "--detector", "truth", "--detect-every", "3", "--out", str(oracle))
+    assert r.exit_code == 0, r.output
+    return {"train": tr, "bench_replay": bpath, "oracle": oracle}
 
 
 # ------------------------------------------------------------------------------------------------ paper
@@ -454,8 +457,12 @@ def test_report_paper_quick_writes_every_section(paper: dict[str, Any]) -> None:
     else:  # a checkout without the bundled weights says so, and runs the oracle
         assert paper_json["detector"]["kind"] == "truth" and "detector: ground-truth oracle" in r.output
         assert "are not in this checkout" in md and paper_json["detect_every"] == 3
-    # the MGP strip: MGP recovered something the detector missed, and the picture was drawn
-    assert "Fig. 10 analogue" in md and any((out / "figures").glob("mgp_strip_*.png"))
+    # per MGP run, either the strip of a recovery or the note that MGP recovered nothing
+    for name in ("apartment", "lab"):
+        drawn = (out / "figures" / f"mgp_strip_{name}_mgp.png").exists()
+        assert drawn == (f"Fig. 10 analogue, {name}_mgp" in md) != (f"{name}_mgp: MGP recovered no missed object" in md)
+    if paper_json["detector"]["kind"] == "truth":  # the oracle skips two frames in three: MGP fills them
+        assert (out / "figures" / "mgp_strip_apartment_mgp.png").exists()
     print(f"report paper --quick: {paper['seconds']:.1f} s")
 
 
@@ -548,6 +555,31 @@ def test_report_of_runs_training_and_benchmarks(paper: dict[str, Any], extra: di
     assert strip.sub("", (tmp_path / "rep2" / "report.md").read_text()).replace(str(tmp_path / "rep2"), "X") == strip.sub(
         "", md
     ).replace(str(out), "X")
+
+
+def test_mgp_strip_shows_frames_where_the_detector_gave_nothing(extra: dict[str, Path], tmp_path: Path) -> None:
+    from reports.strip import find_recovery, read_detections
+
+    run_dir = extra["oracle"]
+    out = tmp_path / "rep"
+    r = run("report", str(run_dir), "--out", str(out))
+    assert r.exit_code == 0, r.output
+    run_json = json.loads((run_dir / "run.json").read_text())
+    session = Path(run_json["session"])
+    truth = json.loads(session.with_name(session.name + ".truth.json").read_text())
+    records = read_detections(run_dir / "detections.jsonl")
+    rec = find_recovery(records, truth)
+    assert rec is not None and rec.confirmed and any(rec.recovered)
+    for pos, recovered in zip(rec.window, rec.recovered, strict=True):
+        if recovered:  # the oracle detects every third frame and never misses: a recovery is on a skipped frame
+            assert records[pos]["index"] % 3 != 0 and records[pos]["fresh"] == []
+            assert any(b["propagated"] for b in records[pos]["boxes"])
+    sizes = check_figures(out)
+    assert sizes["mgp_strip_oracle_every3.png"][0] == 22 + len(rec.window) * 308
+    md = (out / "report.md").read_text()
+    first, last = records[rec.window[0]]["index"], records[rec.window[-1]]["index"]
+    assert f"Fig. 10 analogue, oracle_every3 ({session.name}): frames {first}-{last}." in md
+    check_tables_against_sources(out)
 
 
 def test_small_report_loads_in_chromium(paper: dict[str, Any], extra: dict[str, Path], tmp_path: Path) -> None:
