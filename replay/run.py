@@ -140,7 +140,7 @@ def _save_state(
     used: int,
     offset: int,
     fusion: SemanticFusion,
-    fwd_state: tuple[np.ndarray | None, Detections] | None,
+    fwd_state: tuple[np.ndarray | None, Detections, np.ndarray] | None,
     mgp_stats: dict[str, Any],
     timings: dict[str, float],
     key: str,
@@ -167,6 +167,7 @@ def _save_state(
     if fwd_state is not None and fwd_state[0] is not None:
         arrays["mgp_prev"] = fwd_state[0]
         arrays.update(_dets_arrays(fwd_state[1], "mgp"))
+        arrays["mgp_ages"] = fwd_state[2]
     with atomic_output(out / STATE_FILE) as tmp, tmp.open("wb") as f:
         np.savez(f, **arrays)
 
@@ -181,6 +182,7 @@ class _Pending:
     forward: Detections  # fresh merged with the boxes carried forward (fresh alone without forward MGP)
     small: np.ndarray | None  # MGP's tracking image
     fwd_stats: dict[str, int] | None  # forward MGP's counters just after this frame
+    fwd_ages: np.ndarray | None = None  # forward MGP's box ages just after this frame
 
 
 def replay(
@@ -247,6 +249,7 @@ def replay(
             if fwd is not None and "mgp_prev" in st.files:
                 fwd._prev = st["mgp_prev"].copy()
                 fwd._boxes = _dets_from(st, "mgp", classes)
+                fwd.ages = st["mgp_ages"].copy()
             stats = json.loads(str(st["mgp_stats"]))
             for prop, name in ((fwd, "forward"), (bwd, "backward")):
                 if prop is not None and name in stats:
@@ -336,7 +339,7 @@ def replay(
             # Resuming re-reads the frames still pending, so the state is the one just after this frame.
             nxt = pending[1].frame.index if len(pending) > 1 else frame.index + 1
             mgp_stats = {"forward": e.fwd_stats, "backward": dict(bwd.stats) if bwd is not None else None}
-            fwd_state = (e.small, e.forward) if fwd is not None else None
+            fwd_state = (e.small, e.forward, e.fwd_ages) if fwd is not None and e.fwd_ages is not None else None
             _save_state(
                 out, nxt, used - len(pending) + 1, partial.stat().st_size, fusion, fwd_state, mgp_stats, timings, key, span
             )
@@ -369,7 +372,17 @@ def replay(
             small = tracker.tracking_image(frame.color) if tracker is not None else None
             forward = fwd.step(frame.color, fresh, small) if fwd is not None else fresh
             timings["mgp"] += time.perf_counter() - t
-            pending.append(_Pending(frame, depth, fresh, forward, small, dict(fwd.stats) if fwd is not None else None))
+            pending.append(
+                _Pending(
+                    frame,
+                    depth,
+                    fresh,
+                    forward,
+                    small,
+                    dict(fwd.stats) if fwd is not None else None,
+                    fwd.ages.copy() if fwd is not None else None,
+                )
+            )
             if len(pending) > lookahead:
                 emit(jl)
             if progress is not None:

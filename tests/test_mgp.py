@@ -179,3 +179,18 @@ def test_decayed_boxes_below_the_floor_are_dropped() -> None:
     alive = [len(p.step(s, Detections.empty(CLASSES))) for s in seq[1:]]
     # 0.9 -> .81 .73 .66 .59 (dropped at the fourth step); 0.7 -> .63 (dropped at the second).
     assert alive == [2, 1, 1, 0]
+
+
+def test_a_box_no_detection_confirms_lives_max_age_frames() -> None:
+    img = np.ascontiguousarray(_textured(7)[:480, :640])
+    p = Propagator(MgpConfig(max_age_frames=3))
+    p.step(img, _dets([[100, 100, 220, 200], [300, 100, 420, 200]]))
+    alive = []
+    for k in range(6):
+        # The second box is detected again on every other frame, which restarts its age.
+        fresh = _dets([[301, 100, 421, 200]]) if k % 2 == 1 else Detections.empty(CLASSES)
+        out = p.step(img, fresh)
+        alive.append(len(out))
+    # box 1: carried 3 frames, then gone; box 2: always there (carried or detected)
+    assert alive == [2, 2, 2, 1, 1, 1]
+    assert p.ages.tolist() == [0]  # confirmed on the last frame

@@ -170,6 +170,9 @@ class MgpConfig:
         1.1, "a box also scales by its corners' spread, by at most this factor per frame (1 = move only)", min=1.0, max=2.0
     )
     keep_border: bool = param(True, "a box side at the image border stays at the border when the box moves")
+    max_age_frames: int = param(
+        5, "a box is carried at most this many frames after a detection last confirmed it (0 = no limit)", min=0, max=100000
+    )
     nms_iou: float = param(0.5, "IoU for merging propagated and fresh boxes", min=0.0, max=1.0)
     backward_frames: int = param(
         3, "direction backward/both: boxes of up to this many later frames are carried back to each frame", min=1, max=100

@@ -25,9 +25,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.config import MgpConfig
+from toolkit.geometry import iou_matrix
 from toolkit.records import Detections
 
-__all__ = ["Propagator", "merge", "nms", "propagate_per_box"]
+__all__ = ["Propagator", "merge", "merge_indexed", "nms", "propagate_per_box"]
 
 
 def nms(boxes: NDArray[np.float32], scores: NDArray[np.float32], iou: float) -> NDArray[np.int64]:
@@ -50,8 +51,13 @@ def nms(boxes: NDArray[np.float32], scores: NDArray[np.float32], iou: float) -> 
 
 def merge(fresh: Detections, propagated: Detections, iou: float) -> Detections:
     """Class-wise NMS over fresh and propagated boxes (a fresh box wins a tie)."""
+    return merge_indexed(fresh, propagated, iou)[0]
+
+
+def merge_indexed(fresh: Detections, propagated: Detections, iou: float) -> tuple[Detections, NDArray[np.int64]]:
+    """:func:`merge`, with the kept boxes' indices into ``fresh`` followed by ``propagated``."""
     if len(propagated) == 0:
-        return fresh
+        return fresh, np.arange(len(fresh), dtype=np.int64)
     boxes = np.concatenate([fresh.boxes_xyxy, propagated.boxes_xyxy])
     labels = np.concatenate([fresh.labels, propagated.labels])
     # A tiny bonus makes fresh detections win exact ties with what was propagated.
@@ -63,7 +69,7 @@ def merge(fresh: Detections, propagated: Detections, iou: float) -> Detections:
         keep.extend(idx[nms(boxes[idx], scores[idx], iou)].tolist())
     keep_a = np.array(sorted(keep), np.int64)
     real = np.concatenate([fresh.scores, propagated.scores])
-    return Detections(boxes[keep_a], labels[keep_a], real[keep_a], flags[keep_a], fresh.classes)
+    return Detections(boxes[keep_a], labels[keep_a], real[keep_a], flags[keep_a], fresh.classes), keep_a
 
 
 class Propagator:
@@ -78,6 +84,7 @@ class Propagator:
         self._prev: np.ndarray | None = None
         self._full_size = (0, 0)
         self._boxes: Detections | None = None
+        self.ages: NDArray[np.int64] = np.zeros(0, np.int64)  # per remembered box: frames since a detection confirmed it
         self.stats = {"propagated": 0, "dropped": 0, "kept_after_nms": 0}
 
     def tracking_image(self, rgb: NDArray[np.uint8]) -> np.ndarray:
@@ -101,8 +108,14 @@ class Propagator:
     def move(self, src: np.ndarray, dst: np.ndarray, boxes: Detections, full_size: tuple[int, int]) -> Detections:
         """``boxes`` of the frame whose tracking image is ``src`` moved into the frame of ``dst`` (either
         direction in time); ``full_size`` is the full-resolution ``(width, height)`` they are in."""
+        return self.move_masked(src, dst, boxes, full_size)[0]
+
+    def move_masked(
+        self, src: np.ndarray, dst: np.ndarray, boxes: Detections, full_size: tuple[int, int]
+    ) -> tuple[Detections, NDArray[np.bool_]]:
+        """:meth:`move`, with the mask of the input boxes that survived."""
         if len(boxes) == 0:
-            return boxes
+            return boxes, np.zeros(0, bool)
         cfg = self.cfg
         sc = cfg.track_scale
         h, w = dst.shape
@@ -114,7 +127,7 @@ class Propagator:
         rx1, ry1 = min(w, int(np.ceil(bx[:, 2].max()))), min(h, int(np.ceil(bx[:, 3].max())))
         if rx1 - rx0 < 3 or ry1 - ry0 < 3:
             self.stats["dropped"] += len(boxes)
-            return boxes.select(np.zeros(len(boxes), bool))
+            return boxes.select(np.zeros(len(boxes), bool)), np.zeros(len(boxes), bool)
         mask = np.zeros((ry1 - ry0, rx1 - rx0), np.uint8)
         for x0, y0, x1, y1 in bx:
             mask[
@@ -125,7 +138,7 @@ class Propagator:
         pts = cv2.goodFeaturesToTrack(roi, n_max, cfg.quality_level, max(1.0, cfg.min_distance_px * sc), mask=mask, blockSize=3)
         if pts is None:
             self.stats["dropped"] += len(boxes)
-            return boxes.select(np.zeros(len(boxes), bool))
+            return boxes.select(np.zeros(len(boxes), bool)), np.zeros(len(boxes), bool)
         p0 = (np.asarray(pts, np.float32).reshape(-1, 2) + np.array([rx0, ry0], np.float32)).astype(np.float32)
         win = (cfg.lk_window_px, cfg.lk_window_px)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
@@ -171,18 +184,36 @@ class Propagator:
         keep &= boxes.scores * cfg.score_decay >= cfg.min_score
         self.stats["propagated"] += int(keep.sum())
         self.stats["dropped"] += int((~keep).sum())
-        return _propagated(boxes, moved, keep, cfg.score_decay)
+        return _propagated(boxes, moved, keep, cfg.score_decay), keep
 
     def step(self, rgb: NDArray[np.uint8], fresh: Detections, small: np.ndarray | None = None) -> Detections:
         """Merge ``fresh`` with the previous boxes carried into this frame; remember the result.
-        ``small``: this frame's :meth:`tracking_image` when the caller already has it."""
+        ``small``: this frame's :meth:`tracking_image` when the caller already has it.
+
+        Each remembered box has an age: frames since a detection last confirmed it (a fresh box of
+        its class overlapping it by more than ``nms_iou``). Boxes older than ``max_age_frames`` are
+        not carried further, so a one-off false detection cannot live on for ever."""
         small = self.tracking_image(rgb) if small is None else small
         self._full_size = (rgb.shape[1], rgb.shape[0])
-        carried = self.carry(small)
-        merged = fresh if carried is None else merge(fresh, carried, self.cfg.nms_iou)
+        ages: NDArray[np.int64] = np.zeros(len(fresh), np.int64)
+        merged = fresh
+        if self._prev is not None and self._boxes is not None:
+            carried, kept = self.move_masked(self._prev, small, self._boxes, self._full_size)
+            c_ages = self.ages[kept] + 1
+            if self.cfg.max_age_frames > 0:
+                young = c_ages <= self.cfg.max_age_frames
+                self.stats["dropped"] += int((~young).sum())
+                carried, c_ages = carried.select(young), c_ages[young]
+            merged, idx = merge_indexed(fresh, carried, self.cfg.nms_iou)
+            ages = np.concatenate([ages, c_ages]).astype(np.int64)[idx]
+            if len(fresh) and ages.any():
+                ov = iou_matrix(merged.boxes_xyxy.astype(np.float64), fresh.boxes_xyxy.astype(np.float64))
+                same = merged.labels[:, None] == fresh.labels[None, :]
+                ages[((ov > self.cfg.nms_iou) & same).any(1)] = 0
         self.stats["kept_after_nms"] += int(merged.propagated.sum())
         self._prev = small
         self._boxes = merged
+        self.ages = ages
         return merged
 
 
