@@ -58,7 +58,19 @@ def run_replay(
         bar.update(done - bar.n)
 
     try:
-        res = replay(src, out, cfg, det, classes, truth=truth, mgp=not no_mgp, limit=limit, progress=progress, resume=resume)
+        res = replay(
+            src,
+            out,
+            cfg,
+            det,
+            classes,
+            truth=truth,
+            mgp=not no_mgp,
+            limit=limit,
+            progress=progress,
+            resume=resume,
+            truth_file=tf if truth is not None else None,
+        )
     finally:
         bar.close()
     fps = res.used / res.seconds if res.seconds else 0.0

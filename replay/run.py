@@ -40,7 +40,7 @@ from toolkit.semantic_map import SemanticMap, extract_objects
 from toolkit.session.reader import open_session
 from toolkit.session.sync import FrameIterator
 
-__all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "replay"]
+__all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_frame_truth", "replay"]
 
 DetectFn = Callable[[list[np.ndarray]], list[Detections]]
 
@@ -197,6 +197,7 @@ def replay(
     progress: Callable[[int, int], None] | None = None,
     resume: bool = False,
     checkpoint_every: int = 100,
+    truth_file: str | Path | None = None,
 ) -> ReplayResult:
     """Replay ``session`` into ``out`` (created). See the module doc for the stages.
 
@@ -413,7 +414,10 @@ def replay(
         files.append("evaluation.json")
     run = {
         "semmap": __version__,
-        "session": str(session),
+        "session": str(Path(session).resolve()),
+        "detector": _detector_record(detector),
+        "truth_file": str(Path(truth_file).resolve()) if truth_file else None,
+        "limit": limit,
         "config": config_to_dict(cfg),
         "config_hash": config_hash(cfg),
         "frames_read": frames,
@@ -440,6 +444,29 @@ def replay(
     state_path.unlink(missing_ok=True)
     files += ["run.json", "detections.jsonl"]
     return ReplayResult(out, smap, frames, used, seconds, run["timings_ms_per_frame"], evaluation, files)
+
+
+def _detector_record(detector: Any) -> dict[str, Any]:
+    """What detected: the oracle, or a model with its weights file and checksum."""
+    if isinstance(detector, TruthDetector):
+        return {"kind": "truth"}
+    weights = getattr(detector, "weights_path", None)
+    if weights is None:
+        return {"kind": type(detector).__name__}
+    return {
+        "kind": "model",
+        "weights": str(Path(weights).resolve()),
+        "weights_checksum": path_checksum(weights),
+        "base_net": getattr(detector, "meta", {}).get("base_net"),
+        "runtime": getattr(detector, "runtime", None),
+        "score_threshold": getattr(detector, "score_threshold", None),
+    }
+
+
+def in_frame_truth(o: dict[str, Any]) -> bool:
+    """Whether a truth object of one frame counts in the frame-level evaluation: at least 150 pixels
+    and 30 % of it in view (less visible objects are ignore regions)."""
+    return detectable(o, plain_pixels=1 << 62)
 
 
 def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
@@ -624,8 +651,8 @@ def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> di
                 continue
             # Objects less than 30 % in view (cut by the image edge or hidden) are like VOC's
             # "difficult": a box lying mostly on one (COCO's ignore rule) is neither right nor wrong.
-            gt = [o for o in fr["objects"] if detectable(o, plain_pixels=1 << 62)]
-            hard = [o for o in fr["objects"] if not detectable(o, plain_pixels=1 << 62)]
+            gt = [o for o in fr["objects"] if in_frame_truth(o)]
+            hard = [o for o in fr["objects"] if not in_frame_truth(o)]
             gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
             gl = np.array([classes.index(o["label"]) for o in gt], int)
             hb = np.array([o["box"] for o in hard], np.float64).reshape(-1, 4)

@@ -115,6 +115,9 @@ def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
     r = run(cli, ["replay", str(sim), "--detector", "truth", "--out", str(out), "--limit", "60", "--no-mgp"])
     assert r.exit_code == 0, r.output
     assert "replayed 60 of 60 frames" in r.output
+    rj = json.loads((out / "run.json").read_text())
+    assert rj["detector"] == {"kind": "truth"} and rj["limit"] == 60 and rj["mgp"] is None
+    assert rj["truth_file"] == str(truth_path(sim).resolve()) and rj["session"] == str(sim.resolve())
     data = json.loads((out / "semantic_map.json").read_text())
     labels = {o["label"] for o in data["objects"]}
     for label in labels:

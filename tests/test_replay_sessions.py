@@ -62,6 +62,7 @@ def test_replay_places_the_wall_in_every_format_and_encoding(tmp_path: Path, fmt
     assert np.median(xs) == pytest.approx(WALL_X_M, abs=0.05)
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["frames_used"] == 40 and run["session_checksum"].startswith("sha256:")
+    assert run["detector"] == {"kind": "CentreBox"} and run["truth_file"] is None
 
 
 def test_a_session_without_usable_frames_says_what_is_missing(tmp_path: Path) -> None:

@@ -467,6 +467,7 @@ class Detector:
             raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")
         model, meta, _ = load_checkpoint(path, "cpu")
         self.meta = meta
+        self.weights_path = path
         self.classes: list[str] = list(meta["classes"])
         self.size = int(meta["input_size"])
         self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
