@@ -21,6 +21,7 @@ from replay.run import TruthDetector, replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.provenance import environment, path_checksum
+from toolkit.sim.session import truth_path
 
 __all__ = ["DEFAULT_CASES", "bench_replay", "parse_case"]
 
@@ -58,7 +59,7 @@ def bench_replay(
     if runtime is not None:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, runtime=runtime))
     src = Path(session)
-    tf = src.with_name(src.name.rstrip("/") + ".truth.json")
+    tf = truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
     if detector_kind == "truth":
         if truth is None:
@@ -69,10 +70,9 @@ def bench_replay(
     else:
         from toolkit.detector import Detector
 
-        d = cfg.detector
-        det = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
+        det = Detector.from_config(cfg.detector, weights)
         classes = tuple(det.classes)
-        name = f"Light_L ({d.runtime} on {det.device})"
+        name = f"Light_L ({cfg.detector.runtime} on {det.device})"
         det([np.zeros((480, 640, 3), np.uint8)])  # warm-up, untimed
     if truth is not None and list(truth["classes"]) != list(classes):
         truth = None  # a session from another class list: no scores, only speed

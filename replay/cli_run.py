@@ -11,6 +11,7 @@ import click
 from replay.run import TruthDetector, replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
+from toolkit.sim.session import truth_path
 
 __all__ = ["run_replay"]
 
@@ -35,7 +36,7 @@ def run_replay(
     if over:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, **over))
     src = Path(session)
-    tf = Path(truth_file) if truth_file else src.with_name(src.name.rstrip("/") + ".truth.json")
+    tf = Path(truth_file) if truth_file else truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
     if detector_kind == "truth":
         if truth is None:
@@ -45,8 +46,7 @@ def run_replay(
     else:
         from toolkit.detector import Detector
 
-        d = cfg.detector
-        model = Detector(weights or d.weights, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
+        model = Detector.from_config(cfg.detector, weights)
         det = model  # type: ignore[assignment]
         classes = tuple(model.classes)
         if truth is not None and list(truth["classes"]) != list(classes):

@@ -69,8 +69,7 @@ def run_demo(out_dir: str | Path, config: PipelineConfig | None = None, frames: 
     if BUNDLED_WEIGHTS.exists():
         from toolkit.detector import Detector
 
-        d = cfg.detector
-        model = Detector(None, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
+        model = Detector.from_config(cfg.detector, BUNDLED_WEIGHTS)
         det, kind, classes = model, "bundled Light_L model", tuple(model.classes)
     else:
         oracle = TruthDetector(truth)

@@ -374,8 +374,7 @@ def run_paper(
                     if model is None:
                         from toolkit.detector import Detector
 
-                        d = cfg.detector
-                        model = Detector(wpath, d.device, d.score_threshold, d.runtime, d.nms_iou, d.max_detections)
+                        model = Detector.from_config(cfg.detector, wpath)
                     det, classes = model, tuple(model.classes)
                 resume = (rdir / "state.npz").exists()
                 if rdir.exists() and not resume:

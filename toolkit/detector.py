@@ -26,6 +26,7 @@ from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
 from torchvision.models.detection.ssd import SSD, SSDHead
 
 from toolkit import __version__
+from toolkit.config import DetectorConfig
 from toolkit.errors import UsageError
 from toolkit.records import Detections
 
@@ -492,6 +493,11 @@ class Detector:
             self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
         else:
             raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
+
+    @classmethod
+    def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None) -> Detector:
+        """The detector a pipeline config describes; ``weights`` overrides ``cfg.weights``."""
+        return cls(weights or cfg.weights, cfg.device, cfg.score_threshold, cfg.runtime, cfg.nms_iou, cfg.max_detections)
 
     @torch.inference_mode()
     def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
