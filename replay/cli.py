@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import click
 
@@ -125,23 +126,43 @@ def query(run_dir: str, label: str, as_json: bool) -> None:
 @config_option
 @click.option(
     "--frames",
-    default=240,
+    default=1000,
     show_default=True,
     type=click.IntRange(min=10),
-    help="Frames of the simulated session generated on the first run (cached in --out).",
+    help="Frames (5 Hz) of the simulated apartment tour generated on the first run (cached in --out); 1000 visit every room.",
 )
 def demo(out_dir: str, config_path: str | None, frames: int) -> None:
-    """Run the main job on the embedded default input (a simulated session) and say where the results are.
+    """Run the main job on the embedded default input (a simulated apartment tour) and say where the results are.
 
-    The session is simulated on the first run (about a minute) and reused afterwards.
+    The session is simulated on the first run (about 3-4 minutes on 2 cores) and reused afterwards;
+    the replay with the bundled detector takes about another minute.
 
     \b
     Example:
       semmap demo --out demo_out
     """
+    from tqdm import tqdm
+
     from replay.demo import run_demo
 
-    result = run_demo(out_dir, load_config(config_path), frames)
+    bars: dict[str, tqdm] = {}
+
+    def bar(name: str) -> Callable[[int, int], None]:
+        def update(done: int, total: int) -> None:
+            b = bars.get(name)
+            if b is None:
+                b = bars[name] = tqdm(
+                    desc=name, total=total or None, unit="frame", dynamic_ncols=True, leave=False, mininterval=5.0
+                )
+            b.update(done - b.n)
+
+        return update
+
+    try:
+        result = run_demo(out_dir, load_config(config_path), frames, progress=bar("simulate"), replay_progress=bar("replay"))
+    finally:
+        for b in bars.values():
+            b.close()
     dropped = ", ".join(f"{k}: {v}" for k, v in result.dropped.items()) or "none"
     how = "simulated now" if result.generated else "cached"
     click.echo(f"session:         {result.session} ({how}; ground truth beside it)")
@@ -162,6 +183,60 @@ def demo(out_dir: str, config_path: str | None, frames: int) -> None:
                     click.echo(f"  {name:8s} {v['true_objects']:4d} {v['map_objects']:4d} {v['matched']:5d} {v['f1']:5.2f}")
         err = ev.get("mean_position_error_m")
         click.echo(f"  mean F1 {ev.get('mean_f1', 0.0):.3f}, mean position error {'-' if err is None else f'{err:.2f} m'}")
+
+
+@click.command("map", context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("truth_file", required=False, type=click.Path(exists=True, dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the whole evaluation as JSON.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Also write the JSON here.")
+def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str | None) -> None:
+    """Score a replay run's semantic map against the ground truth of its simulated session.
+
+    TRUTH.json defaults to the truth file the run recorded, else <SESSION>.truth.json beside the
+    session it replayed. Per class and overall: precision, recall and F1 under two rules (the true
+    centre within 0.5 m of the map rectangle; same class and footprint IoU >= 0.25), the position
+    error and the footprint IoU of matched objects, and frame-level detection recall/precision with
+    and without MGP.
+
+    \b
+    Examples:
+      semmap eval map runs/replay/apartment
+      semmap eval map runs/replay/apartment sim.bag.truth.json --json
+    """
+    import json
+
+    from replay.evaluate import evaluate_run
+    from toolkit.files import atomic_write_text
+
+    ev = evaluate_run(run_dir, truth_file)
+    text = json.dumps(ev, indent=1)
+    if out:
+        atomic_write_text(out, text + "\n")
+    if as_json:
+        click.echo(text)
+        return
+    click.echo(f"run {ev['run']}  truth {ev['truth_file']}")
+    click.echo(f"  {'class':8s} {'true':>4s} {'map':>4s} {'centre':>6s} {'F1':>5s} {'IoU>=.25':>8s} {'F1':>5s} {'IoU':>5s}")
+    for name, v in ev["per_class"].items():
+        if v["true_objects"] or v["map_objects"]:
+            st = ev["strict"]["per_class"][name]
+            iou = ev["footprint_iou_per_class"][name]
+            click.echo(
+                f"  {name:8s} {v['true_objects']:4d} {v['map_objects']:4d} {v['matched']:6d} {v['f1']:5.2f} "
+                f"{st['matched']:8d} {st['f1']:5.2f} {'-' if iou is None else f'{iou:5.2f}':>5s}"
+            )
+    err, iou = ev["mean_position_error_m"], ev["mean_footprint_iou"]
+    click.echo(
+        f"  class-mean F1 {ev['mean_f1']:.3f} (strict {ev['strict']['mean_f1']:.3f}); position error "
+        f"{'-' if err is None else f'{err:.2f} m'}; footprint IoU {'-' if iou is None else f'{iou:.2f}'}"
+    )
+    fr = ev.get("frames")
+    if fr:
+        a, b = fr["without_mgp"], fr["with_mgp"]
+        click.echo(
+            f"  frames: recall {a['recall']:.3f} -> {b['recall']:.3f} with MGP, precision {a['precision']:.3f} -> {b['precision']:.3f}"
+        )
 
 
 @click.command("replay", context_settings=CONTEXT)

@@ -1,7 +1,8 @@
 """``semmap demo``: the main job on the embedded default input, a simulated session, as far as it is built.
 
-The input is the simulator's ``apartment`` world driven for ``frames`` frames (JPEG color, 16UC1
-depth), written once into the output folder and reused on later runs. The demo runs the session
+The input is the simulator's ``apartment`` world toured room by room: ``frames`` frames at
+:data:`DEMO_RATE_HZ` (JPEG color, 16UC1 depth; 1,000 frames at 5 Hz are the whole 200 s tour, every
+room and every object), written once into the output folder and reused on later runs. The demo runs the session
 doctor on it, draws the session picture (a frame with its ground-truth boxes, its raw depth, the map
 with the true objects and paths), and replays it into a semantic map with its evaluation. The
 detector is the bundled Light_L model when this checkout has it; until then the replay uses the
@@ -11,6 +12,7 @@ simulator's ground-truth boxes (the oracle detector) and says so.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +26,9 @@ from toolkit.sim.session import SimSpec, simulate_session, truth_path
 
 __all__ = ["DEMO_FRAMES", "DemoResult", "run_demo"]
 
-DEMO_FRAMES = 240
+DEMO_FRAMES = 1000
+DEMO_RATE_HZ = 5.0
+"""The demo tour's camera rate: the robot visits every room of the apartment in about 200 s."""
 
 
 @dataclass(frozen=True)
@@ -43,15 +47,23 @@ class DemoResult:
     evaluation: dict[str, object] | None = None
 
 
-def run_demo(out_dir: str | Path, config: PipelineConfig | None = None, frames: int = DEMO_FRAMES) -> DemoResult:
-    """Run the demo into ``out_dir`` (created; the simulated session is reused when present)."""
+def run_demo(
+    out_dir: str | Path,
+    config: PipelineConfig | None = None,
+    frames: int = DEMO_FRAMES,
+    progress: Callable[[int, int], None] | None = None,
+    replay_progress: Callable[[int, int], None] | None = None,
+) -> DemoResult:
+    """Run the demo into ``out_dir`` (created; the simulated session is reused when present).
+    ``progress`` / ``replay_progress``: ``(done, total)`` callbacks of the simulation and the replay."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = config or PipelineConfig()
-    session_path = out / f"sim_apartment_{frames}.bag"
+    session_path = out / f"sim_apartment_tour_{frames}.bag"
     generated = False
     if not (session_path.exists() and truth_path(session_path).exists()):
-        simulate_session(session_path, "ros1", SimSpec(world="apartment", frames=frames, color_encoding="jpeg"), overwrite=True)
+        spec = SimSpec(world="apartment", frames=frames, rate_hz=DEMO_RATE_HZ, color_encoding="jpeg")
+        simulate_session(session_path, "ros1", spec, overwrite=True, progress=progress)
         generated = True
     report = inspect_session(session_path, cfg)
     inspect_json = out / "inspect.json"
@@ -64,17 +76,19 @@ def run_demo(out_dir: str | Path, config: PipelineConfig | None = None, frames: 
     picture = draw_session_preview(session_path, truth_path(session_path), out / "demo_overview.png")
     from replay.run import TruthDetector, replay
     from toolkit.detector import BUNDLED_WEIGHTS
+    from toolkit.pipeline import FrameDetector
 
     truth = json.loads(truth_path(session_path).read_text())
     if BUNDLED_WEIGHTS.exists():
         from toolkit.detector import Detector
 
         model = Detector.from_config(cfg.detector, BUNDLED_WEIGHTS)
-        det, kind, classes = model, "bundled Light_L model", tuple(model.classes)
+        det: FrameDetector = model
+        kind, classes = "bundled Light_L model", tuple(model.classes)
     else:
         oracle = TruthDetector(truth)
         det, kind, classes = oracle, "ground-truth oracle (no bundled weights in this checkout yet)", oracle.classes
-    res = replay(session_path, out / "replay", cfg, det, classes, truth=truth)  # type: ignore[arg-type]
+    res = replay(session_path, out / "replay", cfg, det, classes, truth=truth, progress=replay_progress)
     return DemoResult(
         session_path,
         generated,

@@ -75,9 +75,9 @@ def test_evaluation_matching_rule() -> None:
         ],
         "world": {
             "objects": [
-                {"id": 1, "label": "sofa", "centre": [1.0, 1.0, 0.4]},
-                {"id": 2, "label": "chair", "centre": [3.0, 1.0, 0.4]},
-                {"id": 3, "label": "chair", "centre": [9.0, 9.0, 0.4]},  # never seen: does not count
+                {"id": 1, "label": "sofa", "centre": [1.0, 1.0, 0.4], "size": [1.0, 0.8, 0.8], "yaw": 0.0},
+                {"id": 2, "label": "chair", "centre": [3.0, 1.0, 0.4], "size": [0.5, 0.5, 0.9], "yaw": 0.7},
+                {"id": 3, "label": "chair", "centre": [9.0, 9.0, 0.4], "size": [0.5, 0.5, 0.9], "yaw": 0.0},  # never seen
             ]
         },
     }
@@ -103,6 +103,11 @@ def test_evaluation_matching_rule() -> None:
     }
     assert ev["per_class"]["chair"]["matched"] == 0  # 1.0 m away: beyond 0.5 m
     assert ev["mean_position_error_m"] == pytest.approx(0.4)
+    # The sofa's map rectangle covers 0.12 m2 of its 0.8 m2 footprint: IoU 0.12 / 0.84, below the
+    # strict rule's 0.25, so the strict rule matches nothing.
+    assert ev["mean_footprint_iou"] == pytest.approx(0.12 / 0.84)
+    assert ev["strict"]["per_class"]["sofa"]["matched"] == 0 and ev["strict"]["overall"]["f1"] == 0.0
+    assert ev["overall"]["matched"] == 1 and ev["overall"]["precision"] == pytest.approx(1 / 3)
 
 
 def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:

@@ -33,6 +33,8 @@ __all__ = [
     "DetectorConfig",
     "FusionConfig",
     "GeometricLikelihoods",
+    "LocaliseConfig",
+    "MappingConfig",
     "MgpConfig",
     "PipelineConfig",
     "PostprocessConfig",
@@ -245,12 +247,59 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class MappingConfig:
+    """How a box becomes map evidence (object extent) and when evidence becomes an object."""
+
+    extent: bool = param(
+        True,
+        "a box puts evidence on its object's footprint (its depth points segmented from the background, "
+        "projected to the grid and extended away from the camera by the object's depth); false = one cell per box (the paper)",
+    )
+    floor_m: float = param(0.05, "depth points below this height above the map plane are floor, not object", min=-1.0, max=2.0)
+    ceiling_m: float = param(2.2, "depth points above this height are not object (ceiling, lamps)", min=0.1, max=10.0)
+    gap_m: float = param(
+        0.1, "segmentation: an empty depth gap this long separates the object from what lies behind it", min=0.01, max=2.0
+    )
+    front_m: float = param(0.3, "segmentation: the object may reach this far in front of its depth mode", min=0.0, max=5.0)
+    object_depth_m: list[str] = param(
+        ["sofa=0.9", "chair=0.55", "desk=0.7", "cabinet=0.5", "bed=2.0", "tv=0.25"],
+        "typical depth (front to back) of each class, metres, as class=depth; evidence reaches this far behind the visible face",
+    )
+    default_depth_m: float = param(0.6, "object depth of a class object_depth_m does not name", min=0.0, max=10.0)
+    behind_weight: float = param(
+        0.5, "evidence on the cells behind the visible face counts this much of a hit on the face itself", min=0.0, max=1.0
+    )
+    max_points: int = param(400, "depth points per box used for the footprint (a random but fixed subsample)", min=10, max=100000)
+    min_frames: int = param(
+        6, "an object is emitted only when its observations come from at least this many frames", min=1, max=100000
+    )
+    min_viewpoint_spread_m: float = param(
+        0.15,
+        "... and the camera positions of those observations spread at least this much (rms about their mean, metres)",
+        min=0.0,
+        max=100.0,
+    )
+    min_detected: int = param(
+        1, "... and at least this many of them are fresh detections (not MGP-propagated)", min=0, max=100000
+    )
+    association_overlap: float = param(
+        0.2, "an observation joins the object instance that owns at least this share of its footprint cells", min=0.0, max=1.0
+    )
+
+
+@dataclass(frozen=True)
 class PostprocessConfig:
     """Turning labelled cells into object rectangles."""
 
     closing_kernel_cells: int = param(3, "side of the morphological closing kernel, cells", min=1, max=99, odd=True)
     min_area_cells: int = param(4, "regions smaller than this are dropped", min=1, max=1000000)
     connectivity: int = param(8, "connected-components neighbourhood", choices=(4, 8))
+    min_evidence_share: float = param(
+        0.0,
+        "a region's rectangle bounds only its cells observed at least this share as often as its most observed cell (0 = all)",
+        min=0.0,
+        max=1.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -264,6 +313,7 @@ class PipelineConfig:
     mgp: MgpConfig = field(default_factory=MgpConfig, metadata={"help": "motion-guided propagation"})
     localise: LocaliseConfig = field(default_factory=LocaliseConfig, metadata={"help": "object localisation"})
     fusion: FusionConfig = field(default_factory=FusionConfig, metadata={"help": "Bayes fusion"})
+    mapping: MappingConfig = field(default_factory=MappingConfig, metadata={"help": "object extent and instances"})
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig, metadata={"help": "map post-processing"})
 
 

@@ -28,7 +28,7 @@ from torchvision.models.detection.ssd import SSD, SSDHead
 from toolkit import __version__
 from toolkit.config import DetectorConfig
 from toolkit.errors import UsageError
-from toolkit.records import Detections
+from toolkit.records import Detections, Frame
 
 __all__ = [
     "BASE_NETS",
@@ -513,6 +513,10 @@ class Detector:
             logits, regs = self.session.run(None, {"images": x})
         sizes = [im.shape[:2] for im in images]
         return postprocess(logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections)
+
+    def detect(self, frame: Frame) -> Detections:
+        """The boxes of one frame's color image (the :class:`toolkit.pipeline.FrameDetector` protocol)."""
+        return self([frame.color])[0]
 
     def __call__(self, images: list[np.ndarray]) -> list[Detections]:
         """Detections at or above the score threshold (labels index :attr:`classes`)."""

@@ -22,7 +22,9 @@ moved into its frame by the whole-cell offset (resampled by nearest cell if the 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -39,6 +41,9 @@ __all__ = [
     "Hit",
     "SemanticFusion",
     "geometric_classes",
+    "grid_from_state",
+    "grid_state",
+    "move_layers",
     "sector_cells",
     "seen_in_depth",
     "visible_cells",
@@ -71,14 +76,15 @@ def visible_cells(
     n_steps = max(2, math.ceil(max_range / (0.5 * res)))
     ang = heading + np.linspace(-hfov / 2, hfov / 2, n_rays)
     s = (np.arange(1, n_steps + 1) * 0.5 * res)[None, :]
-    ox, oy, _ = grid.origin_xy_yaw
-    cols = np.floor((cam_xy[0] + np.cos(ang)[:, None] * s - ox) / res).astype(np.int64)
-    rows = np.floor((cam_xy[1] + np.sin(ang)[:, None] * s - oy) / res).astype(np.int64)
+    xs = cam_xy[0] + np.cos(ang)[:, None] * s  # (rays, steps) world x, m
+    ys = cam_xy[1] + np.sin(ang)[:, None] * s
+    cr = grid.world_to_cell(np.stack([xs.ravel(), ys.ravel()], 1))
+    cols, rows = cr[:, 0].reshape(xs.shape), cr[:, 1].reshape(xs.shape)
     inside = (cols >= 0) & (cols < grid.width) & (rows >= 0) & (rows < grid.height)
     occ = np.zeros(cols.shape, bool)
     occ[inside] = grid.data[rows[inside], cols[inside]] >= OCCUPIED
     # Everything after the first obstacle (or after leaving the grid) along a ray is hidden.
-    blocked = np.cumsum(occ | ~inside, axis=1) - (occ & inside)
+    blocked: NDArray[np.int64] = np.cumsum(occ | ~inside, axis=1) - (occ & inside)
     seen = inside & (blocked == 0)
     r, c = rows[seen], cols[seen]
     if r.size == 0:
@@ -114,12 +120,10 @@ def seen_in_depth(
     rows, cols = visible
     if rows.size == 0:
         return visible
-    res = grid.resolution_m
-    ox, oy, _ = grid.origin_xy_yaw
     h, w = depth_m.shape
     R, t = T_map_cam[:3, :3], T_map_cam[:3, 3]
     seen = np.zeros(rows.shape, bool)
-    xy = np.stack([ox + (cols + 0.5) * res, oy + (rows + 0.5) * res], 1)
+    xy = grid.cell_to_world(np.stack([cols, rows], 1))
     for z in heights_m:
         p_map = np.concatenate([xy, np.full((len(xy), 1), z)], 1)
         p_cam = (p_map - t) @ R  # R^T (p - t), row-wise
@@ -151,9 +155,9 @@ def sector_cells(
     if rows.size == 0:
         return rows
     res = grid.resolution_m
-    ox, oy, _ = grid.origin_xy_yaw
-    dx = ox + (cols + 0.5) * res - cam_xy[0]
-    dy = oy + (rows + 0.5) * res - cam_xy[1]
+    centres = grid.cell_to_world(np.stack([cols, rows], 1))
+    dx = centres[:, 0] - cam_xy[0]
+    dy = centres[:, 1] - cam_xy[1]
     lo, hi = bearings
     mid = (lo + hi) / 2
     half = abs(math.remainder(hi - lo, 2 * math.pi)) / 2
@@ -162,6 +166,67 @@ def sector_cells(
     dist = np.hypot(dx, dy)
     inside = (off <= half + np.arctan2(0.71 * res, np.maximum(dist, res))) & (dist <= max_dist_m)
     return (rows[inside] * grid.width + cols[inside]).astype(np.int64)
+
+
+def move_layers(layers: np.ndarray, old: OccupancyGrid, new: OccupancyGrid, fill: float, reduce: str = "auto") -> np.ndarray:
+    """``(K, H, W)`` per-cell layers of grid ``old`` expressed in grid ``new`` (the SLAM map grew, moved
+    or changed resolution); cells ``new`` has and ``old`` had not get ``fill``. Every world<->cell step
+    goes through :class:`OccupancyGrid`, so origins with a yaw are honoured.
+
+    Same resolution and yaw: a whole-cell shift. Otherwise every new cell takes the old cell under
+    its centre; where several old cells fall into one coarser new cell, ``reduce`` decides: ``max``
+    (an object seen in any of the finer cells stays), ``sum`` (counts), or ``auto``: sum for integer
+    layers, max for the others."""
+    out = np.full((layers.shape[0], new.height, new.width), fill, layers.dtype)
+    if old.resolution_m == new.resolution_m and old.origin_xy_yaw[2] == new.origin_xy_yaw[2]:
+        dc, dr = (int(v) for v in new.world_to_cell(old.cell_to_world(np.array([[0, 0]])))[0])
+        r0, c0 = max(0, dr), max(0, dc)
+        r1, c1 = min(new.height, dr + old.height), min(new.width, dc + old.width)
+        if r1 > r0 and c1 > c0:
+            out[:, r0:r1, c0:c1] = layers[:, r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+        return out
+    rr, cc = np.mgrid[0 : new.height, 0 : new.width]
+    oc, orr = old.world_to_cell(new.cell_to_world(np.stack([cc.ravel(), rr.ravel()], 1))).T
+    ok = (oc >= 0) & (oc < old.width) & (orr >= 0) & (orr < old.height)
+    flat = out.reshape(layers.shape[0], -1)
+    flat[:, ok] = layers[:, orr[ok], oc[ok]]
+    if new.resolution_m > old.resolution_m:
+        r2, c2 = np.mgrid[0 : old.height, 0 : old.width]
+        nc, nr = new.world_to_cell(old.cell_to_world(np.stack([c2.ravel(), r2.ravel()], 1))).T
+        inside = (nc >= 0) & (nc < new.width) & (nr >= 0) & (nr < new.height)
+        src = layers.reshape(layers.shape[0], -1)
+        for k in range(layers.shape[0]):
+            if reduce == "sum" or (reduce == "auto" and np.issubdtype(layers.dtype, np.integer)):
+                acc = np.zeros((new.height, new.width), layers.dtype)
+                np.add.at(acc, (nr[inside], nc[inside]), src[k][inside])
+                out[k] = acc
+            else:
+                top = np.full((new.height, new.width), -np.inf)
+                np.maximum.at(top, (nr[inside], nc[inside]), src[k][inside].astype(np.float64))
+                out[k] = np.where(np.isfinite(top), top, out[k]).astype(layers.dtype)
+    return out
+
+
+def grid_state(grid: OccupancyGrid, prefix: str = "grid") -> dict[str, Any]:
+    """An occupancy grid as arrays (for ``np.savez``); :func:`grid_from_state` reads them back."""
+    return {
+        f"{prefix}_data": grid.data,
+        f"{prefix}_meta": np.array([grid.resolution_m, *grid.origin_xy_yaw], np.float64),
+        f"{prefix}_stamp": np.int64(grid.stamp_ns),
+        f"{prefix}_frame": np.array(grid.frame_id),
+    }
+
+
+def grid_from_state(st: Mapping[str, Any], prefix: str = "grid") -> OccupancyGrid:
+    """The grid :func:`grid_state` wrote."""
+    m = np.asarray(st[f"{prefix}_meta"])
+    return OccupancyGrid(
+        np.asarray(st[f"{prefix}_data"]).copy(),
+        float(m[0]),
+        (float(m[1]), float(m[2]), float(m[3])),
+        str(st[f"{prefix}_frame"]),
+        int(st[f"{prefix}_stamp"]),
+    )
 
 
 @dataclass(frozen=True)
@@ -199,9 +264,9 @@ class SemanticFusion:
         self.geo: NDArray[np.uint8] | None = None
         # Stored cell-major (H, W, C): a frame's update touches all classes of a cell together, so
         # one cache line serves them; the public views are class-major (C, H, W).
-        self._lo = np.zeros((0, 0, len(classes)), np.float32)
-        self._hits = np.zeros((0, 0, len(classes)), np.int32)
-        self._hits_p = np.zeros((0, 0, len(classes)), np.int32)
+        self._lo: NDArray[np.float32] = np.zeros((0, 0, len(classes)), np.float32)
+        self._hits: NDArray[np.int32] = np.zeros((0, 0, len(classes)), np.int32)
+        self._hits_p: NDArray[np.int32] = np.zeros((0, 0, len(classes)), np.int32)
         self.frames = 0
 
     @property
@@ -242,40 +307,7 @@ class SemanticFusion:
 
     @staticmethod
     def _moved(layers: np.ndarray, old: OccupancyGrid, new: OccupancyGrid, fill: float) -> np.ndarray:
-        out = np.full((layers.shape[0], new.height, new.width), fill, layers.dtype)
-        if old.resolution_m == new.resolution_m:
-            dc = round((old.origin_xy_yaw[0] - new.origin_xy_yaw[0]) / new.resolution_m)
-            dr = round((old.origin_xy_yaw[1] - new.origin_xy_yaw[1]) / new.resolution_m)
-            r0, c0 = max(0, dr), max(0, dc)
-            r1, c1 = min(new.height, dr + old.height), min(new.width, dc + old.width)
-            if r1 > r0 and c1 > c0:
-                out[:, r0:r1, c0:c1] = layers[:, r0 - dr : r1 - dr, c0 - dc : c1 - dc]
-            return out
-        # Another resolution: every new cell takes the old cell under its centre; then, where old
-        # cells fall into a coarser new cell, the largest of them (an object seen in any of the
-        # finer cells stays), or their sum for counts.
-        rr, cc = np.mgrid[0 : new.height, 0 : new.width]
-        nx0, ny0 = new.origin_xy_yaw[0], new.origin_xy_yaw[1]
-        ox0, oy0 = old.origin_xy_yaw[0], old.origin_xy_yaw[1]
-        oc = np.floor((nx0 + (cc + 0.5) * new.resolution_m - ox0) / old.resolution_m).astype(int)
-        orr = np.floor((ny0 + (rr + 0.5) * new.resolution_m - oy0) / old.resolution_m).astype(int)
-        ok = (oc >= 0) & (oc < old.width) & (orr >= 0) & (orr < old.height)
-        out[:, ok] = layers[:, orr[ok], oc[ok]]
-        if new.resolution_m > old.resolution_m:
-            r2, c2 = np.mgrid[0 : old.height, 0 : old.width]
-            nc = np.floor((ox0 + (c2 + 0.5) * old.resolution_m - nx0) / new.resolution_m).astype(int)
-            nr = np.floor((oy0 + (r2 + 0.5) * old.resolution_m - ny0) / new.resolution_m).astype(int)
-            inside = (nc >= 0) & (nc < new.width) & (nr >= 0) & (nr < new.height)
-            for k in range(layers.shape[0]):
-                if np.issubdtype(layers.dtype, np.integer):
-                    acc = np.zeros((new.height, new.width), layers.dtype)
-                    np.add.at(acc, (nr[inside], nc[inside]), layers[k][inside])
-                    out[k] = acc
-                else:
-                    top = np.full((new.height, new.width), -np.inf, layers.dtype)
-                    np.maximum.at(top, (nr[inside], nc[inside]), layers[k][inside])
-                    out[k] = np.where(np.isfinite(top), top, out[k])
-        return out
+        return move_layers(layers, old, new, fill)
 
     # ------------------------------------------------------------------------------------------ update
     def update(
@@ -287,31 +319,89 @@ class SemanticFusion:
         """One frame: raise the hit cells of their class, lower the visible cells of each class that got
         no hit. ``shielded``: ``(class, linear cell indices)`` that get no miss of that class this frame
         (the cells in the viewing sector of a box of that class, see :func:`sector_cells`)."""
+        if self.grid is None:
+            raise RuntimeError("SemanticFusion.update before set_grid")
+        g = self.grid
+        cells = [
+            (h.label, np.array([h.row * g.width + h.col], np.int64), h.propagated, 1.0)
+            for h in hits
+            if 0 <= h.row < g.height and 0 <= h.col < g.width
+        ]
+        self.update_cells(cells, visible, shielded)
+
+    def update_cells(
+        self,
+        hits: Sequence[tuple[int, NDArray[np.int64], bool, float]],
+        visible: tuple[NDArray[np.int64], NDArray[np.int64]] | None,
+        shielded: Sequence[tuple[int, NDArray[np.int64]]] | None = None,
+    ) -> None:
+        """:meth:`update` with the hits as ``(class, linear cell indices row * width + col, propagated,
+        weight)``: a box's evidence may cover many cells (its object's footprint), some of them
+        surer than others. A hit adds ``weight`` times the hit log-odds (1 = the full Bayes update).
+        Indices must lie in the grid. Per class and cell the strongest hit of the frame counts, and a
+        cell hit by a detected and a propagated box of one class counts as detected."""
         if self.grid is None or self.geo is None:
             raise RuntimeError("SemanticFusion.update before set_grid")
         self.frames += 1
-        w = self.grid.width
-        hit_sets: list[set[int]] = [set() for _ in self.classes]
-        for h in hits:
-            if 0 <= h.row < self.grid.height and 0 <= h.col < w:
-                lin = h.row * w + h.col
-                if lin not in hit_sets[h.label]:
-                    hit_sets[h.label].add(lin)
-                    (self._hits_p if h.propagated else self._hits)[h.row, h.col, h.label] += 1
-        flat = self._lo.reshape(-1, len(self.classes))
+        n_cls = len(self.classes)
+        flat = self._lo.reshape(-1, n_cls)
         geo = self.geo.reshape(-1)
-        hit_idx = [np.fromiter(cells, np.int64, len(cells)) for cells in hit_sets]
+        hit_idx: list[NDArray[np.int64]] = []
+        hit_w: list[NDArray[np.float32]] = []
+        for k in range(n_cls):
+            mine = [(c, prop, w) for lab, c, prop, w in hits if lab == k and c.size]
+            if not mine:
+                hit_idx.append(np.zeros(0, np.int64))
+                hit_w.append(np.zeros(0, np.float32))
+                continue
+            cells = np.concatenate([c for c, _, _ in mine])
+            weights = np.concatenate([np.full(c.size, w, np.float32) for c, _, w in mine])
+            detected = np.concatenate([np.full(c.size, not prop) for c, prop, _ in mine])
+            idx, inv = np.unique(cells, return_inverse=True)
+            w = np.zeros(idx.size, np.float32)
+            np.maximum.at(w, inv, weights)
+            det = np.zeros(idx.size, bool)
+            np.logical_or.at(det, inv, detected)
+            self._hits.reshape(-1, n_cls)[idx[det], k] += 1
+            self._hits_p.reshape(-1, n_cls)[idx[~det], k] += 1
+            hit_idx.append(idx)
+            hit_w.append(w)
         saved = [flat[idx, k] for k, idx in enumerate(hit_idx)]
         keep = [(k, idx, flat[idx, k]) for k, idx in (shielded or []) if idx.size and visible is not None]
         if visible is not None and visible[0].size:
             # Misses for every class over the whole view in one gather/scatter ...
-            vis = visible[0] * w + visible[1]
+            vis = visible[0] * self.grid.width + visible[1]
             flat[vis] = np.clip(flat[vis] + self.l_miss[geo[vis]][:, None], self.lo, self.hi)
         for k, idx, before in keep:  # ... shielded cells get their pre-miss value back ...
             flat[idx, k] = before
         for k, idx in enumerate(hit_idx):
             if idx.size:  # ... and the hit cells their pre-miss value plus the hit update.
-                flat[idx, k] = np.clip(saved[k] + self.l_hit[geo[idx]], self.lo, self.hi)
+                flat[idx, k] = np.clip(saved[k] + hit_w[k] * self.l_hit[geo[idx]], self.lo, self.hi)
+
+    # ------------------------------------------------------------------------------------------ resume
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`restore` needs to go on exactly where this fusion stands (arrays only,
+        for ``np.savez``)."""
+        if self.grid is None:
+            return {"frames": np.int64(self.frames)}
+        return {
+            "frames": np.int64(self.frames),
+            "logodds": self._lo.copy(),
+            "hits": self._hits.copy(),
+            "hits_p": self._hits_p.copy(),
+            **grid_state(self.grid),
+        }
+
+    def restore(self, st: Mapping[str, Any]) -> None:
+        """Go back to a :meth:`state` (of a fusion with the same classes and config)."""
+        self.frames = int(st["frames"])
+        if "logodds" not in st:
+            return
+        self.set_grid(grid_from_state(st))
+        lo = np.asarray(st["logodds"])
+        if lo.shape != self._lo.shape:
+            raise ValueError(f"fusion state holds layers of shape {lo.shape}, expected {self._lo.shape}")
+        self._lo, self._hits, self._hits_p = lo.copy(), np.asarray(st["hits"]).copy(), np.asarray(st["hits_p"]).copy()
 
     # ------------------------------------------------------------------------------------------ results
     def probabilities(self) -> NDArray[np.float32]:

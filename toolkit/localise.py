@@ -16,13 +16,15 @@ background the centroid keeps pulls its mean back towards it, so ``centroid`` is
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.errors import UsageError
 from toolkit.records import OccupancyGrid
 
-__all__ = ["LOCALISERS", "box_points", "localise", "to_cell", "to_map"]
+__all__ = ["LOCALISERS", "box_points", "footprint_cells", "localise", "segment_object", "to_cell", "to_map"]
 
 LOCALISERS = ("centroid", "cluster")
 
@@ -89,6 +91,126 @@ def localise(
     if keep.sum() < max(3, min_points // 4):
         return pts.mean(0)
     return pts[keep].mean(0)
+
+
+def segment_object(
+    points_cam: NDArray[np.float64],
+    T_map_cam: NDArray[np.float64],
+    central: NDArray[np.bool_] | None = None,
+    depth_m: float = 0.6,
+    floor_m: float = 0.05,
+    ceiling_m: float = 2.2,
+    gap_m: float = 0.1,
+    front_m: float = 0.3,
+    min_share: float = 0.15,
+    bin_m: float = 0.05,
+) -> NDArray[np.bool_]:
+    """Which of a box's depth points (``(N, 3)`` camera frame, metres) belong to its object.
+
+    The floor (below ``floor_m`` in the map) and what hangs above ``ceiling_m`` go first. The object's
+    depth is the nearest depth mode (``bin_m`` bins, smoothed over three) that holds ``min_share``
+    of the box's ``central`` points (all points when not given); from it the object reaches back
+    along depth while the histogram has no empty gap of ``gap_m`` or more, at most ``depth_m``
+    behind the mode, and forward in the same way up to ``front_m``. The wall behind a chair or the
+    desk behind a monitor is cut off at the gap; a sofa seen along its length stays whole.
+    """
+    n = len(points_cam)
+    if n == 0:
+        return np.zeros(0, bool)
+    z_map = points_cam @ T_map_cam[2, :3] + T_map_cam[2, 3]
+    keep = (z_map >= floor_m) & (z_map <= ceiling_m)
+    if not keep.any():
+        return keep
+    z = points_cam[:, 2]
+    zk = z[keep]
+    ref = zk if central is None or not (central & keep).any() else z[central & keep]
+    lo0 = float(np.floor(zk.min() / bin_m) * bin_m)
+    edges = np.arange(lo0, float(zk.max()) + 2 * bin_m, bin_m)
+    hist_all, _ = np.histogram(zk, bins=edges)
+    hist_ref, _ = np.histogram(ref, bins=edges)
+    smooth = np.convolve(hist_ref, [1, 1, 1], mode="same")
+    share = smooth / max(1, len(ref))
+    nb = len(hist_all)
+    # The nearest depth mode that is at least half as strong as the strongest one (and holds
+    # min_share of the points): an occluder reaching into the box does not win over the object.
+    floor_share = max(min_share, 0.5 * float(share.max()))
+    peaks = [
+        k
+        for k in range(nb)
+        if share[k] >= floor_share and smooth[k] >= smooth[max(0, k - 1)] and smooth[k] >= smooth[min(nb - 1, k + 1)]
+    ]
+    mode = peaks[0] if peaks else int(np.argmax(smooth))
+    max_gap = max(1, round(gap_m / bin_m))
+
+    def reach(step: int, limit_bins: int) -> int:
+        k, empty, last = mode, 0, mode
+        while 0 <= k + step < nb and abs(k + step - mode) <= limit_bins:
+            k += step
+            if hist_all[k] == 0:
+                empty += 1
+                if empty >= max_gap:
+                    break
+            else:
+                empty, last = 0, k
+        return last
+
+    k_hi = reach(+1, int(np.ceil(depth_m / bin_m)))
+    k_lo = reach(-1, int(np.ceil(front_m / bin_m)))
+    return keep & (z >= edges[k_lo]) & (z < edges[k_hi + 1])
+
+
+def footprint_cells(
+    points_map: NDArray[np.float64], cam_xy: tuple[float, float], depth_m: float, grid: OccupancyGrid, occupied: int = 65
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The grid cells an object occupies, from its segmented depth points (``(N, 3)`` map frame), as
+    linear indices (``row * width + col``): ``(surface, behind)``.
+
+    ``surface``: the cells of the points. ``behind``: the visible face extended away from the camera
+    to the object's typical depth ``depth_m``. The direction is the face's normal in the map plane
+    (the minor axis of the points' spread, turned away from the camera; the mean viewing ray when
+    the face is too short to tell), so a sofa seen at a slant still grows into its own depth and
+    not along the grazing rays. Each point is carried along it until ``depth_m`` behind the face's
+    nearest point (5th percentile along the normal), without crossing a wall: a ray that has left
+    the occupied cells it started in (the object's own face in the laser map) stops at the next
+    occupied cell (``occupied`` percent or more). Only the visible face is measured; the rest of the
+    footprint is the class's typical depth, which views from other sides carve back with their misses."""
+    empty = np.zeros(0, np.int64)
+    if len(points_map) == 0:
+        return empty, empty
+    xy = points_map[:, :2].astype(np.float64)
+    centre = xy.mean(0)
+    view = centre - np.asarray(cam_xy, np.float64)
+    if float(np.hypot(*view)) < 1e-6:
+        return empty, empty
+    view /= np.hypot(*view)
+    n = view
+    if len(xy) >= 3:
+        evals, evecs = np.linalg.eigh(np.cov((xy - centre).T))
+        # A face at least two cells long with a clear major axis gives the normal.
+        if evals[1] > 0 and 4 * math.sqrt(evals[1]) >= 2 * grid.resolution_m and evals[0] < 0.25 * evals[1]:
+            n = evecs[:, 0] if float(np.dot(evecs[:, 0], view)) >= 0 else -evecs[:, 0]
+    r = (xy - centre) @ n  # (N,) metres along the normal
+    r_end = float(np.percentile(r, 5)) + depth_m
+    u = np.broadcast_to(n, xy.shape)
+    step = 0.5 * grid.resolution_m
+    n_steps = int(np.ceil(max(0.0, r_end - float(r.min())) / step)) + 1
+    t = np.arange(n_steps) * step  # (S,) metres beyond each point
+    reach = np.maximum(r_end - r, 0.0)[:, None]  # (N, 1)
+    pts = xy[:, None, :] + u[:, None, :] * t[None, :, None]  # (N, S, 2)
+    cr = grid.world_to_cell(pts.reshape(-1, 2)).reshape(len(r), n_steps, 2)
+    inside = (cr[..., 0] >= 0) & (cr[..., 0] < grid.width) & (cr[..., 1] >= 0) & (cr[..., 1] < grid.height)
+    occ = np.zeros(inside.shape, bool)
+    occ[inside] = grid.data[cr[..., 1][inside], cr[..., 0][inside]] >= occupied
+    # A ray may start in occupied cells (the object's face); once it has left them, the next
+    # occupied cell is something else (the wall behind): it stops there, as at the grid's edge.
+    left = np.cumsum(~occ, axis=1) > 0
+    wall = occ & left
+    stop = np.cumsum(wall | ~inside, axis=1) > 0
+    keep = inside & ~stop & (t[None, :] <= reach)
+    lin = cr[..., 1] * grid.width + cr[..., 0]
+    surface = np.unique(lin[:, 0][inside[:, 0]])
+    behind = np.setdiff1d(np.unique(lin[keep]), surface)
+    return surface, behind
 
 
 def to_map(point_cam: NDArray[np.float64], T_map_cam: NDArray[np.float64]) -> NDArray[np.float64]:

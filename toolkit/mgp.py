@@ -18,7 +18,10 @@ through one LK call (OpenCV's Python binding does not take prebuilt pyramids, so
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -86,6 +89,37 @@ class Propagator:
         self._boxes: Detections | None = None
         self.ages: NDArray[np.int64] = np.zeros(0, np.int64)  # per remembered box: frames since a detection confirmed it
         self.stats = {"propagated": 0, "dropped": 0, "kept_after_nms": 0}
+
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`restore` needs to carry on from this frame (arrays for ``np.savez``). The
+        arrays are not copied: the propagator replaces them on every step, it never writes into them."""
+        st: dict[str, Any] = {
+            "full_size": np.array(self._full_size, np.int64),
+            "stats": np.array(json.dumps(self.stats)),
+        }
+        if self._prev is not None and self._boxes is not None:
+            b = self._boxes
+            st.update(
+                prev=self._prev, boxes=b.boxes_xyxy, labels=b.labels, scores=b.scores, propagated=b.propagated, ages=self.ages
+            )
+        return st
+
+    def restore(self, st: Mapping[str, Any], classes: tuple[str, ...]) -> None:
+        """Go back to a :meth:`state` (``classes``: the names the saved boxes' labels index)."""
+        self._full_size = (int(st["full_size"][0]), int(st["full_size"][1]))
+        self.stats = json.loads(str(st["stats"]))
+        if "prev" in st:
+            self._prev = np.asarray(st["prev"]).copy()
+            self._boxes = Detections(
+                np.asarray(st["boxes"]).copy(),
+                np.asarray(st["labels"]).copy(),
+                np.asarray(st["scores"]).copy(),
+                np.asarray(st["propagated"]).copy(),
+                classes,
+            )
+            self.ages = np.asarray(st["ages"]).copy()
+        else:
+            self._prev, self._boxes, self.ages = None, None, np.zeros(0, np.int64)
 
     def tracking_image(self, rgb: NDArray[np.uint8]) -> np.ndarray:
         """The gray image at ``track_scale`` that corners are found and tracked on."""

@@ -156,8 +156,9 @@ class OccupancyGrid:
         local = np.stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]], axis=1)
         return np.floor(local / self.resolution_m).astype(np.int64)
 
-    def cell_to_world(self, cells_cr: NDArray[np.integer]) -> NDArray[np.float64]:
-        """World points ``(N, 2)`` at the centres of cells ``(N, 2)`` given as ``(col, row)``."""
+    def cell_to_world(self, cells_cr: NDArray[np.integer] | NDArray[np.floating]) -> NDArray[np.float64]:
+        """World points ``(N, 2)`` at the centres of cells ``(N, 2)`` given as ``(col, row)`` (fractional
+        cell coordinates are allowed: ``c - 0.5`` is a cell's lower edge)."""
         ox, oy, yaw = self.origin_xy_yaw
         local = (np.asarray(cells_cr, dtype=np.float64).reshape(-1, 2) + 0.5) * self.resolution_m
         c, s = np.cos(yaw), np.sin(yaw)

@@ -10,16 +10,36 @@ in metres in the map frame.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.config import PostprocessConfig
+from toolkit.errors import UsageError
 from toolkit.records import OccupancyGrid
 
-__all__ = ["MapObject", "SemanticMap", "extract_objects"]
+__all__ = ["MapObject", "ObjectSupport", "SemanticMap", "extract_objects"]
+
+
+@dataclass(frozen=True)
+class ObjectSupport:
+    """The observations behind a map object.
+
+    Attributes:
+        frames: frames that observed it (summed over the instances it holds).
+        detected: fresh (not MGP-propagated) detections among them.
+        viewpoint_spread_m: rms distance of the observing camera positions from their mean, metres.
+        instances: the object instances (ids) it holds.
+    """
+
+    frames: int
+    detected: int
+    viewpoint_spread_m: float
+    instances: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -38,6 +58,7 @@ class MapObject:
     evidence: int
     evidence_propagated: int
     position: tuple[float, float] | None = None
+    support: ObjectSupport | None = None
 
     @property
     def centre_m(self) -> tuple[float, float]:
@@ -90,12 +111,60 @@ class SemanticMap:
                         "cells": o.cells,
                         "evidence_detected": o.evidence,
                         "evidence_propagated": o.evidence_propagated,
+                        **(
+                            {
+                                "frames": o.support.frames,
+                                "detections": o.support.detected,
+                                "viewpoint_spread_m": round(o.support.viewpoint_spread_m, 3),
+                            }
+                            if o.support is not None
+                            else {}
+                        ),
                     }
                     for o in self.objects
                 ],
             },
             indent=1,
         )
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> SemanticMap:
+        """The map :meth:`as_json` wrote (already parsed).
+
+        Raises:
+            UsageError: a key is missing or has the wrong type.
+        """
+        try:
+            objects = []
+            for o in data["objects"]:
+                x, y, w, h = (int(v) for v in o["cell_rect"])
+                rect = tuple(float(v) for v in o["world_rect_m"])
+                support = None
+                if "frames" in o:
+                    support = ObjectSupport(
+                        int(o["frames"]), int(o.get("detections", 0)), float(o.get("viewpoint_spread_m", 0.0)), ()
+                    )
+                objects.append(
+                    MapObject(
+                        int(o["id"]),
+                        str(o["label"]),
+                        x,
+                        y,
+                        w,
+                        h,
+                        (rect[0], rect[1], rect[2], rect[3]),
+                        float(o["probability"]),
+                        int(o["cells"]),
+                        int(o["evidence_detected"]),
+                        int(o["evidence_propagated"]),
+                        (float(o["centre_m"][0]), float(o["centre_m"][1])),
+                        support,
+                    )
+                )
+            ox, oy, oyaw = (float(v) for v in data["origin"])
+            return cls(tuple(objects), float(data["resolution_m"]), (ox, oy, oyaw), int(data["size"][0]), int(data["size"][1]))
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise UsageError(f"semantic map JSON: missing or malformed key {err}") from err
 
     def query(self, label: str) -> list[MapObject]:
         """The objects of one label."""
@@ -110,12 +179,16 @@ def extract_objects(
     cfg: PostprocessConfig | None = None,
     hits: NDArray[np.int32] | None = None,
     hits_propagated: NDArray[np.int32] | None = None,
+    emit: Callable[[int, NDArray[np.bool_]], ObjectSupport | None] | None = None,
 ) -> SemanticMap:
-    """Rectangles of the labelled regions of every class (``labelled`` and ``probabilities`` are ``(C, H, W)``)."""
+    """Rectangles of the labelled regions of every class (``labelled`` and ``probabilities`` are ``(C, H, W)``).
+
+    ``emit(class, region)``: the support of a region (a ``(H, W)`` mask), or ``None`` to drop it (not
+    enough observations). World rectangles are the bounds of the cell rectangle's corners in the map
+    (the grid's origin yaw included)."""
     cfg = cfg or PostprocessConfig()
     k = np.ones((cfg.closing_kernel_cells, cfg.closing_kernel_cells), np.uint8)
     res = grid.resolution_m
-    ox, oy, _ = grid.origin_xy_yaw
     objects: list[MapObject] = []
     for c, name in enumerate(classes):
         mask = labelled[c].astype(np.uint8)
@@ -128,23 +201,41 @@ def extract_objects(
             if area < cfg.min_area_cells:
                 continue
             region = lab == j
+            support = emit(c, region) if emit is not None else None
+            if emit is not None and support is None:
+                continue
             prob = (
                 float(probabilities[c][region & (mask > 0)].mean())
                 if (region & (mask > 0)).any()
                 else float(probabilities[c][region].mean())
             )
+            if hits is not None and cfg.min_evidence_share > 0:
+                # The object is the region's core: cells observed at least this share as often as
+                # its most observed cell (shadows cast from one viewpoint only fall away).
+                counts = hits[c] + (hits_propagated[c] if hits_propagated is not None else 0)
+                top = int(counts[region].max())
+                core = region & (counts >= cfg.min_evidence_share * top) if top > 0 else region
+                if core.any() and not np.array_equal(core, region):
+                    rr, cc = np.nonzero(core)
+                    x, y, w, h = int(cc.min()), int(rr.min()), int(cc.max() - cc.min() + 1), int(rr.max() - rr.min() + 1)
+                    region, area = core, int(core.sum())
             ev = int(hits[c][region].sum()) if hits is not None else 0
             evp = int(hits_propagated[c][region].sum()) if hits_propagated is not None else 0
-            rect = (ox + x * res, oy + y * res, ox + (x + w) * res, oy + (y + h) * res)
+            corners = grid.cell_to_world(np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]], np.float64) - 0.5)
+            rect = (
+                float(corners[:, 0].min()),
+                float(corners[:, 1].min()),
+                float(corners[:, 0].max()),
+                float(corners[:, 1].max()),
+            )
             position = None
             if hits is not None and ev + evp > 0:
                 rows, cols = np.nonzero(region)
                 wts = hits[c][rows, cols].astype(np.float64)
                 if hits_propagated is not None:
                     wts += hits_propagated[c][rows, cols]
-                position = (
-                    float(ox + (np.dot(wts, cols) / wts.sum() + 0.5) * res),
-                    float(oy + (np.dot(wts, rows) / wts.sum() + 0.5) * res),
-                )
-            objects.append(MapObject(len(objects) + 1, name, x, y, w, h, rect, prob, int(area), ev, evp, position))
+                mean_cr = np.array([[np.dot(wts, cols) / wts.sum(), np.dot(wts, rows) / wts.sum()]])
+                px, py = grid.cell_to_world(mean_cr)[0]
+                position = (float(px), float(py))
+            objects.append(MapObject(len(objects) + 1, name, x, y, w, h, rect, prob, int(area), ev, evp, position, support))
     return SemanticMap(tuple(objects), res, grid.origin_xy_yaw, grid.width, grid.height)

@@ -513,7 +513,14 @@ class _Progress:
     help="Session format to write.",
 )
 @click.option("--world", default="apartment", show_default=True, help="apartment, lab, or random (drawn from --seed).")
-@click.option("--frames", default=300, show_default=True, type=click.IntRange(min=1), help="Color frames at 30 Hz.")
+@click.option("--frames", default=300, show_default=True, type=click.IntRange(min=1), help="Color frames at --rate-hz.")
+@click.option(
+    "--rate-hz",
+    default=30.0,
+    show_default=True,
+    type=click.FloatRange(min=0.5, max=60.0),
+    help="Camera frame rate (a lower rate covers a longer tour in as many frames, as a throttled log does).",
+)
 @click.option("--seed", default=0, show_default=True, type=int, help="Random world, sensor noise and odometry errors.")
 @click.option("--color-size", default="960x540", show_default=True, help="Color image WIDTHxHEIGHT.")
 @click.option("--jpeg", is_flag=True, help="Publish color as a JPEG CompressedImage instead of raw bgr8.")
@@ -527,6 +534,7 @@ def simulate_session_cmd(
     fmt: str,
     world: str,
     frames: int,
+    rate_hz: float,
     seed: int,
     color_size: str,
     jpeg: bool,
@@ -549,6 +557,7 @@ def simulate_session_cmd(
       semmap simulate session sim.bag --format ros1 --frames 300
       semmap simulate session sim_ros2 --format ros2-mcap --world lab --jpeg --preview
       semmap simulate session rnd.mcap --format mcap --world random --seed 7
+      semmap simulate session tour.bag --format ros1 --frames 1000 --rate-hz 5 --jpeg
     """
     import dataclasses
 
@@ -560,6 +569,7 @@ def simulate_session_cmd(
         world=world,
         seed=seed,
         frames=frames,
+        rate_hz=rate_hz,
         rig=dataclasses.replace(KinectRig(), color_size=_size(color_size)),
         color_encoding="jpeg" if jpeg else "rgb8" if rgb8 else "bgr8",
         registered_depth=registered_depth,

@@ -1,0 +1,299 @@
+"""Scoring a replay against the ground truth of a simulated session: the map's objects (two matching
+rules, position error, footprint IoU) and the frame-level detections with and without MGP.
+
+The true objects that count are those the camera saw within the depth range (``max_range_m``): in
+some frame at least 150 pixels and either 30 % of the object or 3,000 pixels in view
+(:func:`toolkit.sim.oracle.detectable`). Two rules match map objects to them, one to one, greedily:
+
+- ``centre`` (the first-wave rule, kept for comparison): same class, the true footprint centre
+  within ``radius_m`` (0.5 m) of the map rectangle, closest pairs first;
+- ``footprint`` (strict): same class and footprint IoU (map rectangle vs the true, possibly rotated,
+  footprint rectangle) of at least ``min_iou`` (0.25), largest IoU first.
+
+Position error is the distance from a map object's position to the true centre; footprint IoU is
+reported for the pairs the centre rule matched. :func:`evaluate_run` scores a run folder from its
+files alone (``semantic_map.json``, ``detections.jsonl``, ``run.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolkit.errors import UsageError
+from toolkit.geometry import iou_matrix
+from toolkit.records import Detections
+from toolkit.semantic_map import MapObject, SemanticMap
+from toolkit.sim.oracle import detectable, in_frame_truth
+
+__all__ = ["evaluate_map", "evaluate_run", "footprint_polygon", "frame_eval_from", "polygon_iou"]
+
+
+def footprint_polygon(obj: dict[str, Any]) -> np.ndarray:
+    """``(4, 2)`` corners of a true object's footprint (truth record: ``centre``, ``size``, ``yaw``)."""
+    w, d = obj["size"][0] / 2, obj["size"][1] / 2
+    c, s = math.cos(obj["yaw"]), math.sin(obj["yaw"])
+    local = np.array([[-w, -d], [w, -d], [w, d], [-w, d]])
+    return local @ np.array([[c, s], [-s, c]]) + np.array(obj["centre"][:2])
+
+
+def _area(poly: np.ndarray) -> float:
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _clip(subject: np.ndarray, clipper: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman: ``subject`` clipped to the convex ``clipper`` (both counter-clockwise)."""
+    out = list(subject)
+    for i in range(len(clipper)):
+        a, b = clipper[i], clipper[(i + 1) % len(clipper)]
+        inp, out = out, []
+        if not inp:
+            break
+
+        def inside(p: np.ndarray, a: np.ndarray = a, b: np.ndarray = b) -> bool:
+            return float((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])) >= 0.0
+
+        def cut(p: np.ndarray, q: np.ndarray, a: np.ndarray = a, b: np.ndarray = b) -> np.ndarray:
+            d1, d2 = q - p, b - a
+            den = d1[0] * d2[1] - d1[1] * d2[0]
+            t = ((a[0] - p[0]) * d2[1] - (a[1] - p[1]) * d2[0]) / den if den else 0.0
+            return p + t * d1
+
+        for j in range(len(inp)):
+            p, q = inp[j], inp[(j + 1) % len(inp)]
+            if inside(q):
+                if not inside(p):
+                    out.append(cut(p, q))
+                out.append(q)
+            elif inside(p):
+                out.append(cut(p, q))
+    return np.array(out).reshape(-1, 2)
+
+
+def _ccw(poly: np.ndarray) -> np.ndarray:
+    x, y = poly[:, 0], poly[:, 1]
+    signed = float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return poly if signed >= 0 else poly[::-1]
+
+
+def polygon_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two convex polygons ``(N, 2)``."""
+    a, b = _ccw(np.asarray(a, np.float64)), _ccw(np.asarray(b, np.float64))
+    inter = _area(_clip(a, b))
+    union = _area(a) + _area(b) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def _rect_polygon(rect: tuple[float, float, float, float]) -> np.ndarray:
+    x0, y0, x1, y1 = rect
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
+
+
+def _rect_distance(rect: tuple[float, float, float, float], p: tuple[float, float]) -> float:
+    x0, y0, x1, y1 = rect
+    dx = max(x0 - p[0], 0.0, p[0] - x1)
+    dy = max(y0 - p[1], 0.0, p[1] - y1)
+    return math.hypot(dx, dy)
+
+
+def _prf(tp: int, n_map: int, n_true: int) -> dict[str, float]:
+    prec = tp / n_map if n_map else (1.0 if not n_true else 0.0)
+    rec = tp / n_true if n_true else (1.0 if not n_map else 0.0)
+    return {"precision": prec, "recall": rec, "f1": 2 * prec * rec / (prec + rec) if prec + rec else 0.0}
+
+
+def _greedy(pairs: list[tuple[float, int, int]], accept: Any) -> list[tuple[int, int]]:
+    used_m: set[int] = set()
+    used_g: set[int] = set()
+    out = []
+    for key, i, j in sorted(pairs):
+        if not accept(key) or i in used_m or j in used_g:
+            continue
+        used_m.add(i)
+        used_g.add(j)
+        out.append((i, j))
+    return out
+
+
+def evaluate_map(
+    smap: SemanticMap,
+    truth: dict[str, Any],
+    frame_eval: list[dict[str, Any]] | None = None,
+    radius_m: float = 0.5,
+    max_range_m: float = 4.5,
+    min_iou: float = 0.25,
+) -> dict[str, Any]:
+    """Object-level precision/recall/F1 per class under both rules, position error and footprint IoU;
+    frame-level detection recall and precision with and without MGP (see the module doc)."""
+    seen_ids = {
+        o["id"] for f in truth["frames"] for o in f["objects"] if detectable(o) and o.get("distance_m", 0.0) <= max_range_m
+    }
+    gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
+    classes = list(truth["classes"])
+    per: dict[str, Any] = {}
+    strict: dict[str, Any] = {}
+    iou_per: dict[str, float | None] = {}
+    errors: list[float] = []
+    ious_matched: list[float] = []
+    totals = {"map": 0, "true": 0, "centre": 0, "footprint": 0}
+    for c in classes:
+        g = [o for o in gts if o["label"] == c]
+        m: list[MapObject] = [o for o in smap.objects if o.label == c]
+        polys = [footprint_polygon(o) for o in g]
+        iou = np.array([[polygon_iou(_rect_polygon(mo.world_rect), p) for p in polys] for mo in m]).reshape(len(m), len(g))
+        near = [
+            (_rect_distance(mo.world_rect, tuple(go["centre"][:2])), i, j) for i, mo in enumerate(m) for j, go in enumerate(g)
+        ]
+        matched = _greedy(near, lambda d: d <= radius_m)
+        for i, j in matched:
+            cx, cy = m[i].centre_m
+            errors.append(math.hypot(cx - g[j]["centre"][0], cy - g[j]["centre"][1]))
+            ious_matched.append(float(iou[i, j]))
+        by_iou = _greedy([(-float(iou[i, j]), i, j) for i in range(len(m)) for j in range(len(g))], lambda k: -k >= min_iou)
+        per[c] = {"true_objects": len(g), "map_objects": len(m), "matched": len(matched), **_prf(len(matched), len(m), len(g))}
+        iou_per[c] = float(np.mean([iou[i, j] for i, j in matched])) if matched else None
+        strict[c] = {"true_objects": len(g), "map_objects": len(m), "matched": len(by_iou), **_prf(len(by_iou), len(m), len(g))}
+        totals["map"] += len(m)
+        totals["true"] += len(g)
+        totals["centre"] += len(matched)
+        totals["footprint"] += len(by_iou)
+    present = [c for c in classes if per[c]["true_objects"] or per[c]["map_objects"]]
+    result: dict[str, Any] = {
+        "rule": f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw",
+        "per_class": per,
+        "mean_f1": float(np.mean([per[c]["f1"] for c in present])) if present else 0.0,
+        "overall": {
+            "true_objects": totals["true"],
+            "map_objects": totals["map"],
+            "matched": totals["centre"],
+            **_prf(totals["centre"], totals["map"], totals["true"]),
+        },
+        "mean_position_error_m": float(np.mean(errors)) if errors else None,
+        "mean_footprint_iou": float(np.mean(ious_matched)) if ious_matched else None,
+        "footprint_iou_per_class": iou_per,
+        "strict": {
+            "rule": f"same class and footprint IoU >= {min_iou}, greedy one-to-one by IoU",
+            "per_class": strict,
+            "mean_f1": float(np.mean([strict[c]["f1"] for c in present])) if present else 0.0,
+            "overall": {"matched": totals["footprint"], **_prf(totals["footprint"], totals["map"], totals["true"])},
+        },
+    }
+    if frame_eval:
+        result["frames"] = _frame_scores(truth, frame_eval)
+    return result
+
+
+def frame_eval_from(jsonl: Path, classes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Per frame, the fresh and the merged boxes, read back from ``detections.jsonl``."""
+
+    def dets(items: list[dict[str, Any]], propagated: bool) -> Detections:
+        n = len(items)
+        return Detections(
+            np.array([i["box"] for i in items], np.float32).reshape(-1, 4),
+            np.array([classes.index(i["label"]) for i in items], np.int64),
+            np.array([i["score"] for i in items], np.float32),
+            np.array([i.get("propagated", False) for i in items], bool) if propagated else np.zeros(n, bool),
+            classes,
+        )
+
+    out = []
+    with jsonl.open() as f:
+        for line in f:
+            r = json.loads(line)
+            out.append({"stamp_ns": r["stamp_ns"], "fresh": dets(r["fresh"], False), "merged": dets(r["boxes"], True)})
+    return out
+
+
+def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> dict[str, Any]:
+    """Detection recall/precision per frame (IoU >= 0.5, same class) for fresh boxes and after MGP.
+    The truth is the objects at least 30 % in view with 150 pixels; an unmatched box whose area lies at
+    least half on a less visible object of its class is ignored."""
+    by = {f["stamp_ns"]: f for f in truth["frames"]}
+    classes = list(truth["classes"])
+    out = {}
+    for key in ("fresh", "merged"):
+        tp = fp = fn = 0
+        for fe in frame_eval:
+            fr = by.get(fe["stamp_ns"])
+            if fr is None:
+                continue
+            # Objects less than 30 % in view (cut by the image edge or hidden) are like VOC's
+            # "difficult": a box lying mostly on one (COCO's ignore rule) is neither right nor wrong.
+            gt = [o for o in fr["objects"] if in_frame_truth(o)]
+            hard = [o for o in fr["objects"] if not in_frame_truth(o)]
+            gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
+            gl = np.array([classes.index(o["label"]) for o in gt], int)
+            hb = np.array([o["box"] for o in hard], np.float64).reshape(-1, 4)
+            hl = np.array([classes.index(o["label"]) for o in hard], int)
+            d: Detections = fe[key]
+            ious = iou_matrix(d.boxes_xyxy.astype(np.float64), gb)
+            hious = iou_matrix(d.boxes_xyxy.astype(np.float64), hb, over_a=True)
+            used = np.zeros(len(gb), bool)
+            for k in np.argsort(-d.scores, kind="stable"):
+                cand = np.where((gl == d.labels[k]) & ~used, ious[k], 0.0) if len(gb) else np.zeros(0)
+                if cand.size and cand.max() >= 0.5:
+                    used[int(np.argmax(cand))] = True
+                    tp += 1
+                elif not (len(hb) and np.any((hl == d.labels[k]) & (hious[k] >= 0.5))):
+                    fp += 1
+            fn += int((~used).sum())
+        out["without_mgp" if key == "fresh" else "with_mgp"] = {
+            "recall": tp / (tp + fn) if tp + fn else 0.0,
+            "precision": tp / (tp + fp) if tp + fp else 0.0,
+            "tp": tp,
+            "fp": fp,
+            "fn": fn,
+        }
+    return out
+
+
+def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None) -> dict[str, Any]:
+    """Score a replay run folder against a truth file (default: the one ``run.json`` names, else the
+    ``<session>.truth.json`` beside the session it replayed).
+
+    Raises:
+        UsageError: not a run folder, no truth file found, or a truth of other classes.
+    """
+    run_dir = Path(run_dir)
+    run_file, map_file, jsonl = run_dir / "run.json", run_dir / "semantic_map.json", run_dir / "detections.jsonl"
+    for f in (run_file, map_file):
+        if not f.exists():
+            raise UsageError(f"{run_dir}: no {f.name} (not a finished replay run folder)")
+    try:
+        run = json.loads(run_file.read_text())
+        data = json.loads(map_file.read_text())
+    except json.JSONDecodeError as err:
+        raise UsageError(f"{run_dir}: cannot read run.json/semantic_map.json: {err}") from err
+    if truth_file is None:
+        from toolkit.sim.session import truth_path
+
+        named = run.get("truth_file")
+        cand = Path(named) if named else truth_path(run.get("session", ""))
+        if not cand.exists():
+            raise UsageError(f"{run_dir}: no truth file given and {cand} does not exist; pass TRUTH.json")
+        truth_file = cand
+    tf = Path(truth_file)
+    try:
+        truth = json.loads(tf.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise UsageError(f"{tf}: not a readable truth file: {err}") from err
+    if not isinstance(truth, dict) or not {"classes", "frames", "world"} <= set(truth):
+        raise UsageError(f"{tf}: not a semmap truth file (needs classes, frames and world)")
+    classes = tuple(truth["classes"])
+    labels = {o["label"] for o in data.get("objects", [])}
+    if not labels <= set(classes):
+        raise UsageError(f"{tf}: classes {list(classes)} do not include the map's {sorted(labels - set(classes))}")
+    smap = SemanticMap.from_json(data)
+    max_range = float(run.get("config", {}).get("fusion", {}).get("max_range_m", 4.5))
+    frame_eval = frame_eval_from(jsonl, classes) if jsonl.exists() else None
+    ev = evaluate_map(smap, truth, frame_eval, max_range_m=max_range)
+    ev["truth_file"] = str(tf.resolve())
+    ev["run"] = str(run_dir.resolve())
+    return ev

@@ -1,0 +1,132 @@
+"""What a replay writes besides ``run.json``: the map's pictures, its description files, the SLAM map
+in map_server format, the probability layers, and one ``detections.jsonl`` line per frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolkit.errors import UsageError
+from toolkit.files import atomic_output, atomic_write_text
+from toolkit.fusion import SemanticFusion
+from toolkit.pipeline import FrameResult
+from toolkit.records import OccupancyGrid
+from toolkit.semantic_map import SemanticMap
+
+__all__ = ["MAP_FILES", "draw_map", "frame_record", "write_outputs"]
+
+MAP_FILES = (
+    "semantic_map.txt",
+    "semantic_map.json",
+    "map.pgm",
+    "map.yaml",
+    "layers.npz",
+    "semantic_map.png",
+    "semantic_map_raw.png",
+)
+
+
+def _r(values: Any, nd: int) -> list[float]:
+    return [round(float(v), nd) for v in values]
+
+
+def frame_record(res: FrameResult, classes: tuple[str, ...]) -> dict[str, Any]:
+    """The ``detections.jsonl`` line of one frame: every box that reached the map with what it became
+    (its point in the camera and map frames, cell, footprint size, instance, or why it was skipped),
+    and the detector's own boxes (``fresh``)."""
+    boxes = []
+    for b, o in zip(res.boxes.boxes_xyxy, res.observations.observations, strict=True):
+        rec: dict[str, Any] = {
+            "box": _r(b, 1),
+            "label": classes[o.label],
+            "score": round(o.score, 4),
+            "propagated": o.propagated,
+        }
+        if o.point_cam is not None and o.point_map is not None:
+            rec.update(point_cam=_r(o.point_cam, 4), point_map=_r(o.point_map, 4), cell=list(o.cell) if o.cell else None)
+        if o.skipped is None:
+            rec.update(footprint_cells=o.footprint_cells, instance=o.instance)
+        else:
+            rec["skipped"] = o.skipped
+        boxes.append(rec)
+    fresh = [
+        {"box": _r(b, 1), "label": classes[int(lab)], "score": round(float(sc), 4)}
+        for b, lab, sc in zip(res.fresh.boxes_xyxy, res.fresh.labels, res.fresh.scores, strict=True)
+    ]
+    return {"index": res.index, "stamp_ns": res.stamp_ns, "boxes": boxes, "fresh": fresh}
+
+
+def write_outputs(
+    out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: OccupancyGrid, classes: tuple[str, ...]
+) -> list[str]:
+    """Write the map files (:data:`MAP_FILES`) into ``out``, each atomically; return their names."""
+    import cv2
+
+    atomic_write_text(out / "semantic_map.txt", smap.description())
+    atomic_write_text(out / "semantic_map.json", smap.as_json() + "\n")
+    # map_server format: PGM rows top-down (the grid's last row first), 254 free, 0 occupied, 205 unknown.
+    pgm = np.where(grid.data < 0, 205, np.where(grid.data >= 65, 0, 254)).astype(np.uint8)[::-1]
+    ok, buf = cv2.imencode(".pgm", pgm)
+    if not ok:
+        raise UsageError("cannot encode map.pgm")
+    with atomic_output(out / "map.pgm") as tmp:
+        tmp.write_bytes(buf.tobytes())
+    ox, oy, oyaw = grid.origin_xy_yaw
+    atomic_write_text(
+        out / "map.yaml",
+        f"image: map.pgm\nresolution: {grid.resolution_m}\norigin: [{ox}, {oy}, {oyaw}]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
+    )
+    with atomic_output(out / "layers.npz") as tmp, tmp.open("wb") as f:
+        np.savez_compressed(
+            f,
+            probabilities=fusion.probabilities(),
+            classes=np.array(classes),
+            resolution=grid.resolution_m,
+            origin=np.array(grid.origin_xy_yaw),
+        )
+    draw_map(out, smap, fusion, grid, classes)
+    return list(MAP_FILES)
+
+
+def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: OccupancyGrid, classes: tuple[str, ...]) -> None:
+    """``semantic_map.png`` (numbered rectangles over the grid) and ``semantic_map_raw.png`` (labelled cells)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch, Rectangle
+
+    palette = plt.get_cmap("tab10")
+    ox, oy, _ = grid.origin_xy_yaw
+    extent = (ox, ox + grid.width * grid.resolution_m, oy, oy + grid.height * grid.resolution_m)
+    shade = np.where(grid.data < 0, 0.7, np.where(grid.data >= 65, 0.0, 1.0))
+    lab = fusion.labelled()
+    for name, with_rects in (("semantic_map_raw.png", False), ("semantic_map.png", True)):
+        fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8))
+        ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest")
+        if with_rects:
+            for o in smap.objects:
+                c = palette(classes.index(o.label) % 10)
+                x0, y0, x1, y1 = o.world_rect
+                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fc=(*c[:3], 0.45), ec=c, lw=2))
+                ax.text(x0, y1, str(o.id), fontsize=7, color="black", va="bottom")
+        else:
+            rgba = np.zeros((*grid.data.shape, 4))
+            for k in range(len(classes)):
+                rgba[lab[k]] = (*palette(k % 10)[:3], 1.0)
+            ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest")
+        ax.legend(
+            handles=[Patch(color=palette(k % 10), label=c) for k, c in enumerate(classes)],
+            loc="upper left",
+            bbox_to_anchor=(1, 1),
+            fontsize=8,
+        )
+        ax.set_title("semantic map" if with_rects else "labelled cells before post-processing")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        fig.tight_layout()
+        with atomic_output(out / name) as tmp:
+            fig.savefig(tmp, dpi=90, format="png")
+        plt.close(fig)

@@ -1,0 +1,215 @@
+"""The map-building stage: cell maths through the grid (origins with a yaw), object segmentation and
+footprints, instances that need several viewpoints, and a state that resumes to the identical map."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from toolkit.config import MappingConfig, PipelineConfig
+from toolkit.errors import ConfigError, UsageError
+from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cells
+from toolkit.geometry import transform_from_tq
+from toolkit.localise import footprint_cells, segment_object
+from toolkit.mapping import MapBuilder, object_depths
+from toolkit.records import Detections, Frame, OccupancyGrid
+
+CLASSES = ("sofa", "chair")
+# REP-103 optical frame in a body frame looking along +x (x forward, z up).
+OPTICAL = np.array([-0.5, 0.5, -0.5, 0.5])
+K = np.array([[200.0, 0.0, 79.5], [0.0, 200.0, 59.5], [0.0, 0.0, 1.0]])
+W, H = 160, 120
+
+
+def _grid(yaw: float = 0.0, origin: tuple[float, float] = (0.0, 0.0), size: int = 120, res: float = 0.05) -> OccupancyGrid:
+    return OccupancyGrid(np.zeros((size, size), np.int8), res, (*origin, yaw), "map", 0)
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+
+
+def _camera(x: float, y: float, yaw: float, z: float = 0.45) -> np.ndarray:
+    """``T_map_cam`` of a level camera at (x, y, z) looking along map heading ``yaw``."""
+    from toolkit.geometry import quat_multiply
+
+    return transform_from_tq([x, y, z], quat_multiply(_yaw_quat(yaw), OPTICAL))
+
+
+def _wall_depth(T_map_cam: np.ndarray, plane_x: float, box: tuple[int, int, int, int], far: float = 6.0) -> np.ndarray:
+    """Depth image of a camera looking at a vertical face at map ``x = plane_x`` inside ``box`` (pixels)
+    and a far background elsewhere (floor rows below the horizon left out)."""
+    depth = np.full((H, W), far, np.float32)
+    R, t = T_map_cam[:3, :3], T_map_cam[:3, 3]
+    u, v = np.meshgrid(np.arange(W) + 0.0, np.arange(H) + 0.0)
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    rays_map = rays_cam @ R.T
+    s = (plane_x - t[0]) / rays_map[..., 0]  # ray parameter = camera depth z (rays have z_cam = 1)
+    x0, y0, x1, y1 = box
+    depth[y0:y1, x0:x1] = s[y0:y1, x0:x1].astype(np.float32)
+    return depth
+
+
+def test_visibility_and_sectors_honour_a_yawed_origin() -> None:
+    """The same room described by two grids, one with its origin turned by 30 degrees: the cells a
+    camera sees are the same places in the world."""
+    cam_xy, heading = (2.0, 1.0), 0.3
+    results = []
+    for yaw, origin in ((0.0, (0.0, -2.0)), (math.radians(30), (0.5, -2.5))):
+        g = _grid(yaw, origin, size=160)
+        rows, cols = visible_cells(g, cam_xy, heading, math.radians(60), 2.0)
+        world = g.cell_to_world(np.stack([cols, rows], 1))
+        # Every seen cell's centre lies inside the view cone (a cell of slack, a wide angle up close).
+        d = world - np.array(cam_xy)
+        dist = np.hypot(d[:, 0], d[:, 1])
+        ang = np.abs(np.remainder(np.arctan2(d[:, 1], d[:, 0]) - heading + math.pi, 2 * math.pi) - math.pi)
+        assert np.all(dist <= 2.0 + g.resolution_m)
+        assert np.all(ang[dist > 0.5] <= math.radians(30) + 0.1)
+        lin = sector_cells((rows, cols), g, cam_xy, (heading - 0.05, heading + 0.05), 1.5)
+        sec = g.cell_to_world(np.stack([lin % g.width, lin // g.width], 1))
+        results.append((len(world), sec))
+    (n0, s0), (n1, s1) = results
+    assert abs(n0 - n1) / n0 < 0.1  # same area of the world, in either grid
+    # The narrow sector lies along the heading in both grids (cells up close subtend wide angles).
+    for sec in (s0, s1):
+        d = sec - np.array(cam_xy)
+        off = np.arctan2(d[:, 1], d[:, 0]) - heading
+        far = np.hypot(d[:, 0], d[:, 1]) > 0.5
+        assert far.sum() > 10 and np.all(np.abs(off[far]) < 0.12)
+
+
+def test_seen_in_depth_uses_the_grid_rotation() -> None:
+    """Cells in front of a face 2 m ahead are seen, cells behind it are not, with a yawed grid."""
+    g = _grid(math.radians(-40), (0.0, 0.0), size=200)
+    T = _camera(3.0, 3.0, 0.0)
+    depth = _wall_depth(T, 5.0, (0, 0, W, H))  # a face filling the image, 2 m ahead
+    rows, cols = visible_cells(g, (3.0, 3.0), 0.0, 2 * math.atan(W / (2 * K[0, 0])), 4.0)
+    sr, sc = seen_in_depth((rows, cols), g, T, K, depth)
+    seen_x = g.cell_to_world(np.stack([sc, sr], 1))[:, 0]
+    assert len(seen_x) > 50
+    assert seen_x.max() <= 5.0 + 0.15 + g.resolution_m  # nothing behind the face (tolerance 0.15 m)
+    assert seen_x.min() < 4.0
+
+
+def test_move_layers_round_trips_through_a_yawed_grid() -> None:
+    old = _grid(0.3, (1.0, -1.0), size=40)
+    layer = np.zeros((1, 40, 40), np.float32)
+    layer[0, 12, 25] = 5.0
+    where = old.cell_to_world(np.array([[25, 12]]))[0]
+    new = _grid(0.3, (0.0, -2.0), size=80)  # the same yaw, grown: a whole-cell shift
+    moved = move_layers(layer, old, new, 0.0)
+    c, r = new.world_to_cell(where[None])[0]
+    assert moved[0, r, c] == 5.0 and moved.sum() == 5.0
+    other = _grid(-0.2, (0.0, -2.0), size=80)  # another yaw: resampled, the value stays at its place
+    resampled = move_layers(layer, old, other, 0.0)
+    c2, r2 = other.world_to_cell(where[None])[0]
+    near = resampled[0, r2 - 1 : r2 + 2, c2 - 1 : c2 + 2]
+    assert near.max() == 5.0
+
+
+def test_segment_object_drops_floor_and_the_wall_behind() -> None:
+    T = _camera(0.0, 0.0, 0.0)
+    rng = np.random.default_rng(0)
+    chair = np.stack([rng.uniform(-0.2, 0.2, 300), rng.uniform(-0.3, 0.3, 300), rng.uniform(2.0, 2.4, 300)], 1)
+    wall = np.stack([rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.5, 0.3, 400), rng.uniform(3.4, 3.45, 400)], 1)
+    floor = np.stack([rng.uniform(-0.5, 0.5, 200), np.full(200, 0.44), rng.uniform(1.5, 3.0, 200)], 1)  # y down: z_map 0.01
+    pts = np.concatenate([chair, wall, floor])
+    central = np.zeros(len(pts), bool)
+    central[:300] = True  # the box's centre lies on the chair, with some wall between its legs
+    central[300:380] = True
+    keep = segment_object(pts, T, central, depth_m=0.6)
+    assert keep[:300].mean() > 0.95
+    assert not keep[300:].any()
+
+
+def test_footprint_grows_away_from_the_camera_and_stops_at_a_wall() -> None:
+    g = _grid(0.0, (0.0, 0.0), size=100)
+    face = np.stack([np.full(50, 2.0), np.linspace(1.0, 2.0, 50), np.full(50, 0.4)], 1)  # a face at x = 2, y 1..2
+    surface, behind = footprint_cells(face, (0.5, 1.5), 0.8, g)
+    xy = g.cell_to_world(np.stack([behind % g.width, behind // g.width], 1))
+    assert len(surface) >= 20
+    assert xy[:, 0].min() >= 2.0 and xy[:, 0].max() <= 2.8 + g.resolution_m
+    assert xy[:, 1].min() >= 1.0 - g.resolution_m and xy[:, 1].max() <= 2.0 + g.resolution_m
+    walled = OccupancyGrid(g.data.copy(), g.resolution_m, g.origin_xy_yaw)
+    walled.data[:, 50] = 100  # a wall at x = 2.5 .. 2.55
+    _, behind_w = footprint_cells(face, (0.5, 1.5), 0.8, walled)
+    xw = walled.cell_to_world(np.stack([behind_w % g.width, behind_w // g.width], 1))[:, 0]
+    assert xw.max() < 2.5
+
+
+def test_object_depths_parse_and_reject_bad_entries() -> None:
+    d = object_depths(["sofa=0.9", "tv=0.2"], ("sofa", "chair"), 0.6)
+    assert d.tolist() == [0.9, 0.6]
+    with pytest.raises(ConfigError, match=r"mapping.object_depth_m: 'sofa:0.9'"):
+        object_depths(["sofa:0.9"], ("sofa",), 0.6)
+
+
+def _frame(index: int, cam: tuple[float, float, float], grid: OccupancyGrid, face_x: float = 3.0) -> tuple[Frame, Detections]:
+    T = _camera(*cam)
+    box = (50, 20, 110, 100)
+    depth = _wall_depth(T, face_x, box)
+    frame = Frame(1000 + index, np.zeros((H, W, 3), np.uint8), depth, K, T, grid, index)
+    dets = Detections(np.array([box], np.float32), np.array([0]), np.array([0.9], np.float32), np.zeros(1, bool), CLASSES)
+    return frame, dets
+
+
+def _cfg(**mapping: object) -> PipelineConfig:
+    cfg = PipelineConfig()
+    return dataclasses.replace(cfg, mapping=dataclasses.replace(MappingConfig(), **mapping), repair=cfg.repair)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6])
+def test_a_sofa_seen_from_several_places_is_mapped_where_it_stands(yaw: float) -> None:
+    grid = _grid(yaw, (-1.0, -1.0) if yaw == 0 else (-0.5, -2.5), size=160)
+    b = MapBuilder(CLASSES, _cfg())
+    for i in range(12):
+        frame, dets = _frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid)
+        obs = b.observe(frame, dets)
+        assert obs.observations[0].skipped is None and obs.observations[0].footprint_cells > 10
+    smap = b.finish()
+    assert [o.label for o in smap.objects] == ["sofa"]
+    o = smap.objects[0]
+    # The face is at x = 3; the sofa's typical depth (0.9 m) is behind it, away from the camera.
+    assert 3.3 <= o.centre_m[0] <= 3.6
+    if yaw == 0.0:  # with a turned grid the world rectangle bounds the turned cell rectangle
+        x0, _, x1, _ = o.world_rect
+        assert 2.85 <= x0 <= 3.1 and 3.6 <= x1 <= 4.05
+    assert o.support is not None and o.support.frames == 12 and o.support.viewpoint_spread_m > 0.15
+
+
+def test_one_viewpoint_is_not_enough_for_an_object() -> None:
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+    b = MapBuilder(CLASSES, _cfg())
+    for i in range(12):
+        b.observe(*_frame(i, (1.0, 1.0, 0.0), grid))  # the robot stands still
+    assert b.finish().objects == ()
+    lax = MapBuilder(CLASSES, _cfg(min_viewpoint_spread_m=0.0))
+    for i in range(12):
+        lax.observe(*_frame(i, (1.0, 1.0, 0.0), grid))
+    assert len(lax.finish().objects) == 1
+
+
+def test_state_restores_to_the_identical_map() -> None:
+    grid = _grid(0.4, (-0.5, -2.5), size=160)
+    full = MapBuilder(CLASSES, _cfg())
+    for i in range(10):
+        full.observe(*_frame(i, (1.0, 1.0 + 0.06 * i, 0.0), grid))
+    first = MapBuilder(CLASSES, _cfg())
+    for i in range(5):
+        first.observe(*_frame(i, (1.0, 1.0 + 0.06 * i, 0.0), grid))
+    saved = {k: np.array(v) for k, v in first.state().items()}
+    again = MapBuilder(CLASSES, _cfg())
+    again.restore(saved)
+    for i in range(5, 10):
+        again.observe(*_frame(i, (1.0, 1.0 + 0.06 * i, 0.0), grid))
+    assert np.array_equal(full.fusion.logodds, again.fusion.logodds)
+    assert full.finish() == again.finish()
+
+
+def test_a_frame_without_pose_is_refused() -> None:
+    frame, dets = _frame(0, (1.0, 1.0, 0.0), _grid())
+    with pytest.raises(UsageError, match=r"frame 0 .*needs a pose and an occupancy grid"):
+        MapBuilder(CLASSES).observe(dataclasses.replace(frame, T_map_cam=None), dets)

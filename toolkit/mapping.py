@@ -1,0 +1,401 @@
+"""The map-building stage: one call per frame turns its boxes into map evidence and object instances.
+
+:class:`MapBuilder` takes a :class:`~toolkit.records.Frame` (color, registered depth, ``K``,
+``T_map_cam``, the latest grid), the depth after repair and the frame's
+:class:`~toolkit.records.Detections`, and does everything between a box and the map:
+
+1. **Visibility.** 2-D rays across the camera's field of view up to ``fusion.max_range_m``, stopped
+   by obstacles in the grid, then only the cells the depth image really saw
+   (:func:`toolkit.fusion.seen_in_depth`).
+2. **Localisation.** A box is placed only when it is not cut by the image edge (``localise.edge_margin_px``),
+   enough of its depth was measured rather than invented by the repair (``localise.min_raw_fraction``)
+   and it holds ``localise.min_points`` valid points. With ``mapping.extent`` (the default) its
+   points are segmented from floor and background (:func:`toolkit.localise.segment_object`) and
+   the object's **footprint** is their cells extended away from the camera by the class's typical
+   depth (:func:`toolkit.localise.footprint_cells`); without it, the paper's one cell per box
+   (the centroid of its valid points, eq. 5).
+3. **Bayes update** (:class:`toolkit.fusion.SemanticFusion`): the footprint cells get a hit of the
+   box's class, every other seen cell a miss of each class. A box that could not be placed shields
+   its viewing sector from misses of its class (it says the object is in there somewhere).
+4. **Instances.** Each placed box is associated with the object instance of its class that owns
+   at least ``mapping.association_overlap`` of its footprint cells, or starts a new one. An instance
+   counts the frames that observed it, the fresh (not propagated) detections among them and where
+   the camera stood. At :meth:`MapBuilder.finish`, a region of labelled cells becomes a map object
+   only when its instances were seen in ``mapping.min_frames`` frames from camera positions spread by
+   ``mapping.min_viewpoint_spread_m``: a detection seen from one place only does not become an object.
+
+Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
+yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
+so a resumed replay ends with the identical map.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from toolkit.config import PipelineConfig
+from toolkit.errors import ConfigError, UsageError
+from toolkit.fusion import SemanticFusion, move_layers, sector_cells, seen_in_depth, visible_cells
+from toolkit.localise import box_points, footprint_cells, localise, segment_object, to_cell, to_map
+from toolkit.records import Detections, Frame, OccupancyGrid
+from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
+
+__all__ = ["FrameObservations", "MapBuilder", "Observation", "object_depths"]
+
+# Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
+# sums of squares (metres), parent (union-find: instances that turned out to be one object).
+_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT = range(9)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What one box of a frame became.
+
+    Attributes:
+        label: class index.
+        score: detector confidence.
+        propagated: carried by MGP rather than detected.
+        box_xyxy: the box, pixels.
+        point_cam: ``(3,)`` metres in the camera frame: the mean of the object's points, or ``None``.
+        point_map: ``(3,)`` the same in the map frame.
+        cell: ``(row, col)`` of ``point_map`` in the grid, ``None`` outside it.
+        footprint_cells: how many grid cells got this box's evidence.
+        instance: the object instance it was associated with (``None`` when not placed).
+        skipped: why the box put no evidence on the map (``None`` when it did).
+    """
+
+    label: int
+    score: float
+    propagated: bool
+    box_xyxy: tuple[float, float, float, float]
+    point_cam: NDArray[np.float64] | None = None
+    point_map: NDArray[np.float64] | None = None
+    cell: tuple[int, int] | None = None
+    footprint_cells: int = 0
+    instance: int | None = None
+    skipped: str | None = None
+
+
+@dataclass(frozen=True)
+class FrameObservations:
+    """One frame's contribution to the map."""
+
+    index: int
+    stamp_ns: int
+    observations: tuple[Observation, ...]
+    seen_cells: int
+
+
+def object_depths(entries: list[str], classes: tuple[str, ...], default: float) -> NDArray[np.float64]:
+    """Per class index, the typical object depth from ``mapping.object_depth_m`` entries ``class=depth``.
+
+    Raises:
+        ConfigError: an entry is not ``name=number`` or the number is negative.
+    """
+    out = np.full(len(classes), default, np.float64)
+    for e in entries:
+        name, sep, value = e.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = -1.0
+        if not sep or v < 0 or not math.isfinite(v):
+            raise ConfigError(f"mapping.object_depth_m: {e!r} is not class=depth (metres, >= 0), e.g. 'sofa=0.9'")
+        if name.strip() in classes:
+            out[classes.index(name.strip())] = v
+    return out
+
+
+def _heading_and_hfov(frame: Frame) -> tuple[tuple[float, float], float, float]:
+    assert frame.T_map_cam is not None
+    z = frame.T_map_cam[:3, 2]
+    w = frame.color.shape[1]
+    hfov = 2 * math.atan(w / (2 * frame.K[0, 0]))
+    return (float(frame.T_map_cam[0, 3]), float(frame.T_map_cam[1, 3])), math.atan2(z[1], z[0]), hfov
+
+
+def _box_bearings(frame: Frame, box: NDArray[np.floating]) -> tuple[float, float]:
+    """Map-frame bearings (radians) of the rays through a box's left and right edges."""
+    assert frame.T_map_cam is not None
+    R = frame.T_map_cam[:3, :3]
+    fx, cx = frame.K[0, 0], frame.K[0, 2]
+    out = []
+    for u in (float(box[0]), float(box[2])):
+        d = R @ np.array([(u - 0.5 - cx) / fx, 0.0, 1.0])
+        out.append(math.atan2(d[1], d[0]))
+    return out[0], out[1]
+
+
+def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> float:
+    """Share of a box's pixels with a valid depth in the unrepaired image."""
+    h, w = depth_m.shape
+    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
+    c1, r1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+    if c1 <= c0 or r1 <= r0:
+        return 0.0
+    return float(np.count_nonzero(depth_m[r0:r1, c0:c1])) / ((r1 - r0) * (c1 - c0))
+
+
+def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
+    return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
+
+
+class MapBuilder:
+    """The semantic map of one replay, built frame by frame (see the module doc)."""
+
+    def __init__(self, classes: tuple[str, ...], cfg: PipelineConfig | None = None) -> None:
+        self.classes = tuple(classes)
+        self.cfg = cfg or PipelineConfig()
+        self.fusion = SemanticFusion(self.classes, self.cfg.fusion)
+        m = self.cfg.mapping
+        self.depths = object_depths(list(m.object_depth_m), self.classes, m.default_depth_m)
+        self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
+        self._inst = np.zeros((0, 9), np.float64)
+        self._n_inst = 0
+        self.timings = {"localise": 0.0, "fusion": 0.0}  # seconds: placing boxes and visibility; the Bayes update
+
+    @property
+    def grid(self) -> OccupancyGrid | None:
+        """The grid the map is expressed in (the latest one observed)."""
+        return self.fusion.grid
+
+    # ------------------------------------------------------------------------------------------ frame
+    def observe(self, frame: Frame, detections: Detections, depth_m: NDArray[np.float32] | None = None) -> FrameObservations:
+        """Add one frame. ``depth_m``: its depth after repair (``frame.depth_m``, the raw depth, when not
+        given; the raw depth decides whether a box's depth was measured or invented).
+
+        Raises:
+            UsageError: the frame has no pose or no grid.
+        """
+        if frame.T_map_cam is None or frame.grid is None:
+            raise UsageError(f"frame {frame.index} (stamp {frame.stamp_ns}): the map needs a pose and an occupancy grid")
+        t0 = time.perf_counter()
+        depth = frame.depth_m if depth_m is None else depth_m
+        self._adopt(frame.grid)
+        grid = self.fusion.grid
+        assert grid is not None
+        fc, lc, mc = self.cfg.fusion, self.cfg.localise, self.cfg.mapping
+        xy, heading, hfov = _heading_and_hfov(frame)
+        visible = visible_cells(grid, xy, heading, hfov, fc.max_range_m)
+        if fc.view_heights_m:
+            visible = seen_in_depth(visible, grid, frame.T_map_cam, frame.K, depth, tuple(fc.view_heights_m), fc.view_tolerance_m)
+        hits: list[tuple[int, NDArray[np.int64], bool, float]] = []
+        shielded: list[tuple[int, NDArray[np.int64]]] = []
+        obs: list[Observation] = []
+        hh, ww = depth.shape
+        margin = lc.edge_margin_px
+        for b, lab, sc, pr in zip(
+            detections.boxes_xyxy, detections.labels, detections.scores, detections.propagated, strict=True
+        ):
+            k = int(lab)
+            box = (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
+            skipped = None
+            if margin >= 0 and (b[0] <= margin or b[1] <= margin or b[2] >= ww - margin or b[3] >= hh - margin):
+                skipped = "cut by the image edge"
+            elif _raw_fraction(frame.depth_m, b) < lc.min_raw_fraction:
+                skipped = "depth mostly invented by the repair"
+            placed = None if skipped else self._place(frame, depth, b, k, xy)
+            if placed is None:
+                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), fc.max_range_m)))
+                obs.append(Observation(k, float(sc), bool(pr), box, skipped=skipped or "too few depth points or beyond range"))
+                continue
+            p_cam, p_map, surface, behind = placed
+            cells = np.concatenate([surface, behind])
+            cell = to_cell(p_map, grid)
+            if cells.size == 0:
+                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), fc.max_range_m)))
+                obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, skipped="outside the grid"))
+                continue
+            if not mc.extent:
+                reach = min(fc.max_range_m, math.hypot(p_cam[0], p_cam[2]) + fc.box_margin_m)
+                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), reach)))
+            hits.append((k, surface, bool(pr), 1.0))
+            if behind.size:
+                hits.append((k, behind, bool(pr), mc.behind_weight))
+            inst = self._associate(k, cells, frame.index, xy, bool(pr))
+            obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, int(cells.size), inst))
+        t1 = time.perf_counter()
+        self.fusion.update_cells(hits, visible, shielded)
+        self.timings["localise"] += t1 - t0
+        self.timings["fusion"] += time.perf_counter() - t1
+        return FrameObservations(frame.index, frame.stamp_ns, tuple(obs), int(visible[0].size))
+
+    def _place(
+        self, frame: Frame, depth: NDArray[np.float32], box: NDArray[np.floating], label: int, cam_xy: tuple[float, float]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]] | None:
+        """The object's mean point (camera and map frame) and the cells its evidence goes to: those of
+        its visible face and those behind it (see :func:`toolkit.localise.footprint_cells`)."""
+        lc, mc, fc = self.cfg.localise, self.cfg.mapping, self.cfg.fusion
+        grid = self.fusion.grid
+        assert grid is not None
+        assert frame.T_map_cam is not None
+        if not mc.extent:
+            p_cam = localise(depth, frame.K, box, lc.method, lc.min_points)
+            if p_cam is None or p_cam[2] > fc.max_range_m:
+                return None
+            p_map = to_map(p_cam, frame.T_map_cam)
+            cell = to_cell(p_map, grid)
+            cells = np.array([cell[0] * grid.width + cell[1]], np.int64) if cell else np.zeros(0, np.int64)
+            return p_cam, p_map, cells, np.zeros(0, np.int64)
+        pts = box_points(depth, frame.K, box)
+        if len(pts) < lc.min_points:
+            return None
+        # The central half of the box (in pixels) decides the object's depth mode.
+        u = frame.K[0, 0] * pts[:, 0] / pts[:, 2] + frame.K[0, 2] + 0.5
+        v = frame.K[1, 1] * pts[:, 1] / pts[:, 2] + frame.K[1, 2] + 0.5
+        x0, y0, x1, y1 = (float(t) for t in box)
+        qx, qy = (x1 - x0) / 4, (y1 - y0) / 4
+        central = (u >= x0 + qx) & (u < x1 - qx) & (v >= y0 + qy) & (v < y1 - qy)
+        depth_prior = float(self.depths[label])
+        mask = segment_object(pts, frame.T_map_cam, central, depth_prior, mc.floor_m, mc.ceiling_m, mc.gap_m, mc.front_m) & (
+            pts[:, 2] <= fc.max_range_m
+        )
+        if int(mask.sum()) < max(3, lc.min_points // 4):
+            return None
+        obj = pts[mask]
+        p_cam = obj.mean(0)
+        if len(obj) > mc.max_points:  # a fixed stride keeps the replay deterministic
+            obj = obj[np.linspace(0, len(obj) - 1, mc.max_points).astype(np.int64)]
+        obj_map = obj @ frame.T_map_cam[:3, :3].T + frame.T_map_cam[:3, 3]
+        surface, behind = footprint_cells(obj_map, cam_xy, depth_prior, grid)
+        return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind
+
+    # ------------------------------------------------------------------------------------------ grid
+    def _adopt(self, grid: OccupancyGrid) -> None:
+        """Follow the SLAM map: the fusion layers and the instance owners move into a new grid."""
+        old = self.fusion.grid
+        if old is not None and (grid is old or _same_grid(grid, old)):
+            return
+        self.fusion.set_grid(grid)
+        if old is None:
+            self._owner = np.zeros((len(self.classes), grid.height, grid.width), np.int32)
+        else:
+            self._owner = move_layers(self._owner, old, grid, 0, reduce="max")
+
+    # ------------------------------------------------------------------------------------------ instances
+    def _find(self, ids: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Root instance of each id (0-based)."""
+        parent = self._inst[: self._n_inst, _PARENT].astype(np.int64)
+        out = ids.copy()
+        while True:
+            nxt = parent[out]
+            if np.array_equal(nxt, out):
+                return out
+            out = nxt
+
+    def _associate(self, label: int, cells: NDArray[np.int64], index: int, cam_xy: tuple[float, float], propagated: bool) -> int:
+        owner = self._owner[label].reshape(-1)
+        ids = owner[cells]
+        taken = ids[ids > 0].astype(np.int64) - 1
+        inst = -1
+        if taken.size:
+            roots = self._find(taken)
+            counts = np.bincount(roots)
+            best = int(np.argmax(counts))
+            if counts[best] >= self.cfg.mapping.association_overlap * cells.size:
+                inst = best
+                # Another instance that owns half of this footprint too is the same object.
+                for other in np.nonzero(counts >= 0.5 * cells.size)[0]:
+                    if int(other) != inst:
+                        self._union(inst, int(other))
+        if inst < 0:
+            inst = self._new_instance(label)
+        row = self._inst[inst]
+        if row[_LAST] != index:
+            row[_FRAMES] += 1
+            row[_LAST] = index
+            row[_SX] += cam_xy[0]
+            row[_SY] += cam_xy[1]
+            row[_SXX] += cam_xy[0] ** 2
+            row[_SYY] += cam_xy[1] ** 2
+        if not propagated:
+            row[_DETECTED] += 1
+        free = cells[ids == 0]
+        owner[free] = inst + 1
+        return inst
+
+    def _new_instance(self, label: int) -> int:
+        if self._n_inst == len(self._inst):
+            grown = np.zeros((max(16, 2 * len(self._inst)), 9), np.float64)
+            grown[: self._n_inst] = self._inst[: self._n_inst]
+            self._inst = grown
+        i = self._n_inst
+        self._inst[i] = 0.0
+        self._inst[i, _LABEL] = label
+        self._inst[i, _LAST] = -1
+        self._inst[i, _PARENT] = i
+        self._n_inst += 1
+        return i
+
+    def _union(self, keep: int, other: int) -> None:
+        """Fold instance ``other``'s counts into ``keep`` (frames observed by both count twice)."""
+        a, b = self._inst[keep], self._inst[other]
+        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY):
+            a[col] += b[col]
+            b[col] = 0.0
+        b[_PARENT] = keep
+
+    def support(self, label: int, region: NDArray[np.bool_]) -> ObjectSupport:
+        """What the instances owning cells of ``region`` (a ``(H, W)`` mask of class ``label``) add up to."""
+        ids = self._owner[label][region]
+        ids = ids[ids > 0].astype(np.int64) - 1
+        if ids.size == 0 or self._n_inst == 0:
+            return ObjectSupport(0, 0, 0.0, ())
+        roots = np.unique(self._find(ids))
+        t = self._inst[roots]
+        n = float(t[:, _FRAMES].sum())
+        if n <= 0:
+            return ObjectSupport(0, int(t[:, _DETECTED].sum()), 0.0, tuple(int(r) for r in roots))
+        mx, my = t[:, _SX].sum() / n, t[:, _SY].sum() / n
+        var = t[:, _SXX].sum() / n - mx**2 + t[:, _SYY].sum() / n - my**2
+        return ObjectSupport(int(n), int(t[:, _DETECTED].sum()), math.sqrt(max(var, 0.0)), tuple(int(r) for r in roots))
+
+    def _emit(self, label: int, region: NDArray[np.bool_]) -> ObjectSupport | None:
+        s = self.support(label, region)
+        m = self.cfg.mapping
+        if s.frames >= m.min_frames and s.viewpoint_spread_m >= m.min_viewpoint_spread_m and s.detected >= m.min_detected:
+            return s
+        return None
+
+    # ------------------------------------------------------------------------------------------ results
+    def finish(self) -> SemanticMap:
+        """The post-processed semantic map of everything observed so far.
+
+        Raises:
+            UsageError: no frame was observed.
+        """
+        f = self.fusion
+        if f.grid is None:
+            raise UsageError("MapBuilder.finish: no frame was observed")
+        return extract_objects(
+            f.labelled(), f.probabilities(), f.grid, self.classes, self.cfg.postprocess, f.hits, f.hits_propagated, self._emit
+        )
+
+    @property
+    def instances(self) -> int:
+        """How many object instances were started (before merging)."""
+        return self._n_inst
+
+    # ------------------------------------------------------------------------------------------ resume
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`restore` needs (arrays, for ``np.savez``)."""
+        st = {f"fusion_{k}": v for k, v in self.fusion.state().items()}
+        st["owner"] = self._owner.copy()
+        st["instances"] = self._inst[: self._n_inst].copy()
+        return st
+
+    def restore(self, st: Mapping[str, Any]) -> None:
+        """Go back to a :meth:`state` of a builder with the same classes and config."""
+        self.fusion.restore({k.removeprefix("fusion_"): v for k, v in st.items() if k.startswith("fusion_")})
+        self._owner = np.asarray(st["owner"]).copy()
+        inst = np.asarray(st["instances"], np.float64)
+        self._n_inst = len(inst)
+        self._inst = np.zeros((max(16, len(inst)), 9), np.float64)
+        self._inst[: len(inst)] = inst
