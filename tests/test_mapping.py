@@ -180,16 +180,32 @@ def test_a_sofa_seen_from_several_places_is_mapped_where_it_stands(yaw: float) -
     assert o.support is not None and o.support.frames == 12 and o.support.viewpoint_spread_m > 0.15
 
 
-def test_one_viewpoint_is_not_enough_for_an_object() -> None:
+def test_one_viewpoint_is_not_enough_when_a_spread_is_asked_for() -> None:
     grid = _grid(0.0, (-1.0, -1.0), size=160)
-    b = MapBuilder(CLASSES, _cfg())
+    b = MapBuilder(CLASSES, _cfg(min_viewpoint_spread_m=0.15))
     for i in range(12):
         b.observe(*_frame(i, (1.0, 1.0, 0.0), grid))  # the robot stands still
     assert b.finish().objects == ()
-    lax = MapBuilder(CLASSES, _cfg(min_viewpoint_spread_m=0.0))
+    lax = MapBuilder(CLASSES, _cfg())  # the default asks for no spread (it dropped true objects seen from one stop)
     for i in range(12):
         lax.observe(*_frame(i, (1.0, 1.0, 0.0), grid))
     assert len(lax.finish().objects) == 1
+
+
+def test_a_box_only_propagated_or_seen_in_few_frames_is_not_an_object() -> None:
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+    few = MapBuilder(CLASSES, _cfg())
+    for i in range(4):  # fewer frames than mapping.min_frames (6)
+        few.observe(*_frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid))
+    assert few.finish().objects == ()
+    carried = MapBuilder(CLASSES, _cfg())
+    for i in range(12):
+        frame, dets = _frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid)
+        if i >= 2:  # two fresh detections, then only MGP's copies: below mapping.min_detected (3)
+            dets = Detections(dets.boxes_xyxy, dets.labels, dets.scores, np.ones(1, bool), CLASSES)
+        carried.observe(frame, dets)
+    assert carried.finish().objects == ()
+    assert carried.support(0, carried.fusion.labelled()[0]).detected == 2
 
 
 def test_state_restores_to_the_identical_map() -> None:

@@ -256,3 +256,57 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
     assert parse_case("3:both") == (3, "both") and parse_case("2") == (2, "forward")
     with pytest.raises(UsageError, match="--case 'x'"):
         parse_case("x")
+
+
+def test_the_pipeline_frame_by_frame_builds_the_map_replay_builds(sim: Path, tmp_path: Path) -> None:
+    """A notebook user's loop over ReplayPipeline gives the map of ``semmap replay``, with backward MGP
+    holding frames back until their look-ahead is there."""
+    from toolkit.pipeline import ReplayPipeline
+    from toolkit.session.reader import open_session
+    from toolkit.session.sync import FrameIterator
+
+    truth = json.loads(truth_path(sim).read_text())
+    base = PipelineConfig()
+    cfg = dataclasses.replace(base, mgp=dataclasses.replace(base.mgp, direction="both"))
+    pipe = ReplayPipeline(cfg, TruthDetector(truth))
+    reached = []
+    with open_session(sim) as s:
+        for frame in FrameIterator(s, cfg, require_pose=True, limit=150):
+            if frame.T_map_cam is not None and frame.grid is not None:
+                reached += [r.index for r in pipe.step(frame)]
+                assert pipe.pending <= cfg.mgp.backward_frames
+    held = pipe.pending
+    reached += [r.index for r in pipe.drain()]
+    assert held == cfg.mgp.backward_frames and reached == sorted(reached) and len(reached) == len(set(reached))
+    ours = pipe.finish()
+    res = replay(sim, tmp_path / "run", cfg, TruthDetector(truth), limit=150)
+    assert ours == res.semantic_map and len(ours.objects) > 0
+    lines = (tmp_path / "run" / "detections.jsonl").read_text().splitlines()
+    assert [json.loads(line)["index"] for line in lines] == reached
+
+
+def test_eval_map_scores_a_run_folder_and_names_what_is_missing(sim: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+
+    truth = json.loads(truth_path(sim).read_text())
+    run_dir = tmp_path / "run"
+    res = replay(sim, run_dir, PipelineConfig(), TruthDetector(truth), truth=truth, limit=90, truth_file=truth_path(sim))
+    r = CliRunner().invoke(cli, ["eval", "map", str(run_dir), "--json"])
+    assert r.exit_code == 0, r.output
+    ev = json.loads(r.output)
+    assert ev["per_class"] == json.loads((run_dir / "evaluation.json").read_text())["per_class"] == res.evaluation["per_class"]
+    assert {"mean_footprint_iou", "strict", "overall", "frames"} <= set(ev)
+    human = CliRunner().invoke(cli, ["eval", "map", str(run_dir), str(truth_path(sim))])
+    assert human.exit_code == 0 and "class-mean F1" in human.output and "footprint IoU" in human.output
+    # A run whose session and truth are gone: the truth must be named.
+    run = json.loads((run_dir / "run.json").read_text())
+    run["truth_file"], run["session"] = None, str(tmp_path / "gone.bag")
+    (run_dir / "run.json").write_text(json.dumps(run))
+    missing = CliRunner().invoke(cli, ["eval", "map", str(run_dir)])
+    assert missing.exit_code == 2 and "gone.bag.truth.json does not exist; pass TRUTH.json" in missing.output
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"classes": []}')
+    wrong = CliRunner().invoke(cli, ["eval", "map", str(run_dir), str(bad)])
+    assert wrong.exit_code == 2 and "not a semmap truth file" in wrong.output

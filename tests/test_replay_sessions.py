@@ -15,7 +15,7 @@ import pytest
 from replay.run import replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import SyncError
-from toolkit.records import CameraIntrinsics, Detections
+from toolkit.records import CameraIntrinsics, Detections, Frame
 from toolkit.session.intrinsics import write_camera_yaml
 from toolkit.session.sample import _K, WALL_X_M, SampleSpec, write_sample_session
 
@@ -23,15 +23,14 @@ CLASSES = ("wall",)
 
 
 class CentreBox:
-    """A detector that always reports one box on the middle of the image."""
+    """A detector (the pipeline's FrameDetector protocol) that always reports one box on the middle of the image."""
 
-    def __call__(self, images: list[np.ndarray]) -> list[Detections]:
-        out = []
-        for im in images:
-            h, w = im.shape[:2]
-            box = np.array([[w * 0.4, h * 0.4, w * 0.6, h * 0.6]], np.float32)
-            out.append(Detections(box, np.zeros(1, np.int64), np.ones(1, np.float32), np.zeros(1, bool), CLASSES))
-        return out
+    classes = CLASSES
+
+    def detect(self, frame: Frame) -> Detections:
+        h, w = frame.color.shape[:2]
+        box = np.array([[w * 0.4, h * 0.4, w * 0.6, h * 0.6]], np.float32)
+        return Detections(box, np.zeros(1, np.int64), np.ones(1, np.float32), np.zeros(1, bool), CLASSES)
 
 
 CASES = [
@@ -53,7 +52,7 @@ def test_replay_places_the_wall_in_every_format_and_encoding(tmp_path: Path, fmt
         K = _K(spec.color_size, 70.0)
         write_camera_yaml(yaml, CameraIntrinsics(*spec.color_size, K, np.zeros(5), "plumb_bob", "camera_color_optical_frame"))
         cfg = dataclasses.replace(cfg, session=dataclasses.replace(cfg.session, intrinsics_file=str(yaml)))
-    res = replay(session, tmp_path / "run", cfg, CentreBox(), CLASSES, mgp=False)  # type: ignore[arg-type]
+    res = replay(session, tmp_path / "run", cfg, CentreBox(), CLASSES, mgp=False)
     assert res.used == 40
     det = [json.loads(ln) for ln in (tmp_path / "run" / "detections.jsonl").read_text().splitlines()]
     xs = [b["point_map"][0] for d in det for b in d["boxes"] if "point_map" in b]
@@ -71,5 +70,5 @@ def test_a_session_without_usable_frames_says_what_is_missing(tmp_path: Path) ->
     # Depth comes 2 ms after color: with a 0.5 ms tolerance no pair forms.
     cfg = dataclasses.replace(cfg, session=dataclasses.replace(cfg.session, time_tolerance_ms=0.5))
     with pytest.raises(SyncError, match=r"s\.bag: no usable frame .*'no depth within tolerance': 10"):
-        replay(session, tmp_path / "run", cfg, CentreBox(), CLASSES, mgp=False)  # type: ignore[arg-type]
+        replay(session, tmp_path / "run", cfg, CentreBox(), CLASSES, mgp=False)
     assert not (tmp_path / "run" / "semantic_map.txt").exists()

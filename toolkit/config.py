@@ -167,7 +167,13 @@ class MgpConfig:
         1.0, "a corner counts as tracked when tracking it back lands this close (0 = LK status only)", min=0.0, max=100.0
     )
     score_decay: float = param(1.0, "a propagated box's score is multiplied by this per frame", min=0.0, max=1.0)
-    min_score: float = param(0.0, "a propagated box whose decayed score falls below this is dropped", min=0.0, max=1.0)
+    min_score: float = param(
+        0.7,
+        "a box whose (decayed) score is below this is not propagated: the detector's unsure boxes are its false ones "
+        "more often, and MGP would repeat them in every frame",
+        min=0.0,
+        max=1.0,
+    )
     max_scale_step: float = param(
         1.1, "a box also scales by its corners' spread, by at most this factor per frame (1 = move only)", min=1.0, max=2.0
     )
@@ -274,13 +280,13 @@ class MappingConfig:
         6, "an object is emitted only when its observations come from at least this many frames", min=1, max=100000
     )
     min_viewpoint_spread_m: float = param(
-        0.15,
+        0.0,
         "... and the camera positions of those observations spread at least this much (rms about their mean, metres)",
         min=0.0,
         max=100.0,
     )
     min_detected: int = param(
-        1, "... and at least this many of them are fresh detections (not MGP-propagated)", min=0, max=100000
+        3, "... and at least this many of them are fresh detections (not MGP-propagated)", min=0, max=100000
     )
     association_overlap: float = param(
         0.2, "an observation joins the object instance that owns at least this share of its footprint cells", min=0.0, max=1.0
@@ -294,8 +300,13 @@ class PostprocessConfig:
     closing_kernel_cells: int = param(3, "side of the morphological closing kernel, cells", min=1, max=99, odd=True)
     min_area_cells: int = param(4, "regions smaller than this are dropped", min=1, max=1000000)
     connectivity: int = param(8, "connected-components neighbourhood", choices=(4, 8))
+    position: str = param(
+        "rectangle",
+        "an object's position: the centre of its rectangle, or the mean of its cells weighted by their observations",
+        choices=("rectangle", "evidence"),
+    )
     min_evidence_share: float = param(
-        0.0,
+        0.3,
         "a region's rectangle bounds only its cells observed at least this share as often as its most observed cell (0 = all)",
         min=0.0,
         max=1.0,

@@ -62,8 +62,8 @@ class MapObject:
 
     @property
     def centre_m(self) -> tuple[float, float]:
-        """The object's position in the map, metres: the mean of the cells that detections of it
-        landed in, weighted by how many did (the rectangle's centre when there is no such count)."""
+        """The object's position in the map, metres: the rectangle's centre, or with
+        ``postprocess.position: evidence`` the mean of its cells weighted by their observations."""
         if self.position is not None:
             return self.position
         x0, y0, x1, y1 = self.world_rect
@@ -229,7 +229,7 @@ def extract_objects(
                 float(corners[:, 1].max()),
             )
             position = None
-            if hits is not None and ev + evp > 0:
+            if cfg.position == "evidence" and hits is not None and ev + evp > 0:
                 rows, cols = np.nonzero(region)
                 wts = hits[c][rows, cols].astype(np.float64)
                 if hits_propagated is not None:
