@@ -229,3 +229,22 @@ def test_a_frame_without_pose_is_refused() -> None:
     frame, dets = _frame(0, (1.0, 1.0, 0.0), _grid())
     with pytest.raises(UsageError, match=r"frame 0 .*needs a pose and an occupancy grid"):
         MapBuilder(CLASSES).observe(dataclasses.replace(frame, T_map_cam=None), dets)
+
+
+def test_regions_holding_one_instance_become_one_object() -> None:
+    from toolkit.mapping import _without_fragments
+    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
+
+    def obj(i: int, label: str, cells: int, instances: tuple[int, ...]) -> MapObject:
+        return MapObject(i, label, 0, 0, 1, 1, (0.0, 0.0, 0.1, 0.1), 0.9, cells, 1, 0, None, ObjectSupport(9, 3, 0.0, instances))
+
+    smap = SemanticMap(
+        (obj(1, "sofa", 40, (0,)), obj(2, "sofa", 800, (0, 2)), obj(3, "chair", 30, (0,)), obj(4, "sofa", 50, (5,))),
+        0.05,
+        (0.0, 0.0, 0.0),
+        10,
+        10,
+    )
+    out = _without_fragments(smap)
+    # The small sofa piece of instance 0 goes; the chair (another class) and the other sofa stay.
+    assert [(o.id, o.label, o.cells) for o in out.objects] == [(1, "sofa", 800), (2, "chair", 30), (3, "sofa", 50)]

@@ -22,7 +22,8 @@
    counts the frames that observed it, the fresh (not propagated) detections among them and where
    the camera stood. At :meth:`MapBuilder.finish`, a region of labelled cells becomes a map object
    only when its instances were seen in ``mapping.min_frames`` frames from camera positions spread by
-   ``mapping.min_viewpoint_spread_m``: a detection seen from one place only does not become an object.
+   ``mapping.min_viewpoint_spread_m`` (off by default), with ``mapping.min_detected`` fresh
+   detections; of the regions of one class that hold the same instance only the largest stays.
 
 Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
 yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
@@ -31,6 +32,7 @@ so a resumed replay ends with the identical map.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -45,7 +47,7 @@ from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, sector_cells, seen_in_depth, visible_cells
 from toolkit.localise import box_points, footprint_cells, localise, segment_object, to_cell, to_map
 from toolkit.records import Detections, Frame, OccupancyGrid
-from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
+from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap, extract_objects
 
 __all__ = ["FrameObservations", "MapBuilder", "Observation", "object_depths"]
 
@@ -145,6 +147,21 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
 
 def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
     return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
+
+
+def _without_fragments(smap: SemanticMap) -> SemanticMap:
+    """One object per instance: where regions of one class hold the same object instance (pieces of
+    one object's evidence that the closing did not join, such as a shadow cast past its end), only
+    the largest stays. Ids are renumbered in order."""
+    kept: list[MapObject] = []
+    for o in sorted(smap.objects, key=lambda o: -o.cells):
+        mine = set(o.support.instances) if o.support is not None else set()
+        if any(k.label == o.label and k.support is not None and mine & set(k.support.instances) for k in kept):
+            continue
+        kept.append(o)
+    kept.sort(key=lambda o: o.id)
+    objects = tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept))
+    return dataclasses.replace(smap, objects=objects)
 
 
 class MapBuilder:
@@ -374,9 +391,10 @@ class MapBuilder:
         f = self.fusion
         if f.grid is None:
             raise UsageError("MapBuilder.finish: no frame was observed")
-        return extract_objects(
+        smap = extract_objects(
             f.labelled(), f.probabilities(), f.grid, self.classes, self.cfg.postprocess, f.hits, f.hits_propagated, self._emit
         )
+        return _without_fragments(smap)
 
     @property
     def instances(self) -> int:
