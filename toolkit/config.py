@@ -288,6 +288,9 @@ class MappingConfig:
     min_detected: int = param(
         3, "... and at least this many of them are fresh detections (not MGP-propagated)", min=0, max=100000
     )
+    one_object_per_instance: bool = param(
+        True, "of the regions of one class that hold the same object instance only the largest becomes an object"
+    )
     association_overlap: float = param(
         0.2, "an observation joins the object instance that owns at least this share of its footprint cells", min=0.0, max=1.0
     )

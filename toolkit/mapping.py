@@ -394,7 +394,7 @@ class MapBuilder:
         smap = extract_objects(
             f.labelled(), f.probabilities(), f.grid, self.classes, self.cfg.postprocess, f.hits, f.hits_propagated, self._emit
         )
-        return _without_fragments(smap)
+        return _without_fragments(smap) if self.cfg.mapping.one_object_per_instance else smap
 
     @property
     def instances(self) -> int:
