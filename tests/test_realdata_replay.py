@@ -214,7 +214,9 @@ def replays(realdata: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[st
     cfg = PipelineConfig()
     detector = Detector.from_config(cfg.detector)
     default = replay(bag, tmp / "run_default", cfg, detector, truth=None)
-    relaxed_cfg = dataclasses.replace(cfg, mapping=dataclasses.replace(cfg.mapping, min_frames=1, min_viewpoint_spread_m=0.0))
+    relaxed_cfg = dataclasses.replace(
+        cfg, mapping=dataclasses.replace(cfg.mapping, min_frames=1, min_viewpoint_spread_m=0.0, min_detected=1)
+    )
     relaxed = replay(bag, tmp / "run_relaxed", relaxed_cfg, detector, truth=None)
     out = {"grid": grid, "info": info, "default": default, "relaxed": relaxed, "classes": tuple(detector.classes)}
     print(json.dumps({"session": info, "default": _summary(default), "relaxed": _summary(relaxed)}, indent=1, default=str))
@@ -275,13 +277,17 @@ def test_replay_of_the_real_frames(replays: dict[str, Any], run: str) -> None:
 
 def test_relaxed_emission_changes_only_which_objects_are_emitted(replays: dict[str, Any]) -> None:
     default, relaxed = replays["default"], replays["relaxed"]
-    # min_frames and min_viewpoint_spread_m gate only the emission of objects: every box fares the same.
+    # min_frames, min_viewpoint_spread_m and min_detected gate only the emission of objects: every box
+    # fares the same.
     a = [json.loads(line)["boxes"] for line in (default.out / "detections.jsonl").read_text().splitlines()]
     b = [json.loads(line)["boxes"] for line in (relaxed.out / "detections.jsonl").read_text().splitlines()]
     assert a == b
     # ... and the relaxed map keeps every object of the default one.
     rects = {(o.label, o.x, o.y, o.w, o.h) for o in relaxed.semantic_map.objects}
     assert {(o.label, o.x, o.y, o.w, o.h) for o in default.semantic_map.objects} <= rects
+    # The placed boxes of the five frames (each its own instance, seen once) become objects only here.
+    placed = {b["instance"] for boxes in a for b in boxes if "instance" in b}
+    assert placed and len(relaxed.semantic_map.objects) >= 1
     for o in relaxed.semantic_map.objects:
         assert o.support is not None
         assert o.support.frames >= 1
