@@ -239,12 +239,24 @@ def test_regions_holding_one_instance_become_one_object() -> None:
         return MapObject(i, label, 0, 0, 1, 1, (0.0, 0.0, 0.1, 0.1), 0.9, cells, 1, 0, None, ObjectSupport(9, 3, 0.0, instances))
 
     smap = SemanticMap(
-        (obj(1, "sofa", 40, (0,)), obj(2, "sofa", 800, (0, 2)), obj(3, "chair", 30, (0,)), obj(4, "sofa", 50, (5,))),
+        (
+            obj(1, "sofa", 40, (0,)),
+            obj(2, "sofa", 800, (0, 2)),
+            obj(3, "chair", 30, (0,)),
+            obj(4, "sofa", 50, (5,)),
+            obj(5, "sofa", 700, (2,)),
+        ),
         0.05,
         (0.0, 0.0, 0.0),
         10,
         10,
     )
-    out = _without_fragments(smap)
-    # The small sofa piece of instance 0 goes; the chair (another class) and the other sofa stay.
-    assert [(o.id, o.label, o.cells) for o in out.objects] == [(1, "sofa", 800), (2, "chair", 30), (3, "sofa", 50)]
+    out = _without_fragments(smap, 0.3)
+    # The small sofa piece of instance 0 goes; the chair (another class), the sofa of another
+    # instance and the sofa of similar size sharing instance 2 (two sofas side by side) stay.
+    assert [(o.id, o.label, o.cells) for o in out.objects] == [
+        (1, "sofa", 800),
+        (2, "chair", 30),
+        (3, "sofa", 50),
+        (4, "sofa", 700),
+    ]

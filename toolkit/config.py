@@ -289,7 +289,13 @@ class MappingConfig:
         3, "... and at least this many of them are fresh detections (not MGP-propagated)", min=0, max=100000
     )
     one_object_per_instance: bool = param(
-        True, "of the regions of one class that hold the same object instance only the largest becomes an object"
+        True, "a region that holds an instance of a larger region of its class, with few cells, is a fragment of it and goes"
+    )
+    fragment_share: float = param(
+        0.3,
+        "... few cells: less than this share of the larger region's (similar sizes are two objects side by side)",
+        min=0.0,
+        max=1.0,
     )
     association_overlap: float = param(
         0.2, "an observation joins the object instance that owns at least this share of its footprint cells", min=0.0, max=1.0

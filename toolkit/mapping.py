@@ -23,7 +23,8 @@
    the camera stood. At :meth:`MapBuilder.finish`, a region of labelled cells becomes a map object
    only when its instances were seen in ``mapping.min_frames`` frames from camera positions spread by
    ``mapping.min_viewpoint_spread_m`` (off by default), with ``mapping.min_detected`` fresh
-   detections; of the regions of one class that hold the same instance only the largest stays.
+   detections; a region much smaller than another of its class holding the same instance is a
+   fragment of that object and goes.
 
 Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
 yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
@@ -149,14 +150,19 @@ def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
     return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
 
 
-def _without_fragments(smap: SemanticMap) -> SemanticMap:
-    """One object per instance: where regions of one class hold the same object instance (pieces of
-    one object's evidence that the closing did not join, such as a shadow cast past its end), only
-    the largest stays. Ids are renumbered in order."""
+def _without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
+    """One object per instance: where regions of one class hold the same object instance and one of
+    them has fewer than ``share`` of the cells of a larger one, it is a piece of that object's
+    evidence that the closing did not join (a shadow cast past its end) and goes. Regions of similar
+    size stay: association can join two objects that stand side by side into one instance. Ids are
+    renumbered in order."""
     kept: list[MapObject] = []
     for o in sorted(smap.objects, key=lambda o: -o.cells):
         mine = set(o.support.instances) if o.support is not None else set()
-        if any(k.label == o.label and k.support is not None and mine & set(k.support.instances) for k in kept):
+        if any(
+            k.label == o.label and k.support is not None and mine & set(k.support.instances) and o.cells < share * k.cells
+            for k in kept
+        ):
             continue
         kept.append(o)
     kept.sort(key=lambda o: o.id)
@@ -394,7 +400,8 @@ class MapBuilder:
         smap = extract_objects(
             f.labelled(), f.probabilities(), f.grid, self.classes, self.cfg.postprocess, f.hits, f.hits_propagated, self._emit
         )
-        return _without_fragments(smap) if self.cfg.mapping.one_object_per_instance else smap
+        m = self.cfg.mapping
+        return _without_fragments(smap, m.fragment_share) if m.one_object_per_instance else smap
 
     @property
     def instances(self) -> int:
