@@ -280,7 +280,7 @@ def bench_replay_cmd(
 
     \b
     Example:
-      semmap bench replay demo_out/sim_apartment_240.bag --out bench_replay.json
+      semmap bench replay demo_out/sim_apartment_tour_1000.bag --limit 300 --out bench_replay.json
     """
     from replay.bench import DEFAULT_CASES, bench_replay, parse_case
     from toolkit.cli.core import write_json_or_echo
