@@ -225,20 +225,24 @@ class MapBuilder:
             elif _raw_fraction(frame.depth_m, b) < lc.min_raw_fraction:
                 skipped = "depth mostly invented by the repair"
             placed = None if skipped else self._place(frame, depth, b, k, xy)
+
+            def shield(reach: float, k: int = k, b: NDArray[np.float32] = b) -> None:
+                """No miss of the box's class in its viewing sector up to ``reach`` metres."""
+                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), reach)))
+
             if placed is None:
-                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), fc.max_range_m)))
+                shield(fc.max_range_m)
                 obs.append(Observation(k, float(sc), bool(pr), box, skipped=skipped or "too few depth points or beyond range"))
                 continue
             p_cam, p_map, surface, behind = placed
             cells = np.concatenate([surface, behind])
             cell = to_cell(p_map, grid)
             if cells.size == 0:
-                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), fc.max_range_m)))
+                shield(fc.max_range_m)
                 obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, skipped="outside the grid"))
                 continue
             if not mc.extent:
-                reach = min(fc.max_range_m, math.hypot(p_cam[0], p_cam[2]) + fc.box_margin_m)
-                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), reach)))
+                shield(min(fc.max_range_m, math.hypot(p_cam[0], p_cam[2]) + fc.box_margin_m))
             hits.append((k, surface, bool(pr), 1.0))
             if behind.size:
                 hits.append((k, behind, bool(pr), mc.behind_weight))
