@@ -44,6 +44,7 @@ __all__ = [
     "grid_from_state",
     "grid_state",
     "move_layers",
+    "same_geometry",
     "sector_cells",
     "seen_in_depth",
     "visible_cells",
@@ -207,6 +208,11 @@ def move_layers(layers: np.ndarray, old: OccupancyGrid, new: OccupancyGrid, fill
     return out
 
 
+def same_geometry(a: OccupancyGrid, b: OccupancyGrid) -> bool:
+    """Whether two grids share origin, resolution and size, so per-cell layers need no moving."""
+    return (a.origin_xy_yaw, a.resolution_m, a.data.shape) == (b.origin_xy_yaw, b.resolution_m, b.data.shape)
+
+
 def grid_state(grid: OccupancyGrid, prefix: str = "grid") -> dict[str, Any]:
     """An occupancy grid as arrays (for ``np.savez``); :func:`grid_from_state` reads them back."""
     return {
@@ -294,7 +300,7 @@ class SemanticFusion:
             self._lo = np.full(shape, self.l0, np.float32)
             self._hits = np.zeros(shape, np.int32)
             self._hits_p = np.zeros(shape, np.int32)
-        elif (old.origin_xy_yaw, old.resolution_m, old.data.shape) != (grid.origin_xy_yaw, grid.resolution_m, grid.data.shape):
+        elif not same_geometry(old, grid):
 
             def move(a: np.ndarray, fill: float) -> np.ndarray:
                 return np.ascontiguousarray(np.moveaxis(self._moved(np.moveaxis(a, -1, 0), old, grid, fill), 0, -1))

@@ -191,14 +191,13 @@ def footprint_cells(
             n = evecs[:, 0] if float(np.dot(evecs[:, 0], view)) >= 0 else -evecs[:, 0]
     r = (xy - centre) @ n  # (N,) metres along the normal
     r_end = float(np.percentile(r, 5)) + depth_m
-    u = np.broadcast_to(n, xy.shape)
     step = 0.5 * grid.resolution_m
     n_steps = int(np.ceil(max(0.0, r_end - float(r.min())) / step)) + 1
     t = np.arange(n_steps) * step  # (S,) metres beyond each point
     reach = np.maximum(r_end - r, 0.0)[:, None]  # (N, 1)
-    pts = xy[:, None, :] + u[:, None, :] * t[None, :, None]  # (N, S, 2)
+    pts = xy[:, None, :] + n[None, None, :] * t[None, :, None]  # (N, S, 2)
     cr = grid.world_to_cell(pts.reshape(-1, 2)).reshape(len(r), n_steps, 2)
-    inside = (cr[..., 0] >= 0) & (cr[..., 0] < grid.width) & (cr[..., 1] >= 0) & (cr[..., 1] < grid.height)
+    inside = grid.contains(cr.reshape(-1, 2)).reshape(len(r), n_steps)
     occ = np.zeros(inside.shape, bool)
     occ[inside] = grid.data[cr[..., 1][inside], cr[..., 0][inside]] >= occupied
     # A ray may start in occupied cells (the object's face); once it has left them, the next

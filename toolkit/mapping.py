@@ -45,7 +45,7 @@ from numpy.typing import NDArray
 
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
-from toolkit.fusion import SemanticFusion, move_layers, sector_cells, seen_in_depth, visible_cells
+from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
 from toolkit.localise import box_points, footprint_cells, localise, segment_object, to_cell, to_map
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap, extract_objects
@@ -303,7 +303,7 @@ class MapBuilder:
         self.fusion.set_grid(grid)
         if old is None:
             self._owner = np.zeros((len(self.classes), grid.height, grid.width), np.int32)
-        else:
+        elif not same_geometry(old, grid):
             self._owner = move_layers(self._owner, old, grid, 0, reduce="max")
 
     # ------------------------------------------------------------------------------------------ instances
