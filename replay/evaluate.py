@@ -25,10 +25,9 @@ from typing import Any
 import numpy as np
 
 from toolkit.errors import UsageError
-from toolkit.geometry import iou_matrix
 from toolkit.records import Detections
 from toolkit.semantic_map import MapObject, SemanticMap
-from toolkit.sim.oracle import detectable, in_frame_truth
+from toolkit.sim.oracle import detectable, match_frame
 
 __all__ = ["evaluate_map", "evaluate_run", "footprint_polygon", "frame_eval_from", "polygon_iou"]
 
@@ -224,26 +223,8 @@ def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> di
             fr = by.get(fe["stamp_ns"])
             if fr is None:
                 continue
-            # Objects less than 30 % in view (cut by the image edge or hidden) are like VOC's
-            # "difficult": a box lying mostly on one (COCO's ignore rule) is neither right nor wrong.
-            gt = [o for o in fr["objects"] if in_frame_truth(o)]
-            hard = [o for o in fr["objects"] if not in_frame_truth(o)]
-            gb = np.array([o["box"] for o in gt], np.float64).reshape(-1, 4)
-            gl = np.array([classes.index(o["label"]) for o in gt], int)
-            hb = np.array([o["box"] for o in hard], np.float64).reshape(-1, 4)
-            hl = np.array([classes.index(o["label"]) for o in hard], int)
-            d: Detections = fe[key]
-            ious = iou_matrix(d.boxes_xyxy.astype(np.float64), gb)
-            hious = iou_matrix(d.boxes_xyxy.astype(np.float64), hb, over_a=True)
-            used = np.zeros(len(gb), bool)
-            for k in np.argsort(-d.scores, kind="stable"):
-                cand = np.where((gl == d.labels[k]) & ~used, ious[k], 0.0) if len(gb) else np.zeros(0)
-                if cand.size and cand.max() >= 0.5:
-                    used[int(np.argmax(cand))] = True
-                    tp += 1
-                elif not (len(hb) and np.any((hl == d.labels[k]) & (hious[k] >= 0.5))):
-                    fp += 1
-            fn += int((~used).sum())
+            m = match_frame(fr, fe[key], classes)
+            tp, fp, fn = tp + len(m.tp), fp + len(m.fp), fn + len(m.missed)
         out["without_mgp" if key == "fresh" else "with_mgp"] = {
             "recall": tp / (tp + fn) if tp + fn else 0.0,
             "precision": tp / (tp + fp) if tp + fp else 0.0,

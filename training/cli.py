@@ -11,7 +11,13 @@ from toolkit.cli.main import CONTEXT
 
 
 @click.command("train", context_settings=CONTEXT)
-@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder.")
+@click.option(
+    "--data",
+    required=True,
+    multiple=True,
+    type=click.Path(exists=True, file_okay=False),
+    help="COCO or VOC dataset folder; repeat to train on several (val: those with a val split).",
+)
 @click.option("--out", default="runs/train/light_l", show_default=True, type=click.Path(file_okay=False), help="Run folder.")
 @click.option("--base-net", type=click.Choice(["light_l", "vgg16"]), default="light_l", show_default=True)
 @click.option("--epochs", default=120, show_default=True, type=click.IntRange(min=1))
@@ -28,9 +34,15 @@ from toolkit.cli.main import CONTEXT
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="Data-loading processes.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--limit", default=None, type=click.IntRange(min=1), help="Use only the first N training images (smoke runs).")
+@click.option(
+    "--init-weights",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Start from this checkpoint's weights (fine-tuning; same classes and base net).",
+)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 def train(
-    data: str,
+    data: tuple[str, ...],
     out: str,
     base_net: str,
     epochs: int,
@@ -41,6 +53,7 @@ def train(
     workers: int,
     seed: int,
     limit: int | None,
+    init_weights: str | None,
     resume: bool,
 ) -> None:
     """Train the SSD detector (Light_L base, or the VGG16 baseline) on a COCO or VOC dataset.
@@ -53,12 +66,13 @@ def train(
       semmap train --data data/sim --epochs 120 --out runs/train/sim
       semmap train --data data/sim --out runs/train/sim --resume
       semmap train --data data/sim --base-net vgg16 --epochs 30 --out runs/train/vgg
+      semmap train --data data/sim --data data/hard --init-weights best.pt --epochs 6 --out runs/train/hard
     """
     from training.train import TrainSpec
     from training.train import train as run
 
     spec = TrainSpec(
-        data=data, out=out, base_net=base_net, epochs=epochs, batch=batch, lr=lr, warmup_iters=warmup_iters,
+        data=data[0] if len(data) == 1 else data, out=out, init_weights=init_weights, base_net=base_net, epochs=epochs, batch=batch, lr=lr, warmup_iters=warmup_iters,
         device=device, workers=workers, seed=seed, limit=limit,
     )  # fmt: skip
     summary = run(spec, resume=resume, progress=lambda m: click.echo(m, err=True), command=" ".join(["semmap", *sys.argv[1:]]))
@@ -169,3 +183,91 @@ def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
     target = Path(out) if out else Path(weights).with_suffix(".onnx")
     export_onnx(weights, target, opset)
     click.echo(f"wrote {target} ({target.stat().st_size / 1e6:.1f} MB, {fmt}, opset {opset})")
+
+
+@click.command("mine", context_settings=CONTEXT)
+@click.argument("sessions", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write the hard frames into.")
+@click.option(
+    "--weights", default=None, type=click.Path(exists=True, dir_okay=False), help="Checkpoint (default: the bundled model)."
+)
+@click.option(
+    "--config",
+    "config_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Pipeline config (session topics).",
+)
+@click.option("--score", default=0.5, show_default=True, type=click.FloatRange(0, 1), help="Boxes at least this confident count.")
+@click.option(
+    "--kinds", type=click.Choice(["both", "fp", "miss"]), default="both", show_default=True, help="Errors that make a frame hard."
+)
+@click.option("--min-gap", default=5, show_default=True, type=click.IntRange(min=1), help="Frames between two kept frames.")
+@click.option("--max-per-session", default=100, show_default=True, type=click.IntRange(min=1), help="Frames kept per session.")
+@click.option("--every", default=1, show_default=True, type=click.IntRange(min=1), help="Look at every N-th frame.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--runtime", type=click.Choice(["torch", "onnxruntime"]), default="torch", show_default=True)
+@click.option("--force", is_flag=True, help="Replace OUT if it holds something else.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def mine(
+    sessions: tuple[str, ...],
+    out: str,
+    weights: str | None,
+    config_path: str | None,
+    score: float,
+    kinds: str,
+    min_gap: int,
+    max_per_session: int,
+    every: int,
+    device: str,
+    runtime: str,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Mine hard examples from simulated sessions: the frames where the detector is wrong, with their true boxes.
+
+    Every frame of each SESSION (with its SESSION.truth.json) goes through the detector; frames
+    with false positives or missed objects are written to OUT as a dataset (VOC and COCO, one train
+    split, every true object annotated), at least --min-gap frames apart. Fine-tune on it together
+    with the original images. An interrupted run resumes.
+
+    \b
+    Examples:
+      semmap mine sim/r1.bag sim/r2.bag --out data/hard
+      semmap train --data data/sim --data data/hard --init-weights toolkit/data/light_l_sim.pt \\
+          --epochs 6 --lr 0.001 --out runs/train/hard
+    """
+    import hashlib
+    import json
+    import sys
+
+    from tqdm import tqdm
+
+    from toolkit.config import load_config
+    from toolkit.detector import BUNDLED_WEIGHTS, Detector
+    from training.mine import MineSpec, mine_sessions
+
+    cfg = load_config(config_path)
+    wpath = weights or str(BUNDLED_WEIGHTS)
+    det = Detector(wpath, device, score, runtime, cfg.detector.nms_iou, cfg.detector.max_detections)
+    wid = hashlib.sha256(open(wpath, "rb").read()).hexdigest()[:16]  # noqa: SIM115
+    spec = MineSpec(score=score, kinds=kinds, min_gap=min_gap, max_per_session=max_per_session, every=every)
+    bar = tqdm(desc="mine", unit="frame", dynamic_ncols=True, leave=False, mininterval=0.1 if sys.stderr.isatty() else 10.0)
+    try:
+        res = mine_sessions(
+            list(sessions), out, det, spec, config=cfg, weights_id=wid, overwrite=force,
+            progress=lambda m: tqdm.write(m, file=sys.stderr), tick=lambda: bar.update(1),
+            command=" ".join(["semmap", *sys.argv[1:]]),
+        )  # fmt: skip
+    finally:
+        bar.close()
+    d = res.as_dict()
+    if as_json:
+        click.echo(json.dumps(d, indent=2))
+        return
+    t = d["totals"]
+    click.echo(
+        f"{t['hard_frames']} of {t['frames']} frames wrong in {len(d['sessions'])} sessions; kept {d['images']} images "
+        f"({d['objects']} boxes) in {out}: {t['fp_background']} background and {t['fp_class']} confusion false positives, "
+        f"{t['missed']} misses"
+    )

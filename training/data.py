@@ -26,7 +26,7 @@ from torchvision.transforms import v2
 
 from toolkit.errors import UsageError
 
-__all__ = ["DetectionDataset", "Sample", "collate", "eval_transform", "load_split", "ssd_train_transform"]
+__all__ = ["DetectionDataset", "Sample", "collate", "eval_transform", "has_split", "load_split", "ssd_train_transform"]
 
 
 @dataclass(frozen=True)
@@ -137,6 +137,15 @@ def _load_voc(root: Path, split: str) -> tuple[list[str], list[Sample], list[Pat
         for _, fn, objs, w, h in parsed
     ]
     return classes, samples, files
+
+
+def has_split(root: str | Path, split: str) -> bool:
+    """Whether ``root`` has annotations for ``split`` (COCO json or a non-empty VOC image set)."""
+    r = Path(root)
+    if _coco_json(r, split) is not None:
+        return True
+    ids = r / "ImageSets" / "Main" / f"{split}.txt"
+    return (r / "Annotations").is_dir() and ids.exists() and bool(ids.read_text().split())
 
 
 def load_split(root: str | Path, split: str) -> tuple[list[str], list[Sample], str]:

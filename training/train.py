@@ -13,6 +13,7 @@ and leaves the last good checkpoint in place. Seeds are fixed.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import random
@@ -28,7 +29,7 @@ import torch
 from toolkit.detector import IMAGE_MEAN, IMAGE_STD, build_model, load_checkpoint, save_checkpoint
 from toolkit.errors import SemmapError, UsageError
 from toolkit.files import atomic_write_text
-from training.data import DetectionDataset, collate, eval_transform, load_split, ssd_train_transform
+from training.data import DetectionDataset, collate, eval_transform, has_split, load_split, ssd_train_transform
 from training.evaluate import DetectionSet, coco_map, pr_curve, voc_ap
 
 __all__ = ["TrainSpec", "evaluate_model", "predict_split", "train"]
@@ -42,7 +43,7 @@ class NonFiniteLossError(SemmapError):
 class TrainSpec:
     """A training run."""
 
-    data: str
+    data: str | tuple[str, ...]
     out: str
     base_net: str = "light_l"
     epochs: int = 120
@@ -58,6 +59,12 @@ class TrainSpec:
     val_split: str = "val"
     train_split: str = "train"
     limit: int | None = None
+    init_weights: str | None = None
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        """The dataset folders (``data`` is one folder or several)."""
+        return (self.data,) if isinstance(self.data, str) else tuple(self.data)
 
 
 def _device(name: str) -> torch.device:
@@ -110,6 +117,51 @@ def evaluate_model(ds: DetectionSet, classes: list[str]) -> dict[str, Any]:
     }
 
 
+def _load_data(spec: TrainSpec) -> tuple[list[str], list[Any], str, list[Any], str]:
+    """Train samples of every dataset and val samples of those that have a val split (at least one
+    must), with their combined fingerprints; every dataset must list the same classes."""
+    classes: list[str] | None = None
+    train_samples: list[Any] = []
+    val_samples: list[Any] = []
+    fps_train, fps_val = [], []
+    for d in spec.datasets:
+        c, samples, fp = load_split(d, spec.train_split)
+        if classes is None:
+            classes = c
+        elif c != classes:
+            raise UsageError(f"{d}: classes {c} differ from {classes} of {spec.datasets[0]}")
+        train_samples += samples
+        fps_train.append(fp)
+        if has_split(d, spec.val_split):
+            vc, vs, vfp = load_split(d, spec.val_split)
+            if vc != classes:
+                raise UsageError(f"{d}: the {spec.val_split} split's classes {vc} differ from {classes}")
+            val_samples += vs
+            fps_val.append(vfp)
+    if not val_samples:
+        raise UsageError(f"{', '.join(spec.datasets)}: no {spec.val_split} split to validate on")
+    assert classes is not None
+    return classes, train_samples, "+".join(fps_train), val_samples, "+".join(fps_val)
+
+
+def _init_from(model: Any, spec: TrainSpec, classes: list[str]) -> dict[str, Any]:
+    """Start ``model`` from the weights of ``spec.init_weights`` (fine-tuning); returns what the
+    checkpoint's metadata records about it."""
+    assert spec.init_weights is not None
+    src, src_meta, _ = load_checkpoint(spec.init_weights)
+    p = spec.init_weights
+    if list(src_meta["classes"]) != list(classes):
+        raise UsageError(f"{p}: --init-weights classes {list(src_meta['classes'])} differ from the dataset's {classes}")
+    if src_meta["base_net"] != spec.base_net or int(src_meta["input_size"]) != spec.size:
+        raise UsageError(
+            f"{p}: --init-weights is a {src_meta['base_net']} model at {src_meta['input_size']} px, "
+            f"not {spec.base_net} at {spec.size}"
+        )
+    model.load_state_dict(src.state_dict())
+    digest = hashlib.sha256(Path(p).read_bytes()).hexdigest()[:16]
+    return {"path": str(p), "sha256_16": digest, "epoch": src_meta.get("epoch"), "dataset": src_meta.get("dataset")}
+
+
 def _lr_at(it: int, epoch: int, spec: TrainSpec) -> float:
     lr = spec.lr
     if epoch >= math.ceil(spec.epochs * 5 / 6):
@@ -139,10 +191,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     _seed(spec.seed)
     dev = _device(spec.device)
-    classes, train_samples, fp_train = load_split(spec.data, spec.train_split)
-    v_classes, val_samples, fp_val = load_split(spec.data, spec.val_split)
-    if v_classes != classes:
-        raise UsageError(f"{spec.data}: the {spec.val_split} split's classes {v_classes} differ from {classes}")
+    classes, train_samples, fp_train, val_samples, fp_val = _load_data(spec)
     if spec.limit:
         train_samples, val_samples = train_samples[: spec.limit], val_samples[: max(1, spec.limit // 4)]
     model = build_model(len(classes), spec.base_net, spec.size).to(dev).to(memory_format=torch.channels_last)
@@ -155,9 +204,11 @@ def train(
         "std": IMAGE_STD,
         "base_net": spec.base_net,
         "command": command,
-        "dataset": {"path": str(spec.data), "train": fp_train, "val": fp_val},
+        "dataset": {"path": str(spec.data) if isinstance(spec.data, str) else list(spec.data), "train": fp_train, "val": fp_val},
         "spec": asdict(spec),
     }
+    if spec.init_weights and not (resume and last.exists()):
+        meta["init_weights"] = _init_from(model, spec, classes)
     if resume and last.exists():
         model, _, payload = load_checkpoint(last, dev)
         model = model.to(dev).to(memory_format=torch.channels_last)

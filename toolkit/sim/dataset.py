@@ -38,7 +38,7 @@ from toolkit.sim.session import OPTICAL, KinectRig
 from toolkit.sim.truth import visible_objects
 from toolkit.sim.world import CLASSES, make_world
 
-__all__ = ["DatasetResult", "DatasetSpec", "simulate_dataset"]
+__all__ = ["DatasetResult", "DatasetSpec", "box_flags", "simulate_dataset", "voc_xml", "write_index"]
 
 SPLITS = ("train", "val", "test")
 
@@ -143,7 +143,8 @@ def _viewpoint(rng: np.random.Generator, world: Any, clear: np.ndarray, origin: 
     return None
 
 
-def _voc_xml(name: str, size: tuple[int, int], anns: list[dict[str, Any]]) -> str:
+def voc_xml(name: str, size: tuple[int, int], anns: list[dict[str, Any]], database: str = "semmap simulate dataset") -> str:
+    """One image's Pascal VOC annotation (boxes are pixel-edge XYXY in ``anns``; VOC writes 1-based)."""
     w, h = size
     objs = []
     for a in anns:
@@ -158,11 +159,25 @@ def _voc_xml(name: str, size: tuple[int, int], anns: list[dict[str, Any]]) -> st
         )
     return (
         "<annotation>\n  <folder>JPEGImages</folder>\n"
-        f"  <filename>{name}.jpg</filename>\n  <source><database>semmap simulate dataset</database></source>\n"
+        f"  <filename>{name}.jpg</filename>\n  <source><database>{escape(database)}</database></source>\n"
         f"  <size><width>{w}</width><height>{h}</height><depth>3</depth></size>\n  <segmented>0</segmented>\n"
         + "".join(objs)
         + "</annotation>\n"
     )
+
+
+def box_flags(
+    box: Any, amodal_box: Any, visible_fraction: float, size: tuple[int, int], difficult_fraction: float = 0.3
+) -> tuple[bool, bool, bool]:
+    """``(keep, truncated, difficult)`` of one visible object's box: boxes under 4 pixels a side are
+    not kept; ``truncated`` when the whole object would cross the image edge; ``difficult`` when less
+    than ``difficult_fraction`` of it is visible or a side is under 12 pixels."""
+    w, h = size
+    x0, y0, x1, y1 = box
+    ax0, ay0, ax1, ay1 = amodal_box
+    truncated = ax0 <= 0.5 or ay0 <= 0.5 or ax1 >= w - 0.5 or ay1 >= h - 0.5
+    difficult = visible_fraction < difficult_fraction or min(x1 - x0, y1 - y0) < 12
+    return bool(x1 - x0 >= 4 and y1 - y0 >= 4), bool(truncated), bool(difficult)
 
 
 def simulate_dataset(
@@ -224,18 +239,16 @@ def simulate_dataset(
                 rgb, view = renderer.render_color(cam, T, rng)
                 anns = []
                 for o in visible_objects(renderer, view, cam, T, min_pixels=spec.min_pixels):
-                    x0, y0, x1, y1 = o.box
-                    if x1 - x0 < 4 or y1 - y0 < 4:
-                        continue
-                    ax0, ay0, ax1, ay1 = o.amodal_box
-                    truncated = ax0 <= 0.5 or ay0 <= 0.5 or ax1 >= cam.width - 0.5 or ay1 >= cam.height - 0.5
-                    difficult = o.visible_fraction < spec.difficult_fraction or min(x1 - x0, y1 - y0) < 12
-                    anns.append({**o.as_dict(), "truncated": bool(truncated), "difficult": bool(difficult)})
+                    keep, truncated, difficult = box_flags(
+                        o.box, o.amodal_box, o.visible_fraction, (cam.width, cam.height), spec.difficult_fraction
+                    )
+                    if keep:
+                        anns.append({**o.as_dict(), "truncated": truncated, "difficult": difficult})
                 ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, spec.jpeg_quality])
                 if not ok:
                     raise UsageError(f"cannot encode image {nm}")
                 atomic_write_bytes(root / "JPEGImages" / f"{nm}.jpg", buf.tobytes())
-                atomic_write_text(root / "Annotations" / f"{nm}.xml", _voc_xml(nm, spec.size, anns))
+                atomic_write_text(root / "Annotations" / f"{nm}.xml", voc_xml(nm, spec.size, anns))
                 rec = {
                     "name": nm,
                     "split": split,
@@ -255,16 +268,41 @@ def simulate_dataset(
 def _assemble(
     root: Path, spec: DatasetSpec, records: list[dict[str, Any]], worlds: dict[str, list[str]], resumed: int, command: str | None
 ) -> DatasetResult:
-    w, h = spec.size
-    cat_id = {c: i + 1 for i, c in enumerate(CLASSES)}
+    meta = {
+        "generator": "semmap simulate dataset",
+        "command": command,
+        "semmap": __version__,
+        "classes": list(CLASSES),
+        "spec": asdict(spec),
+    }
+    images, objects = write_index(root, records, CLASSES, spec.size, meta, "semmap simulated robot-view dataset", worlds)
+    return DatasetResult(root, images, objects, worlds, resumed)
+
+
+def write_index(
+    root: Path,
+    records: list[dict[str, Any]],
+    classes: tuple[str, ...] | list[str],
+    size: tuple[int, int],
+    meta: dict[str, Any],
+    description: str,
+    worlds: dict[str, list[str]] | None = None,
+    splits: tuple[str, ...] = SPLITS,
+) -> tuple[dict[str, int], dict[str, int]]:
+    """The index files of a dataset whose images and VOC annotations are written:
+    ``ImageSets/Main/<split>.txt``, ``coco/instances_<split>.json`` for every split in ``splits``
+    (``file_name`` relative to ``JPEGImages``; a record's ``size`` overrides ``size``) and
+    ``dataset.json`` (``meta`` with the splits' counts and the layout). Returns images and objects per split."""
+    cat_id = {c: i + 1 for i, c in enumerate(classes)}
     images: dict[str, int] = {}
     objects: dict[str, int] = {}
-    for split in SPLITS:
+    for split in splits:
         recs = [r for r in records if r["split"] == split]
         atomic_write_text(root / "ImageSets" / "Main" / f"{split}.txt", "".join(r["name"] + "\n" for r in recs))
         coco_images: list[dict[str, Any]] = []
         coco_anns: list[dict[str, Any]] = []
         for img_id, r in enumerate(recs, 1):
+            w, h = r.get("size", size)
             coco_images.append({"id": img_id, "file_name": f"{r['name']}.jpg", "width": w, "height": h, "world": r["world"]})
             for a in r["objects"]:
                 x0, y0, x1, y1 = a["box"]
@@ -281,7 +319,7 @@ def _assemble(
                     }
                 )
         coco = {
-            "info": {"description": f"semmap simulated robot-view dataset ({split})", "version": __version__},
+            "info": {"description": f"{description} ({split})", "version": __version__},
             "images": coco_images,
             "annotations": coco_anns,
             "categories": [{"id": i, "name": c, "supercategory": "furniture"} for c, i in cat_id.items()],
@@ -289,14 +327,13 @@ def _assemble(
         atomic_write_text(root / "coco" / f"instances_{split}.json", json.dumps(coco) + "\n")
         images[split] = len(recs)
         objects[split] = len(coco_anns)
-    meta = {
-        "generator": "semmap simulate dataset",
-        "command": command,
-        "semmap": __version__,
-        "classes": list(CLASSES),
-        "spec": asdict(spec),
-        "splits": {s: {"images": images[s], "objects": objects[s], "worlds": worlds[s]} for s in SPLITS},
+    full = {
+        **meta,
+        "splits": {
+            s: {"images": images[s], "objects": objects[s], **({"worlds": worlds[s]} if worlds is not None else {})}
+            for s in splits
+        },
         "layout": {"voc": ["JPEGImages", "Annotations", "ImageSets/Main"], "coco": "coco/instances_<split>.json"},
     }
-    atomic_write_text(root / "dataset.json", json.dumps(meta, indent=1) + "\n")
-    return DatasetResult(root, images, objects, worlds, resumed)
+    atomic_write_text(root / "dataset.json", json.dumps(full, indent=1) + "\n")
+    return images, objects
