@@ -97,26 +97,36 @@ def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: Occupan
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch, Rectangle
+    from matplotlib.transforms import Affine2D
 
     palette = plt.get_cmap("tab10")
-    ox, oy, _ = grid.origin_xy_yaw
-    extent = (ox, ox + grid.width * grid.resolution_m, oy, oy + grid.height * grid.resolution_m)
+    ox, oy, yaw = grid.origin_xy_yaw
+    res = grid.resolution_m
+    extent = (ox, ox + grid.width * res, oy, oy + grid.height * res)
     shade = np.where(grid.data < 0, 0.7, np.where(grid.data >= 65, 0.0, 1.0))
     lab = fusion.labelled()
     for name, with_rects in (("semantic_map_raw.png", False), ("semantic_map.png", True)):
         fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8))
-        ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest")
+        # Everything is drawn in the grid's own frame (cells as they lie from its origin) and, on a
+        # map whose origin has a yaw, turned about the origin into the map frame.
+        rot = Affine2D().rotate_around(ox, oy, yaw) + ax.transData if yaw else ax.transData
+        ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest", transform=rot)
         if with_rects:
             for o in smap.objects:
                 c = palette(classes.index(o.label) % 10)
-                x0, y0, x1, y1 = o.world_rect
-                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fc=(*c[:3], 0.45), ec=c, lw=2))
-                ax.text(x0, y1, str(o.id), fontsize=7, color="black", va="bottom")
+                x0, y0 = ox + o.x * res, oy + o.y * res
+                ax.add_patch(Rectangle((x0, y0), o.w * res, o.h * res, fc=(*c[:3], 0.45), ec=c, lw=2, transform=rot))
+                ax.text(x0, y0 + o.h * res, str(o.id), fontsize=7, color="black", va="bottom", transform=rot)
         else:
             rgba = np.zeros((*grid.data.shape, 4))
             for k in range(len(classes)):
                 rgba[lab[k]] = (*palette(k % 10)[:3], 1.0)
-            ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest")
+            ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest", transform=rot)
+        if yaw:
+            corners = grid.cell_to_world(np.array([[0, 0], [grid.width, 0], [grid.width, grid.height], [0, grid.height]]) - 0.5)
+            ax.set_xlim(corners[:, 0].min(), corners[:, 0].max())
+            ax.set_ylim(corners[:, 1].min(), corners[:, 1].max())
+            ax.set_aspect("equal")
         ax.legend(
             handles=[Patch(color=palette(k % 10), label=c) for k, c in enumerate(classes)],
             loc="upper left",

@@ -615,16 +615,24 @@ def map_section(ctx: BuildContext) -> Section | None:
         if ev is not None:
             t = ctx.table(
                 f"Map evaluation of {r.name} against the truth",
-                ["class", "true objects seen", "map objects", "matched", "precision", "recall", "F1"],
-                note=f"Rule: {ev.data.get('rule', 'see evaluation.json')}. Classes with neither true nor map objects are left out.",
-            )
+                ["class", "true objects seen", "map objects", "matched", "precision", "recall", "F1", "matched, strict",
+                 "F1, strict", "footprint IoU"],
+                note=f"Rule: {ev.data.get('rule', 'see evaluation.json')}. Strict rule: "
+                f"{ev.data.get('strict', {}).get('rule', 'not in this evaluation.json')}. Footprint IoU: the map rectangle "
+                "against the true footprint, over the pairs the first rule matched. Classes with neither true nor map "
+                "objects are left out.",
+            )  # fmt: skip
             for c, v in ev.get("/per_class").items():
                 if v.get("true_objects") or v.get("map_objects"):
-                    b = pointer("per_class", c)
+                    b, sb = pointer("per_class", c), pointer("strict", "per_class", c)
                     t.add(c, [num(ev, b + "/true_objects", "d"), num(ev, b + "/map_objects", "d"), num(ev, b + "/matched", "d"),
-                              num(ev, b + "/precision", ".3f"), num(ev, b + "/recall", ".3f"), num(ev, b + "/f1", ".3f")])  # fmt: skip
-            t.add("mean F1 (classes present)", [Cell(NA)] * 5 + [num(ev, "/mean_f1", ".3f")])
-            t.add("mean position error m", [Cell(NA)] * 5 + [num(ev, "/mean_position_error_m", ".3f", optional=True)])
+                              num(ev, b + "/precision", ".3f"), num(ev, b + "/recall", ".3f"), num(ev, b + "/f1", ".3f"),
+                              num(ev, sb + "/matched", "d", optional=True), num(ev, sb + "/f1", ".3f", optional=True),
+                              num(ev, pointer("footprint_iou_per_class", c), ".3f", optional=True)])  # fmt: skip
+            t.add("mean F1 (classes present)", [Cell(NA)] * 5 + [num(ev, "/mean_f1", ".3f"), Cell(NA),
+                                                                  num(ev, "/strict/mean_f1", ".3f", optional=True),
+                                                                  num(ev, "/mean_footprint_iou", ".3f", optional=True)])  # fmt: skip
+            t.add("mean position error m", [Cell(NA)] * 5 + [num(ev, "/mean_position_error_m", ".3f", optional=True)] + [Cell(NA)] * 3)
             s.blocks.append(t)
         else:
             s.blocks.append(Para(f"{r.name}: no evaluation.json (the session had no ground truth).", note=True))
@@ -774,6 +782,8 @@ def _compare(ctx: BuildContext, runs: list[ReplayRun], title: str) -> list[Table
     measures: list[tuple[str, str, str, str]] = [
         ("objects in the map", "run", "/objects", "d"),
         ("mean F1 of the map", "ev", "/mean_f1", ".3f"),
+        ("mean F1 of the map, strict rule", "ev", "/strict/mean_f1", ".3f"),
+        ("mean footprint IoU", "ev", "/mean_footprint_iou", ".3f"),
         ("mean position error m", "ev", "/mean_position_error_m", ".3f"),
         ("frame recall of the fused boxes", "ev", "/frames/with_mgp/recall", ".3f"),
         ("frame precision of the fused boxes", "ev", "/frames/with_mgp/precision", ".3f"),

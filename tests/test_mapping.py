@@ -260,3 +260,35 @@ def test_regions_holding_one_instance_become_one_object() -> None:
         (3, "sofa", 50),
         (4, "sofa", 700),
     ]
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 90.0])
+def test_map_picture_turns_the_grid_by_its_origin_yaw(yaw_deg: float, tmp_path: object) -> None:
+    import cv2
+
+    from replay.outputs import draw_map
+    from toolkit.fusion import SemanticFusion
+    from toolkit.semantic_map import extract_objects
+
+    data = np.zeros((60, 100), np.int8)
+    data[:, 10] = 100  # one wall along a grid column
+    grid = OccupancyGrid(data, 0.05, (1.0, 2.0, math.radians(yaw_deg)))
+    fusion = SemanticFusion(CLASSES)
+    fusion.set_grid(grid)
+    rr, cc = np.mgrid[20:30, 40:70]
+    for _ in range(10):
+        fusion.update_cells([(0, (rr * 100 + cc).ravel(), False, 1.0)], None)
+    cfg = PipelineConfig().postprocess
+    smap = extract_objects(fusion.labelled(), fusion.probabilities(), grid, CLASSES, cfg, fusion.hits, fusion.hits_propagated)
+    assert len(smap.objects) == 1
+    out = tmp_path / "pics"  # type: ignore[operator]
+    out.mkdir()
+    draw_map(out, smap, fusion, grid, CLASSES)
+    for name in ("semantic_map_raw.png", "semantic_map.png"):
+        img = cv2.imread(str(out / name))
+        blue = ((img[..., 0] > 150) & (img[..., 2] < 90) & (img[..., 1] < 200)).astype(np.uint8)  # tab10 blue (BGR)
+        _, _, stats, _ = cv2.connectedComponentsWithStats(blue)
+        _, _, w, h, _ = stats[1 + int(np.argmax(stats[1:, 4]))]  # the largest blue blob: the sofa, not the legend
+        ratio = w / h
+        # 30 x 10 cells along the grid's x axis: wide unturned, tall when the grid is turned 90 degrees.
+        assert (ratio > 2.0) if yaw_deg == 0.0 else (ratio < 0.5), (name, ratio)
