@@ -275,6 +275,12 @@ class MappingConfig:
     behind_weight: float = param(
         0.5, "evidence on the cells behind the visible face counts this much of a hit on the face itself", min=0.0, max=1.0
     )
+    max_box_pixels: int = param(
+        3000,
+        "depth pixels of a box read for its segmentation, on a regular lattice (0 = every pixel)",
+        min=0,
+        max=10_000_000,
+    )
     max_points: int = param(400, "depth points per box used for the footprint (a random but fixed subsample)", min=10, max=100000)
     min_frames: int = param(
         6, "an object is emitted only when its observations come from at least this many frames", min=1, max=100000

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from toolkit.errors import UsageError
 from toolkit.records import OccupancyGrid
 
-__all__ = ["LOCALISERS", "box_points", "footprint_cells", "localise", "segment_object", "to_cell", "to_map"]
+__all__ = ["LOCALISERS", "box_pixels", "box_points", "footprint_cells", "localise", "segment_object", "to_cell", "to_map"]
 
 LOCALISERS = ("centroid", "cluster")
 
@@ -51,6 +51,48 @@ def box_points(
     return np.stack([x, y, zz], 1)
 
 
+def box_pixels(
+    depth_m: NDArray[np.float32], K: NDArray[np.float64], box: NDArray[np.floating], max_pixels: int = 0
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`box_points` on a regular pixel lattice of at most about ``max_pixels`` pixels (every
+    ``s``-th row and column, ``s`` the smallest stride that fits; 0 = every pixel), with the pixel
+    centres ``u``, ``v`` of the points. A big box near the camera holds 100,000 depth pixels;
+    a few thousand describe its depth modes and footprint as well at a fraction of the cost."""
+    h, w = depth_m.shape
+    x0, y0, x1, y1 = (float(v) for v in box)
+    c0, c1 = max(0, int(np.floor(x0))), min(w, int(np.ceil(x1)))
+    r0, r1 = max(0, int(np.floor(y0))), min(h, int(np.ceil(y1)))
+    if c1 <= c0 or r1 <= r0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    area = (c1 - c0) * (r1 - r0)
+    s = max(1, int(np.ceil(np.sqrt(area / max_pixels)))) if max_pixels > 0 else 1
+    z = depth_m[r0:r1:s, c0:c1:s]
+    vv, uu = np.nonzero(z > 0)
+    zz = z[vv, uu].astype(np.float64)
+    u = (uu * s + c0).astype(np.float64)
+    v = (vv * s + r0).astype(np.float64)
+    pts = np.empty((len(zz), 3))
+    pts[:, 0] = (u - K[0, 2]) / K[0, 0] * zz
+    pts[:, 1] = (v - K[1, 2]) / K[1, 1] * zz
+    pts[:, 2] = zz
+    return pts, u + 0.5, v + 0.5
+
+
+def _nearest_mode(z: NDArray[np.floating], edges: NDArray[np.floating], min_share: float, relative: float = 0.0) -> int:
+    """The nearest local maximum of the depth histogram of ``z`` (over ``edges``, smoothed over three
+    bins) holding at least ``min_share`` of the points and ``relative`` of the strongest bin's
+    share; the strongest bin when none does."""
+    hist, _ = np.histogram(z, bins=edges)
+    smooth = np.convolve(hist, [1, 1, 1], mode="same")
+    share = smooth / max(1, len(z))
+    floor = max(min_share, relative * float(share.max())) if len(share) else min_share
+    nb = len(hist)
+    for k in range(nb):
+        if share[k] >= floor and smooth[k] >= smooth[max(0, k - 1)] and smooth[k] >= smooth[min(nb - 1, k + 1)]:
+            return k
+    return int(np.argmax(smooth))
+
+
 def localise(
     depth_m: NDArray[np.float32],
     K: NDArray[np.float64],
@@ -74,16 +116,8 @@ def localise(
         return pts.mean(0)
     central = box_points(depth_m, K, box, shrink=0.25)
     z = (central if len(central) >= min_points else pts)[:, 2]
-    bins = np.arange(np.floor(z.min() / 0.05) * 0.05, z.max() + 0.1, 0.05)
-    hist, edges = np.histogram(z, bins=bins)
-    smooth = np.convolve(hist, [1, 1, 1], mode="same")
-    share = smooth / max(1, len(z))
-    peaks = [
-        k
-        for k in range(len(hist))
-        if share[k] >= min_share and smooth[k] >= smooth[max(0, k - 1)] and smooth[k] >= smooth[min(len(hist) - 1, k + 1)]
-    ]
-    k = peaks[0] if peaks else int(np.argmax(smooth))
+    edges = np.arange(np.floor(z.min() / 0.05) * 0.05, z.max() + 0.1, 0.05)
+    k = _nearest_mode(z, edges, min_share)
     lo, hi = edges[max(0, k - 1)], edges[min(len(edges) - 1, k + 2)]
     near = z[(z >= lo) & (z <= hi)]
     mode = float(np.median(near)) if near.size else float(np.median(z))
@@ -127,19 +161,10 @@ def segment_object(
     lo0 = float(np.floor(zk.min() / bin_m) * bin_m)
     edges = np.arange(lo0, float(zk.max()) + 2 * bin_m, bin_m)
     hist_all, _ = np.histogram(zk, bins=edges)
-    hist_ref, _ = np.histogram(ref, bins=edges)
-    smooth = np.convolve(hist_ref, [1, 1, 1], mode="same")
-    share = smooth / max(1, len(ref))
     nb = len(hist_all)
     # The nearest depth mode that is at least half as strong as the strongest one (and holds
     # min_share of the points): an occluder reaching into the box does not win over the object.
-    floor_share = max(min_share, 0.5 * float(share.max()))
-    peaks = [
-        k
-        for k in range(nb)
-        if share[k] >= floor_share and smooth[k] >= smooth[max(0, k - 1)] and smooth[k] >= smooth[min(nb - 1, k + 1)]
-    ]
-    mode = peaks[0] if peaks else int(np.argmax(smooth))
+    mode = _nearest_mode(ref, edges, min_share, relative=0.5)
     max_gap = max(1, round(gap_m / bin_m))
 
     def reach(step: int, limit_bins: int) -> int:

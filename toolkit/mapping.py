@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
-from toolkit.localise import box_points, footprint_cells, localise, segment_object, to_cell, to_map
+from toolkit.localise import box_pixels, footprint_cells, localise, segment_object, to_cell, to_map
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap, extract_objects
 
@@ -271,12 +271,10 @@ class MapBuilder:
             cell = to_cell(p_map, grid)
             cells = np.array([cell[0] * grid.width + cell[1]], np.int64) if cell else np.zeros(0, np.int64)
             return p_cam, p_map, cells, np.zeros(0, np.int64)
-        pts = box_points(depth, frame.K, box)
+        pts, u, v = box_pixels(depth, frame.K, box, mc.max_box_pixels)
         if len(pts) < lc.min_points:
             return None
         # The central half of the box (in pixels) decides the object's depth mode.
-        u = frame.K[0, 0] * pts[:, 0] / pts[:, 2] + frame.K[0, 2] + 0.5
-        v = frame.K[1, 1] * pts[:, 1] / pts[:, 2] + frame.K[1, 2] + 0.5
         x0, y0, x1, y1 = (float(t) for t in box)
         qx, qy = (x1 - x0) / 4, (y1 - y0) / 4
         central = (u >= x0 + qx) & (u < x1 - qx) & (v >= y0 + qy) & (v < y1 - qy)
