@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TOP_COMMANDS = {
     "annotate",
     "train",
+    "mine",
     "eval",
     "export",
     "replay",

@@ -5,7 +5,10 @@ first ``warmup_iters`` iterations from lr/10, then steps of x0.1 at 2/3 and 5/6 
 (SSD's schedule). The model runs in channels-last memory layout (about 1.4x faster convolutions on
 the CPU). Every epoch appends a row to ``metrics.csv`` (losses, lr, validation VOC mAP@0.5)
 and writes ``last.pt`` (weights, optimiser, scheduler, epoch, RNG state: what ``--resume`` reads);
-the best validation mAP is kept as ``best.pt``. At the end ``plots/`` gets the loss curves and the
+the best validation mAP is kept as ``best.pt``. Several datasets (``data`` a tuple) train together:
+their train splits are joined, and the val splits of those that have one (a mined set of hard
+examples has none). ``init_weights`` starts from another checkpoint's weights (fine-tuning) with a
+fresh optimiser; its path and checksum go into the checkpoints' metadata. At the end ``plots/`` gets the loss curves and the
 best model's per-class precision-recall curves and confusion matrix on the validation split. A non-finite loss stops the run with a clear error
 and leaves the last good checkpoint in place. Seeds are fixed.
 """
