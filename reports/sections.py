@@ -632,7 +632,10 @@ def map_section(ctx: BuildContext) -> Section | None:
             t.add("mean F1 (classes present)", [Cell(NA)] * 5 + [num(ev, "/mean_f1", ".3f"), Cell(NA),
                                                                   num(ev, "/strict/mean_f1", ".3f", optional=True),
                                                                   num(ev, "/mean_footprint_iou", ".3f", optional=True)])  # fmt: skip
-            t.add("mean position error m", [Cell(NA)] * 5 + [num(ev, "/mean_position_error_m", ".3f", optional=True)] + [Cell(NA)] * 3)
+            t.add(
+                "mean position error m",
+                [Cell(NA)] * 5 + [num(ev, "/mean_position_error_m", ".3f", optional=True)] + [Cell(NA)] * 3,
+            )
             s.blocks.append(t)
         else:
             s.blocks.append(Para(f"{r.name}: no evaluation.json (the session had no ground truth).", note=True))
