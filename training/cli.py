@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from toolkit.cli.core import write_json_or_echo
+from toolkit.cli.core import config_option, write_json_or_echo
 from toolkit.cli.main import CONTEXT
 
 
@@ -191,13 +191,7 @@ def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
 @click.option(
     "--weights", default=None, type=click.Path(exists=True, dir_okay=False), help="Checkpoint (default: the bundled model)."
 )
-@click.option(
-    "--config",
-    "config_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="Pipeline config (session topics).",
-)
+@config_option
 @click.option("--score", default=0.5, show_default=True, type=click.FloatRange(0, 1), help="Boxes at least this confident count.")
 @click.option(
     "--kinds", type=click.Choice(["both", "fp", "miss"]), default="both", show_default=True, help="Errors that make a frame hard."

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -43,7 +42,7 @@ from toolkit.files import atomic_write_bytes, atomic_write_text
 from toolkit.pipeline import FrameDetector
 from toolkit.session.reader import open_session
 from toolkit.session.sync import FrameIterator
-from toolkit.sim.dataset import box_flags, voc_xml, write_index
+from toolkit.sim.dataset import box_flags, open_dataset_folder, voc_xml, write_index
 from toolkit.sim.oracle import match_frame
 from toolkit.sim.session import truth_path
 
@@ -252,17 +251,7 @@ def mine_sessions(
             raise UsageError(f"{p}: no such session")
     classes = tuple(detector.classes)
     params = {"spec": asdict(spec), "weights": weights_id, "classes": list(classes), "semmap": __version__}
-    rec_dir = root / ".records"
-    pfile = rec_dir / "params.json"
-    if root.exists() and any(root.iterdir()):
-        same = pfile.exists() and json.loads(pfile.read_text()) == json.loads(json.dumps(params))
-        if not same:
-            if not overwrite:
-                raise UsageError(f"{root}: not empty and not mined with these parameters; pass --force to replace it")
-            shutil.rmtree(root)
-    for sub in ("JPEGImages", "Annotations", "ImageSets/Main", "coco", ".records"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
-    atomic_write_text(pfile, json.dumps(params, indent=1) + "\n")
+    rec_dir = open_dataset_folder(root, params, overwrite=overwrite, what="mined with these parameters")
     result = MineResult(root)
     records: list[dict[str, Any]] = []
     seen: set[str] = set()

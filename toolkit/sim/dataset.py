@@ -180,6 +180,30 @@ def box_flags(
     return bool(x1 - x0 >= 4 and y1 - y0 >= 4), bool(truncated), bool(difficult)
 
 
+def open_dataset_folder(root: Path, params: dict[str, Any], *, overwrite: bool, what: str) -> Path:
+    """Prepare ``root`` as a resumable VOC+COCO dataset folder built with ``params``; returns its records folder.
+
+    A folder that already holds files is reused only when its ``.records/params.json`` equals
+    ``params`` (a run being resumed); otherwise it is replaced with ``overwrite`` and refused without.
+    ``what`` ends the refusal ("a dataset of these parameters", "mined with these parameters").
+
+    Raises:
+        UsageError: ``root`` holds something else and ``overwrite`` is false.
+    """
+    rec_dir = root / ".records"
+    pfile = rec_dir / "params.json"
+    if root.exists() and any(root.iterdir()):
+        same = pfile.exists() and json.loads(pfile.read_text()) == json.loads(json.dumps(params))
+        if not same:
+            if not overwrite:
+                raise UsageError(f"{root}: not empty and not {what}; pass --force to replace it")
+            shutil.rmtree(root)
+    for sub in ("JPEGImages", "Annotations", "ImageSets/Main", "coco", ".records"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    atomic_write_text(pfile, json.dumps(params, indent=1) + "\n")
+    return rec_dir
+
+
 def simulate_dataset(
     root: str | Path,
     spec: DatasetSpec | None = None,
@@ -195,18 +219,8 @@ def simulate_dataset(
     """
     spec = spec or DatasetSpec()
     root = Path(root)
-    rec_dir = root / ".records"
     params = {"spec": asdict(spec), "semmap": __version__}
-    pfile = rec_dir / "params.json"
-    if root.exists() and any(root.iterdir()):
-        same = pfile.exists() and json.loads(pfile.read_text()) == json.loads(json.dumps(params))
-        if not same:
-            if not overwrite:
-                raise UsageError(f"{root}: not empty and not a dataset of these parameters; pass --force to replace it")
-            shutil.rmtree(root)
-    for sub in ("JPEGImages", "Annotations", "ImageSets/Main", "coco", ".records"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
-    atomic_write_text(pfile, json.dumps(params, indent=1) + "\n")
+    rec_dir = open_dataset_folder(root, params, overwrite=overwrite, what="a dataset of these parameters")
     rig = KinectRig(color_size=spec.size)
     cam = rig.color_camera()
     plan = _plan(spec)
