@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from toolkit.config import MgpConfig
-from toolkit.mgp import Propagator, merge, nms, propagate_per_box
+from toolkit.mgp import Propagator, merge, merge_indexed, nms, propagate_per_box
 from toolkit.records import Detections
 
 CLASSES = ("sofa", "chair", "tv")
@@ -194,3 +194,33 @@ def test_a_box_no_detection_confirms_lives_max_age_frames() -> None:
     # box 1: carried 3 frames, then gone; box 2: always there (carried or detected)
     assert alive == [2, 2, 2, 1, 1, 1]
     assert p.ages.tolist() == [0]  # confirmed on the last frame
+
+
+def test_a_fresh_box_replaces_the_stale_propagated_box_it_overlaps() -> None:
+    # A box carried from a confident detection (0.99) and the detector's box of the same object now
+    # (0.75, a smaller extent as the robot drives past): the fresh one is kept, not the stale one.
+    carried = Detections(
+        np.array([[0, 0, 532, 540], [600, 100, 700, 200]], np.float32),
+        np.array([2, 1]),
+        np.array([0.99, 0.9], np.float32),
+        np.ones(2, bool),
+        CLASSES,
+    )
+    fresh = _dets([[0, 56, 319, 540]], [2], [0.75])
+    plain, _ = merge_indexed(fresh, carried, 0.5)
+    assert plain.propagated[plain.labels == 2].all()  # NMS by score keeps the stale box
+    m, idx = merge_indexed(fresh, carried, 0.5, fresh_wins=True)
+    cab = m.labels == 2
+    assert cab.sum() == 1 and not m.propagated[cab].any()
+    assert np.allclose(m.boxes_xyxy[cab][0], [0, 56, 319, 540])
+    assert m.propagated[m.labels == 1].all()  # the chair, missed this frame, is still recovered
+    assert sorted(idx.tolist()) == [0, 2]  # indices into fresh + carried
+    # Through the propagator: the stale box is not re-confirmed by the fresh one any more.
+    img = np.ascontiguousarray(_textured(8)[:540, :960])
+    p = Propagator(MgpConfig(max_scale_step=1.0))
+    p.step(img, Detections(carried.boxes_xyxy[:1], carried.labels[:1], carried.scores[:1], np.zeros(1, bool), CLASSES))
+    out = p.step(img, fresh)
+    assert len(out) == 1 and np.allclose(out.boxes_xyxy[0], [0, 56, 319, 540]) and out.scores[0] == np.float32(0.75)
+    old = Propagator(MgpConfig(max_scale_step=1.0, fresh_wins=False))
+    old.step(img, Detections(carried.boxes_xyxy[:1], carried.labels[:1], carried.scores[:1], np.zeros(1, bool), CLASSES))
+    assert old.step(img, fresh).propagated.all()

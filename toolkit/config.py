@@ -182,6 +182,11 @@ class MgpConfig:
         5, "a box is carried at most this many frames after a detection last confirmed it (0 = no limit)", min=0, max=100000
     )
     nms_iou: float = param(0.5, "IoU for merging propagated and fresh boxes", min=0.0, max=1.0)
+    fresh_wins: bool = param(
+        True,
+        "a fresh detection replaces the propagated box of its class it overlaps by more than nms_iou, whatever "
+        "their scores (the detector measures, the flow predicts); false: plain NMS by score, as in the paper",
+    )
     backward_frames: int = param(
         3, "direction backward/both: boxes of up to this many later frames are carried back to each frame", min=1, max=100
     )

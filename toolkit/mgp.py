@@ -5,7 +5,8 @@ with pyramidal Lucas-Kanade (a corner counts as tracked when LK converges and, w
 tracking it back lands within that distance of where it started); if the share tracked is below ``min_tracked_fraction`` the
 box is dropped, else it moves by the mean flow of its tracked corners and carries its confidence
 (times ``score_decay``). Class-wise NMS then merges the propagated boxes with the fresh detections
-of t+1, so a missed detection is recovered and a duplicate is removed. Every box keeps a
+of t+1, so a missed detection is recovered and a duplicate is removed; by default
+(``fresh_wins``) a fresh box always replaces the propagated box of its class it overlaps. Every box keeps a
 ``propagated`` flag.
 
 :class:`Propagator` does this at the cost the replay budget allows: the frame is scaled by
@@ -52,15 +53,29 @@ def nms(boxes: NDArray[np.float32], scores: NDArray[np.float32], iou: float) -> 
     return np.array(keep, np.int64)
 
 
-def merge(fresh: Detections, propagated: Detections, iou: float) -> Detections:
-    """Class-wise NMS over fresh and propagated boxes (a fresh box wins a tie)."""
-    return merge_indexed(fresh, propagated, iou)[0]
+def merge(fresh: Detections, propagated: Detections, iou: float, fresh_wins: bool = False) -> Detections:
+    """Class-wise NMS over fresh and propagated boxes (a fresh box wins a tie).
+
+    With ``fresh_wins`` a propagated box overlapping a fresh box of its class by more than ``iou`` is
+    dropped whatever the scores: otherwise a box carried from a confident detection long ago outscores
+    the detector's box of the same object now and, re-confirmed by it on every frame, lives on where
+    the object no longer is (an object the robot drives past, whose box keeps its old extent)."""
+    return merge_indexed(fresh, propagated, iou, fresh_wins)[0]
 
 
-def merge_indexed(fresh: Detections, propagated: Detections, iou: float) -> tuple[Detections, NDArray[np.int64]]:
+def merge_indexed(
+    fresh: Detections, propagated: Detections, iou: float, fresh_wins: bool = False
+) -> tuple[Detections, NDArray[np.int64]]:
     """:func:`merge`, with the kept boxes' indices into ``fresh`` followed by ``propagated``."""
     if len(propagated) == 0:
         return fresh, np.arange(len(fresh), dtype=np.int64)
+    if fresh_wins and len(fresh):
+        ov = iou_matrix(propagated.boxes_xyxy.astype(np.float64), fresh.boxes_xyxy.astype(np.float64))
+        replaced = ((ov > iou) & (propagated.labels[:, None] == fresh.labels[None, :])).any(1)
+        if replaced.any():
+            merged, idx = merge_indexed(fresh, propagated.select(~replaced), iou)
+            back = np.concatenate([np.arange(len(fresh)), np.flatnonzero(~replaced) + len(fresh)]).astype(np.int64)
+            return merged, back[idx]
     boxes = np.concatenate([fresh.boxes_xyxy, propagated.boxes_xyxy])
     labels = np.concatenate([fresh.labels, propagated.labels])
     # A tiny bonus makes fresh detections win exact ties with what was propagated.
@@ -238,7 +253,7 @@ class Propagator:
                 young = c_ages <= self.cfg.max_age_frames
                 self.stats["dropped"] += int((~young).sum())
                 carried, c_ages = carried.select(young), c_ages[young]
-            merged, idx = merge_indexed(fresh, carried, self.cfg.nms_iou)
+            merged, idx = merge_indexed(fresh, carried, self.cfg.nms_iou, self.cfg.fresh_wins)
             ages = np.concatenate([ages, c_ages]).astype(np.int64)[idx]
             if len(fresh) and ages.any():
                 ov = iou_matrix(merged.boxes_xyxy.astype(np.float64), fresh.boxes_xyxy.astype(np.float64))

@@ -174,13 +174,13 @@ class ReplayPipeline:
             size = (e.frame.color.shape[1], e.frame.color.shape[0])
             later = list(self._pending)[1:]
             back = later[-1].fresh
-            iou = self.cfg.mgp.nms_iou
+            iou, wins = self.cfg.mgp.nms_iou, self.cfg.mgp.fresh_wins
             smalls = [p.small for p in later if p.small is not None]
             assert e.small is not None
             assert len(smalls) == len(later)
             for j in range(len(later) - 1, 0, -1):
-                back = merge(later[j - 1].fresh, bwd.move(smalls[j], smalls[j - 1], back, size), iou)
-            boxes = merge(boxes, bwd.move(smalls[0], e.small, back, size), iou)
+                back = merge(later[j - 1].fresh, bwd.move(smalls[j], smalls[j - 1], back, size), iou, wins)
+            boxes = merge(boxes, bwd.move(smalls[0], e.small, back, size), iou, wins)
             self._times["mgp"] += time.perf_counter() - t
         obs = self.builder.observe(e.frame, boxes, e.depth)
         self._pending.popleft()
