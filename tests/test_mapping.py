@@ -262,6 +262,45 @@ def test_regions_holding_one_instance_become_one_object() -> None:
     ]
 
 
+def test_an_object_inside_a_much_better_seen_object_of_another_class_is_a_confusion() -> None:
+    from toolkit.mapping import without_confusions
+    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
+
+    def obj(i: int, label: str, rect: tuple[int, int, int, int], frames: int) -> MapObject:
+        x, y, w, h = rect
+        return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h, 1, 0, None, ObjectSupport(frames, 3, 0.0, ()))
+
+    chair = obj(1, "chair", (20, 8, 19, 29), 241)
+    smap = SemanticMap(
+        (
+            chair,
+            obj(2, "cabinet", (20, 14, 10, 17), 11),  # inside the chair, 11 frames against 241: goes
+            obj(3, "cabinet", (35, 30, 10, 10), 11),  # only 16 % inside: stays
+            obj(4, "desk", (22, 10, 8, 8), 200),  # inside, but seen nearly as often: stays
+            obj(5, "tv", (24, 12, 6, 4), 10),  # a tv stands on things: never compared
+            obj(6, "chair", (35, 9, 3, 3), 5),  # the same class (fragments are another rule): stays
+        ),
+        0.05,
+        (0.0, 0.0, 0.0),
+        100,
+        100,
+    )
+    out = without_confusions(smap, 0.3, 0.5, ("tv",))
+    assert [(o.id, o.label, o.x) for o in out.objects] == [
+        (1, "chair", 20),
+        (2, "cabinet", 35),
+        (3, "desk", 22),
+        (4, "tv", 24),
+        (5, "chair", 35),
+    ]
+    assert without_confusions(smap, 0.0, 0.5, ("tv",)) == smap  # 0 keeps all
+    # Without the stacking exemption the tv, inside the chair and seen in 10 frames, goes too.
+    assert "tv" not in [o.label for o in without_confusions(smap, 0.3, 0.5, ()).objects]
+    # The weaker object goes whichever way round the two are listed.
+    rev = dataclasses.replace(smap, objects=smap.objects[::-1])
+    assert sorted(o.label for o in without_confusions(rev, 0.3, 0.5, ("tv",)).objects) == sorted(o.label for o in out.objects)
+
+
 @pytest.mark.parametrize("yaw_deg", [0.0, 90.0])
 def test_map_picture_turns_the_grid_by_its_origin_yaw(yaw_deg: float, tmp_path: object) -> None:
     import cv2

@@ -311,6 +311,15 @@ class MappingConfig:
     association_overlap: float = param(
         0.2, "an observation joins the object instance that owns at least this share of its footprint cells", min=0.0, max=1.0
     )
+    confusion_support_share: float = param(
+        0.3,
+        "an object whose rectangle lies inside one of another class seen in many more frames (this share or less of "
+        "them) is the detector confusing that object, and goes (0 = keep all)",
+        min=0.0,
+        max=1.0,
+    )
+    confusion_overlap: float = param(0.5, "... inside: at least this share of the weaker object's rectangle", min=0.0, max=1.0)
+    stacked_classes: list[str] = param(["tv"], "classes that stand on others (a tv on a desk) and are never compared so")
 
 
 @dataclass(frozen=True)

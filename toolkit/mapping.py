@@ -24,7 +24,8 @@
    only when its instances were seen in ``mapping.min_frames`` frames from camera positions spread by
    ``mapping.min_viewpoint_spread_m`` (off by default), with ``mapping.min_detected`` fresh
    detections; a region much smaller than another of its class holding the same instance is a
-   fragment of that object and goes.
+   fragment of that object and goes, and an object lying inside an object of another class seen in
+   many more frames is a confusion of the detector and goes (:func:`without_confusions`).
 
 Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
 yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
@@ -168,6 +169,39 @@ def _without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
     kept.sort(key=lambda o: o.id)
     objects = tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept))
     return dataclasses.replace(smap, objects=objects)
+
+
+def without_confusions(smap: SemanticMap, support_share: float, overlap: float, stacked: tuple[str, ...] = ()) -> SemanticMap:
+    """Two objects do not stand on the same floor: where an object's rectangle lies at least
+    ``overlap`` inside the rectangle of an object of another class that was observed in more than
+    ``1 / support_share`` times as many frames, it is the detector confusing that object for
+    another class, and goes (a chair seen edge-on called a cabinet now and then). Classes in
+    ``stacked`` (a tv stands on a desk or cabinet) are never compared. ``support_share`` 0 keeps all.
+    Ids are renumbered in order."""
+    if support_share <= 0:
+        return smap
+
+    def inside(a: MapObject, b: MapObject) -> float:
+        ix = max(0, min(a.x + a.w, b.x + b.w) - max(a.x, b.x))
+        iy = max(0, min(a.y + a.h, b.y + b.h) - max(a.y, b.y))
+        return ix * iy / max(1, a.w * a.h)
+
+    def frames(o: MapObject) -> int:
+        return o.support.frames if o.support is not None else 0
+
+    gone = {
+        o.id
+        for o in smap.objects
+        if o.label not in stacked
+        and any(
+            k.label != o.label and k.label not in stacked and frames(o) < support_share * frames(k) and inside(o, k) >= overlap
+            for k in smap.objects
+        )
+    }
+    if not gone:
+        return smap
+    kept = [o for o in smap.objects if o.id not in gone]
+    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
 
 
 class MapBuilder:
@@ -403,7 +437,9 @@ class MapBuilder:
             f.labelled(), f.probabilities(), f.grid, self.classes, self.cfg.postprocess, f.hits, f.hits_propagated, self._emit
         )
         m = self.cfg.mapping
-        return _without_fragments(smap, m.fragment_share) if m.one_object_per_instance else smap
+        if m.one_object_per_instance:
+            smap = _without_fragments(smap, m.fragment_share)
+        return without_confusions(smap, m.confusion_support_share, m.confusion_overlap, tuple(m.stacked_classes))
 
     @property
     def instances(self) -> int:
