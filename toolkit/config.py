@@ -318,7 +318,7 @@ class MappingConfig:
         min=0.0,
         max=1.0,
     )
-    confusion_overlap: float = param(0.5, "... inside: at least this share of the weaker object's rectangle", min=0.0, max=1.0)
+    confusion_overlap: float = param(0.3, "... inside: at least this share of the weaker object's rectangle", min=0.0, max=1.0)
     stacked_classes: list[str] = param(["tv"], "classes that stand on others (a tv on a desk) and are never compared so")
 
 
