@@ -69,17 +69,11 @@ def merge_indexed(
     """:func:`merge`, with the kept boxes' indices into ``fresh`` followed by ``propagated``."""
     if len(propagated) == 0:
         return fresh, np.arange(len(fresh), dtype=np.int64)
-    if fresh_wins and len(fresh):
-        ov = iou_matrix(propagated.boxes_xyxy.astype(np.float64), fresh.boxes_xyxy.astype(np.float64))
-        replaced = ((ov > iou) & (propagated.labels[:, None] == fresh.labels[None, :])).any(1)
-        if replaced.any():
-            merged, idx = merge_indexed(fresh, propagated.select(~replaced), iou)
-            back = np.concatenate([np.arange(len(fresh)), np.flatnonzero(~replaced) + len(fresh)]).astype(np.int64)
-            return merged, back[idx]
     boxes = np.concatenate([fresh.boxes_xyxy, propagated.boxes_xyxy])
     labels = np.concatenate([fresh.labels, propagated.labels])
-    # A tiny bonus makes fresh detections win exact ties with what was propagated.
-    scores = np.concatenate([fresh.scores + 1e-6, propagated.scores])
+    # A tiny bonus makes fresh detections win exact ties with what was propagated; with fresh_wins a
+    # bonus above any score puts every fresh box ahead of every propagated one in the NMS order.
+    scores = np.concatenate([fresh.scores + (2.0 if fresh_wins else 1e-6), propagated.scores])
     flags = np.concatenate([fresh.propagated, np.ones(len(propagated), bool)])
     keep = []
     for c in np.unique(labels):
