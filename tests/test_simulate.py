@@ -16,6 +16,7 @@ from click.testing import CliRunner
 
 from toolkit.cli.main import cli
 from toolkit.config import PipelineConfig
+from toolkit.errors import UsageError
 from toolkit.session.decode import decode_depth, decode_laser_scan, decode_occupancy_grid
 from toolkit.session.inspect import inspect_session
 from toolkit.session.reader import open_session
@@ -389,3 +390,31 @@ def test_dataset_resumes_and_refuses_a_foreign_folder(tmp_path: Path) -> None:
     assert r.exit_code == 2
     assert "not empty" in r.output
     assert (other / "notes.txt").read_text() == "mine"
+
+
+def _views_of(spread: float, min_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing off the object's front (rad) and distance from its face of 400 views of one chair."""
+    from toolkit.sim.dataset import _facing
+
+    world = make_world("random", 5)
+    o = next(o for o in world.objects if o.label is not None)
+    bearings, dists = [], []
+    for i in range(400):
+        x, y, _ = _facing(np.random.default_rng([5, i]), o, spread, min_distance)
+        ang = math.atan2(y - o.xy[1], x - o.xy[0]) - (o.yaw + math.pi / 2)
+        bearings.append(abs(math.remainder(ang, 2 * math.pi)))
+        dists.append(math.hypot(x - o.xy[0], y - o.xy[1]) - o.size[1] / 2)
+    return np.array(bearings), np.array(dists)
+
+
+def test_dataset_views_come_from_every_side_and_closer_when_asked() -> None:
+    front, d_front = _views_of(1.3, 0.8)
+    around, d_around = _views_of(math.pi, 0.3)
+    # the default views stand in front of the object they look at; views from every side also stand behind
+    assert front.max() <= 1.3 + 1e-9 and d_front.min() >= 0.8 - 1e-9
+    assert np.mean(around > 2.0) > 0.25 and around.max() > 3.0
+    assert d_around.min() < 0.5 and d_around.min() >= 0.3 - 1e-9
+    with pytest.raises(UsageError, match="--view-spread"):
+        DatasetSpec(view_spread=4.0)
+    with pytest.raises(UsageError, match="--min-distance"):
+        DatasetSpec(min_distance=0.0)

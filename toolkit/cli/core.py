@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -604,9 +605,27 @@ def simulate_session_cmd(
 @click.option("--seed", default=0, show_default=True, type=int, help="Seeds the worlds, viewpoints and noise.")
 @click.option("--size", default="640x360", show_default=True, help="Image WIDTHxHEIGHT.")
 @click.option("--per-world", default=40, show_default=True, type=click.IntRange(min=1), help="Images per random world.")
+@click.option(
+    "--view-spread",
+    default=math.degrees(1.3),
+    show_default="74.5",
+    type=float,
+    help="Degrees either side of an object's front that its views come from (180: every side).",
+)
+@click.option("--min-distance", default=0.8, show_default=True, type=float, help="Nearest view to an object's face, metres.")
 @click.option("--force", is_flag=True, help="Replace OUT_DIR if it holds something else.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-def simulate_dataset_cmd(out_dir: str, images: int, seed: int, size: str, per_world: int, force: bool, as_json: bool) -> None:
+def simulate_dataset_cmd(
+    out_dir: str,
+    images: int,
+    seed: int,
+    size: str,
+    per_world: int,
+    view_spread: float,
+    min_distance: float,
+    force: bool,
+    as_json: bool,
+) -> None:
     """Render labelled robot-view images from random worlds, in COCO and Pascal VOC layout.
 
     Train, val and test splits are by world (about 80/10/10), so test worlds are never seen in
@@ -616,12 +635,20 @@ def simulate_dataset_cmd(out_dir: str, images: int, seed: int, size: str, per_wo
     Examples:
       semmap simulate dataset data/sim --images 2000
       semmap simulate dataset data/small --images 200 --size 480x270 --seed 3
+      semmap simulate dataset data/around --images 1200 --seed 7 --view-spread 180 --min-distance 0.3
     """
     import sys
 
     from toolkit.sim.dataset import DatasetSpec, simulate_dataset
 
-    spec = DatasetSpec(images=images, seed=seed, size=_size(size), per_world=per_world)
+    spec = DatasetSpec(
+        images=images,
+        seed=seed,
+        size=_size(size),
+        per_world=per_world,
+        view_spread=math.radians(view_spread),
+        min_distance=min_distance,
+    )
     bar = _Progress("dataset", "img")
     try:
         result = simulate_dataset(out_dir, spec, overwrite=force, progress=bar, command=" ".join(["semmap", *sys.argv[1:]]))

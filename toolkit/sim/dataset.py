@@ -55,6 +55,10 @@ class DatasetSpec:
         min_pixels: objects with fewer visible pixels are not annotated.
         difficult_fraction: objects less visible than this are marked ``difficult`` (VOC) / ``ignore`` (COCO).
         jpeg_quality: JPEG quality of the images.
+        view_spread: most viewpoints look at one object from within this angle of its front, in
+            radians (pi: from every side, as a robot driving past sees chairs edge-on and from behind).
+        min_distance: nearest camera distance to that object's face, in metres (a robot in a small
+            room sees furniture from closer than 0.8 m, cut by the image border).
     """
 
     images: int = 2000
@@ -64,8 +68,14 @@ class DatasetSpec:
     min_pixels: int = 40
     difficult_fraction: float = 0.3
     jpeg_quality: int = 92
+    view_spread: float = 1.3
+    min_distance: float = 0.8
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.view_spread <= math.pi + 1e-9:
+            raise UsageError(f"--view-spread must be within 0 to 180 degrees, got {math.degrees(self.view_spread):g}")
+        if not 0.0 < self.min_distance < 4.0:
+            raise UsageError(f"--min-distance must be above 0 and below 4 m, got {self.min_distance}")
         if self.images < 1:
             raise UsageError(f"--images must be at least 1, got {self.images}")
         if self.per_world < 1:
@@ -108,8 +118,28 @@ def _world_seed(spec: DatasetSpec, k: int) -> int:
     return int(np.random.default_rng([spec.seed, 99, k]).integers(1 << 31))
 
 
-def _viewpoint(rng: np.random.Generator, world: Any, clear: np.ndarray, origin: tuple[float, float]) -> np.ndarray | None:
-    """A camera pose ``T_map_cam`` at robot height in free space, or ``None`` after too many tries."""
+def _facing(rng: np.random.Generator, o: Any, spread: float, min_distance: float) -> tuple[float, float, float]:
+    """A camera place ``(x, y, yaw)`` looking at object ``o``: ``min_distance`` to 4 m off its face,
+    within ``spread`` radians of its front (its local +y), aimed at its centre give or take 0.25 rad."""
+    d = o.size[1] / 2 + float(rng.uniform(min_distance, 4.0))
+    ang = o.yaw + math.pi / 2 + float(rng.uniform(-spread, spread))
+    x, y = o.xy[0] + d * math.cos(ang), o.xy[1] + d * math.sin(ang)
+    return x, y, math.atan2(o.xy[1] - y, o.xy[0] - x) + float(rng.normal(0, 0.25))
+
+
+def _viewpoint(
+    rng: np.random.Generator,
+    world: Any,
+    clear: np.ndarray,
+    origin: tuple[float, float],
+    spread: float = 1.3,
+    min_distance: float = 0.8,
+) -> np.ndarray | None:
+    """A camera pose ``T_map_cam`` at robot height in free space, or ``None`` after too many tries.
+
+    Nine views in ten look at one labelled object from ``min_distance`` to 4 m off its face and
+    within ``spread`` radians of its front; the rest stand anywhere in a room, looking anywhere.
+    """
     labelled = [o for o in world.objects if o.label is not None]
     res = 0.1
 
@@ -120,10 +150,7 @@ def _viewpoint(rng: np.random.Generator, world: Any, clear: np.ndarray, origin: 
     for _ in range(200):
         if labelled and rng.random() < 0.9:
             o = labelled[int(rng.integers(len(labelled)))]
-            d = o.size[1] / 2 + float(rng.uniform(0.8, 4.0))
-            ang = o.yaw + math.pi / 2 + float(rng.uniform(-1.3, 1.3))
-            x, y = o.xy[0] + d * math.cos(ang), o.xy[1] + d * math.sin(ang)
-            yaw = math.atan2(o.xy[1] - y, o.xy[0] - x) + float(rng.normal(0, 0.25))
+            x, y, yaw = _facing(rng, o, spread, min_distance)
         else:
             room = world.rooms[int(rng.integers(len(world.rooms)))]
             x, y = float(rng.uniform(room.x0, room.x1)), float(rng.uniform(room.y0, room.y1))
@@ -247,7 +274,7 @@ def simulate_dataset(
                 assert clear is not None
                 assert origin is not None
                 rng = np.random.default_rng([spec.seed, k, i])
-                T = _viewpoint(rng, world, clear, origin)
+                T = _viewpoint(rng, world, clear, origin, spec.view_spread, spec.min_distance)
                 if T is None:
                     raise UsageError(f"world random-{wseed}: no free viewpoint found")
                 rgb, view = renderer.render_color(cam, T, rng)
