@@ -51,7 +51,13 @@ def server_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 def _client(url: str, api_key: str | None, retries: int) -> Any:
     from annotate.client import LabelStudioClient
+    from annotate.errors import LabelStudioAuthError
 
+    if not api_key or not api_key.strip():
+        raise LabelStudioAuthError(
+            f"{url}: no API key: set LABEL_STUDIO_API_KEY (or pass --api-key) to a personal access token "
+            "or legacy token (Label Studio: Account & Settings)"
+        )
     return LabelStudioClient(url, api_key, retries=retries)
 
 

@@ -114,11 +114,10 @@ class LabelStudioClient:
     ) -> None:
         parts = urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.netloc:
-            raise UsageError(f"--url {url!r}: not an http:// or https:// server address")
+            raise UsageError(f"Label Studio address {url!r}: not an http:// or https:// server address")
         if not api_key or not api_key.strip():
             raise LabelStudioAuthError(
-                f"{url}: no API key: set LABEL_STUDIO_API_KEY (or pass --api-key) to a personal access token "
-                "or legacy token (Label Studio: Account & Settings)"
+                f"{url}: no API key: give a personal access token or legacy token (Label Studio: Account & Settings)"
             )
         self.url = url.rstrip("/")
         self._key = api_key.strip()
@@ -227,7 +226,7 @@ class LabelStudioClient:
                     reason = "connection failed"
                 tries = f" after {attempt + 1} tries" if attempt else ""
                 raise LabelStudioUnreachableError(
-                    f"{self.url}: cannot reach Label Studio ({reason}{tries}); is the server running and --url right?"
+                    f"{self.url}: cannot reach Label Studio ({reason}{tries}); is the server running at that address?"
                 ) from None
             retry_set = _RETRY_STATUS if safe else _RETRY_STATUS_UNSAFE
             if resp.status_code in retry_set and attempt < self.retries:
@@ -258,7 +257,7 @@ class LabelStudioClient:
         except ValueError:
             kind = resp.headers.get("Content-Type", "?").split(";")[0]
             raise LabelStudioError(
-                f"{self.url}: {method} {path} answered {kind}, not JSON: is --url a Label Studio server?"
+                f"{self.url}: {method} {path} answered {kind}, not JSON: is that address a Label Studio server?"
             ) from None
 
     def _check(self, resp: requests.Response, method: str, path: str) -> None:
@@ -268,14 +267,12 @@ class LabelStudioClient:
         detail = _detail(resp)
         if code == 401:
             how = "a personal access token" if self.key_kind == "personal" else "a legacy token (40 hex characters)"
-            raise LabelStudioAuthError(
-                f"{self.url}: the API key was refused ({detail}); it was read as {how}: check LABEL_STUDIO_API_KEY or --api-key"
-            )
+            raise LabelStudioAuthError(f"{self.url}: the API key was refused ({detail}); it was read as {how}: check the key")
         if code == 403:
             raise LabelStudioAuthError(f"{self.url}: {method} {path} is not allowed for this key's user ({detail})")
         if 300 <= code < 400:
             raise LabelStudioError(
-                f"{self.url}: {method} {path} was redirected to {resp.headers.get('Location', '?')}: is --url the server root?"
+                f"{self.url}: {method} {path} was redirected to {resp.headers.get('Location', '?')}: is that address the server root?"
             )
         if code == 404:
             raise LabelStudioError(f"{self.url}: {method} {path}: not found ({detail})")

@@ -1,4 +1,4 @@
-"""Driving a logged session through the pipeline; the demo (replay itself is planned)."""
+"""Driving a logged session through the pipeline: the replay loop, its outputs, map evaluation and the demo."""
 
 from replay.demo import DemoResult, run_demo
 

@@ -24,7 +24,6 @@ import numpy as np
 
 from replay.evaluate import evaluate_map, frame_eval_from
 from replay.outputs import frame_record, write_outputs
-from toolkit import __version__
 from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text
@@ -34,6 +33,7 @@ from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
 from toolkit.session.sync import FrameIterator
 from toolkit.sim.oracle import TruthDetector, detectable, in_frame_truth
+from toolkit.version import __version__
 
 __all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_frame_truth", "replay"]
 

@@ -25,10 +25,10 @@ from reports.collect import Inputs, collect_inputs
 from reports.document import Figure, Para, Section, Table
 from reports.render import render_html, render_markdown
 from reports.sections import BuildContext, build_sections
-from toolkit import __version__
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_text
 from toolkit.provenance import environment
+from toolkit.version import __version__
 
 __all__ = ["ReportResult", "build_report"]
 

@@ -159,7 +159,7 @@ def test_unreachable_server_and_a_server_that_is_not_label_studio(stub: Scripted
     assert waits == [0.5, 1.0]
     stub.on("GET", "/api/projects/", (200, "<html>a web page</html>", {"Content-Type": "text/html"}))
     c2, _ = client(stub)
-    with pytest.raises(LabelStudioError, match="answered text/html, not JSON: is --url a Label Studio server"):
+    with pytest.raises(LabelStudioError, match="answered text/html, not JSON: is that address a Label Studio server"):
         c2.find_project("lab")
 
 
@@ -185,7 +185,7 @@ def test_unreachable_pull_is_one_line_with_exit_1(tmp_path: Any) -> None:
     )
     assert r.exit_code == 1
     assert r.output.strip().splitlines() == [
-        f"Error: http://127.0.0.1:{port}: cannot reach Label Studio (connection refused); is the server running and --url right?"
+        f"Error: http://127.0.0.1:{port}: cannot reach Label Studio (connection refused); is the server running at that address?"
     ]
 
 

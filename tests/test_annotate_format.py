@@ -99,7 +99,7 @@ def test_key_kinds_and_the_key_never_in_repr() -> None:
     assert key_kind("0123456789abcdef0123456789abcdef01234567") == "legacy"
     c = LabelStudioClient("http://127.0.0.1:9", pat)
     assert pat not in repr(c) and "personal" in repr(c)
-    with pytest.raises(LabelStudioAuthError, match="no API key: set LABEL_STUDIO_API_KEY"):
+    with pytest.raises(LabelStudioAuthError, match="no API key: give a personal access token"):
         LabelStudioClient("http://127.0.0.1:9", "  ")
     with pytest.raises(UsageError, match="not an http"):
         LabelStudioClient("127.0.0.1:8080", "k")

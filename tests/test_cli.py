@@ -27,7 +27,6 @@ TOP_COMMANDS = {
     "simulate",
     "demo",
 }
-PLANNED: list[str] = []
 
 
 def run(*args: str) -> object:

@@ -83,3 +83,17 @@ def test_grid_world_cell_round_trip_with_rotated_origin() -> None:
     c, s = np.cos(0.3), np.sin(0.3)
     assert np.allclose(world[0], [-1.0 + 0.025 * (c - s), 2.0 + 0.025 * (s + c)])
     assert g.contains(np.array([[60, 0], [0, -1], [59, 39]])).tolist() == [False, False, True]
+
+
+def test_nms_suppresses_within_a_class_only_and_keeps_by_score() -> None:
+    from toolkit.geometry import nms
+
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [0, 0, 10, 10], [20, 20, 30, 30]], np.float32)
+    scores = np.array([0.5, 0.9, 0.7, 0.9], np.float32)
+    # without labels the 0.9 box suppresses both boxes it overlaps at IoU 0.68 and 1.0; ties keep input order
+    assert nms(boxes, scores, 0.5).tolist() == [1, 3]
+    # box 2 is of another class than box 1 and survives it; box 0 is of box 1's class and goes
+    assert nms(boxes, scores, 0.5, np.array([0, 0, 1, 0])).tolist() == [1, 3, 2]
+    # at a threshold above their IoU nothing is suppressed except the exact duplicate of a better box
+    assert nms(boxes, scores, 0.7).tolist() == [1, 3, 2]
+    assert nms(np.zeros((0, 4)), np.zeros(0), 0.5).tolist() == []

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from toolkit.config import MgpConfig
-from toolkit.mgp import Propagator, merge, merge_indexed, nms, propagate_per_box
+from toolkit.geometry import nms
+from toolkit.mgp import Propagator, merge, merge_indexed, propagate_per_box
 from toolkit.records import Detections
 
 CLASSES = ("sofa", "chair", "tv")

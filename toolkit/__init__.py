@@ -8,8 +8,7 @@ from __future__ import annotations
 from toolkit.config import PipelineConfig, load_config
 from toolkit.errors import ConfigError, DecodeError, SemmapError, SessionError, SyncError, TFError, UsageError
 from toolkit.records import CameraIntrinsics, Frame, LaserScan, OccupancyGrid, Odometry, StampedTransform
-
-__version__ = "0.1.0"
+from toolkit.version import __version__
 
 __all__ = [
     "CameraIntrinsics",

@@ -25,10 +25,11 @@ from torch import nn
 from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
 from torchvision.models.detection.ssd import SSD, SSDHead
 
-from toolkit import __version__
 from toolkit.config import DetectorConfig
 from toolkit.errors import UsageError
+from toolkit.geometry import nms
 from toolkit.records import Detections, Frame
+from toolkit.version import __version__
 
 __all__ = [
     "BASE_NETS",
@@ -335,36 +336,6 @@ def _decode(rel: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     return np.stack([pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw, pcy + 0.5 * ph], 1)
 
 
-def _batched_nms(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou: float) -> np.ndarray:
-    """Indices kept by class-wise NMS, by decreasing score (torchvision's ``batched_nms``: a box is
-    suppressed by a higher-scored one of its class with IoU above ``iou``)."""
-    if len(boxes) == 0:
-        return np.zeros(0, np.int64)
-    # One NMS over all classes, with each class moved to its own region of the plane.
-    off = labels.astype(np.float64)[:, None] * (float(boxes.max()) + 1.0)
-    b = boxes.astype(np.float64) + off
-    order = np.argsort(-scores, kind="stable")
-    b = b[order]
-    area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    keep = []
-    alive = np.ones(len(b), bool)
-    for i in range(len(b)):
-        if not alive[i]:
-            continue
-        keep.append(i)
-        rest = np.nonzero(alive[i + 1 :])[0] + i + 1
-        if rest.size == 0:
-            break
-        ix0 = np.maximum(b[i, 0], b[rest, 0])
-        iy0 = np.maximum(b[i, 1], b[rest, 1])
-        ix1 = np.minimum(b[i, 2], b[rest, 2])
-        iy1 = np.minimum(b[i, 3], b[rest, 3])
-        inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-        ov = inter / np.maximum(area[i] + area[rest] - inter, 1e-12)
-        alive[rest[ov > iou]] = False
-    return order[np.array(keep, np.int64)]
-
-
 def postprocess(
     cls_logits: torch.Tensor | np.ndarray,
     bbox_regression: torch.Tensor | np.ndarray,
@@ -400,7 +371,7 @@ def postprocess(
             a_idx, c_idx, sc = a_idx[keep_mask], c_idx[keep_mask], sc[keep_mask]
         boxes = np.clip(_decode(regs[a_idx], anc[a_idx]), 0.0, float(input_size))
         lab = (c_idx + 1).astype(np.int64)
-        keep = _batched_nms(boxes, sc, lab, nms_thresh)[:max_det]
+        keep = nms(boxes, sc, nms_thresh, lab)[:max_det]
         scale = np.array([w / input_size, h / input_size, w / input_size, h / input_size], np.float32)
         out.append(
             (

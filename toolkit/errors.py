@@ -11,7 +11,6 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DecodeError",
-    "NotBuiltError",
     "SemmapError",
     "SessionError",
     "SyncError",
@@ -38,10 +37,6 @@ class UsageError(SemmapError):
 
 class ConfigError(UsageError):
     """A config file or value is malformed, unknown or out of range."""
-
-
-class NotBuiltError(UsageError):
-    """A command or option that exists in the interface but is not implemented yet."""
 
 
 class SessionError(SemmapError):

@@ -1,4 +1,4 @@
-"""Rigid transforms and quaternions.
+"""Rigid transforms and quaternions; box overlap (IoU) and non-maximum suppression.
 
 Conventions: quaternions are ``(x, y, z, w)`` as in ROS messages, unit norm; a transform ``T_a_b`` is a
 ``(4, 4) float64`` homogeneous matrix that maps points expressed in frame ``b`` into frame ``a``
@@ -16,6 +16,7 @@ __all__ = [
     "invert_transform",
     "iou_matrix",
     "matrix_from_quat",
+    "nms",
     "quat_from_matrix",
     "quat_from_yaw",
     "quat_multiply",
@@ -144,3 +145,30 @@ def iou_matrix(a: NDArray[np.floating], b: NDArray[np.floating], over_a: bool = 
         return np.where(area_a[:, None] > 0, inter / np.maximum(area_a[:, None], 1e-12), 0.0)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def nms(
+    boxes: NDArray[np.floating], scores: NDArray[np.floating], iou: float, labels: NDArray[np.integer] | None = None
+) -> NDArray[np.int64]:
+    """Greedy non-maximum suppression of XYXY boxes: the indices kept, by decreasing score (ties in
+    input order). A box goes when a higher-scored kept box overlaps it with IoU above ``iou``; with
+    ``labels``, only a box of its own class can suppress it (torchvision's ``batched_nms``)."""
+    n = len(boxes)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    b = np.asarray(boxes, np.float64)[order]
+    lab = None if labels is None else np.asarray(labels)[order]
+    alive = np.ones(n, bool)
+    keep = []
+    for i in range(n):
+        if not alive[i]:
+            continue
+        keep.append(i)
+        rest = np.nonzero(alive[i + 1 :])[0] + i + 1
+        if rest.size == 0:
+            break
+        if lab is not None:
+            rest = rest[lab[rest] == lab[i]]
+        alive[rest[iou_matrix(b[i : i + 1], b[rest])[0] > iou]] = False
+    return order[np.array(keep, np.int64)]

@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
+from toolkit.geometry import iou_matrix
 from toolkit.localise import box_pixels, footprint_cells, localise, segment_object, to_cell, to_map
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap, extract_objects
@@ -181,21 +182,17 @@ def without_confusions(smap: SemanticMap, support_share: float, overlap: float, 
     if support_share <= 0:
         return smap
 
-    def inside(a: MapObject, b: MapObject) -> float:
-        ix = max(0, min(a.x + a.w, b.x + b.w) - max(a.x, b.x))
-        iy = max(0, min(a.y + a.h, b.y + b.h) - max(a.y, b.y))
-        return ix * iy / max(1, a.w * a.h)
-
-    def frames(o: MapObject) -> int:
-        return o.support.frames if o.support is not None else 0
-
+    objs = smap.objects
+    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
+    inside = iou_matrix(rects, rects, over_a=True)  # [i, j]: the share of i's rectangle inside j's
+    frames = [o.support.frames if o.support is not None else 0 for o in objs]
     gone = {
         o.id
-        for o in smap.objects
+        for i, o in enumerate(objs)
         if o.label not in stacked
         and any(
-            k.label != o.label and k.label not in stacked and frames(o) < support_share * frames(k) and inside(o, k) >= overlap
-            for k in smap.objects
+            k.label != o.label and k.label not in stacked and frames[i] < support_share * frames[j] and inside[i, j] >= overlap
+            for j, k in enumerate(objs)
         )
     }
     if not gone:

@@ -29,28 +29,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.config import MgpConfig
-from toolkit.geometry import iou_matrix
+from toolkit.geometry import iou_matrix, nms
 from toolkit.records import Detections
 
-__all__ = ["Propagator", "merge", "merge_indexed", "nms", "propagate_per_box"]
-
-
-def nms(boxes: NDArray[np.float32], scores: NDArray[np.float32], iou: float) -> NDArray[np.int64]:
-    """Indices kept by greedy NMS (highest score first)."""
-    order = np.argsort(-scores, kind="stable")
-    keep = []
-    x0, y0, x1, y1 = boxes.T
-    area = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
-    while order.size:
-        i = order[0]
-        keep.append(i)
-        rest = order[1:]
-        ix0, iy0 = np.maximum(x0[i], x0[rest]), np.maximum(y0[i], y0[rest])
-        ix1, iy1 = np.minimum(x1[i], x1[rest]), np.minimum(y1[i], y1[rest])
-        inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-        ov = inter / np.maximum(area[i] + area[rest] - inter, 1e-9)
-        order = rest[ov <= iou]
-    return np.array(keep, np.int64)
+__all__ = ["Propagator", "merge", "merge_indexed", "propagate_per_box"]
 
 
 def merge(fresh: Detections, propagated: Detections, iou: float, fresh_wins: bool = False) -> Detections:
@@ -75,11 +57,7 @@ def merge_indexed(
     # bonus above any score puts every fresh box ahead of every propagated one in the NMS order.
     scores = np.concatenate([fresh.scores + (2.0 if fresh_wins else 1e-6), propagated.scores])
     flags = np.concatenate([fresh.propagated, np.ones(len(propagated), bool)])
-    keep = []
-    for c in np.unique(labels):
-        idx = np.nonzero(labels == c)[0]
-        keep.extend(idx[nms(boxes[idx], scores[idx], iou)].tolist())
-    keep_a = np.array(sorted(keep), np.int64)
+    keep_a = np.sort(nms(boxes, scores, iou, labels))
     real = np.concatenate([fresh.scores, propagated.scores])
     return Detections(boxes[keep_a], labels[keep_a], real[keep_a], flags[keep_a], fresh.classes), keep_a
 

@@ -15,7 +15,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from toolkit import __version__
+from toolkit.version import __version__
 
 __all__ = ["environment", "git_commit", "path_checksum", "peak_rss_mb"]
 

@@ -1,3 +1,3 @@
-"""Datasets, augmentation, the training engine and the evaluator of the Light_L SSD (planned)."""
+"""Training the Light_L SSD: datasets, augmentation, the training engine, hard-example mining, evaluation, export."""
 
 __all__: list[str] = []

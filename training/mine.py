@@ -35,7 +35,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from toolkit import __version__
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_bytes, atomic_write_text
@@ -45,6 +44,7 @@ from toolkit.session.sync import FrameIterator
 from toolkit.sim.dataset import box_flags, open_dataset_folder, voc_xml, write_index
 from toolkit.sim.oracle import match_frame
 from toolkit.sim.session import truth_path
+from toolkit.version import __version__
 
 __all__ = ["MineResult", "MineSpec", "mine_sessions"]
 

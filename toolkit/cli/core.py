@@ -14,7 +14,6 @@ import click
 
 from toolkit.cli.main import CONTEXT, PluginGroup
 from toolkit.config import PipelineConfig, dump_config_yaml, load_config, write_config_file
-from toolkit.errors import NotBuiltError
 from toolkit.files import atomic_write_text
 
 __all__ = [
@@ -28,17 +27,11 @@ __all__ = [
     "eval_group",
     "eval_repair_cmd",
     "inspect_cmd",
-    "not_built",
     "repair_cmd",
     "simulate_dataset_cmd",
     "simulate_group",
     "simulate_session_cmd",
 ]
-
-
-def not_built(command: str, issue: str) -> None:
-    """Raise the error every command that exists only as an interface gives (exit code 2)."""
-    raise NotBuiltError(f"'semmap {command}' is not built yet ({issue}); nothing was done")
 
 
 def config_option(f: Callable[..., Any]) -> Callable[..., Any]:
@@ -348,7 +341,7 @@ def _bench_sample(folder: Path, frames: int) -> Path:
     return write_sample_session(folder / "bench.bag", "ros1", spec)
 
 
-# ---------------------------------------------------------------------------------------------- planned
+# ---------------------------------------------------------------------------------------------- repair
 
 
 def _repair_options(f: Callable[..., Any]) -> Callable[..., Any]:

@@ -15,8 +15,8 @@ from typing import Any
 
 import click
 
-from toolkit import __version__
 from toolkit.errors import SemmapError
+from toolkit.version import __version__
 
 __all__ = ["SemmapGroup", "cli", "main"]
 
@@ -99,7 +99,3 @@ def cli(ctx: click.Context, verbose: int, debug: bool) -> None:
 def main() -> None:
     """Console entry point."""
     cli(prog_name="semmap")
-
-
-PLANNED = {**CONTEXT, "ignore_unknown_options": True, "allow_extra_args": True}
-"""Context settings of a command that exists only as an interface: it takes any arguments and refuses."""

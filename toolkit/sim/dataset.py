@@ -28,7 +28,6 @@ from xml.sax.saxutils import escape
 import cv2
 import numpy as np
 
-from toolkit import __version__
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_bytes, atomic_write_text
 from toolkit.geometry import transform_from_tq
@@ -37,6 +36,7 @@ from toolkit.sim.robot import free_space
 from toolkit.sim.session import OPTICAL, KinectRig
 from toolkit.sim.truth import visible_objects
 from toolkit.sim.world import CLASSES, make_world
+from toolkit.version import __version__
 
 __all__ = ["DatasetResult", "DatasetSpec", "box_flags", "simulate_dataset", "voc_xml", "write_index"]
 
