@@ -8,8 +8,8 @@ from typing import Any
 
 import click
 
-from toolkit.cli.core import _Progress, config_option
 from toolkit.cli.main import CONTEXT
+from toolkit.cli.options import Progress, config_option, device_option, json_option
 from toolkit.config import load_config
 
 
@@ -119,7 +119,7 @@ def annotate() -> None:
     help="Skip frames whose 64-bit image hash is this close to a frame already taken (-1 = keep all).",
 )
 @config_option
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@json_option()
 def extract_cmd(
     session: str,
     out_dir: str,
@@ -146,7 +146,7 @@ def extract_cmd(
     from annotate.extract import ExtractSpec, extract_frames
 
     spec = ExtractSpec(every_m, every_deg, every_s, max_frames, min_sharpness, max_dup_bits)
-    bar = _Progress("extract", "frame")
+    bar = Progress("extract", "frame")
     try:
         res = extract_frames(session, out_dir, spec, load_config(config_path), progress=bar)
     finally:
@@ -194,9 +194,9 @@ def extract_cmd(
     type=click.Path(file_okay=False),
     help="The server's LOCAL_FILES_DOCUMENT_ROOT as seen from here (default: that environment variable).",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@device_option()
 @click.option("--batch", default=50, show_default=True, type=click.IntRange(1, 100), help="Tasks per import request.")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@json_option()
 def push_cmd(
     frames_dir: str,
     url: str,
@@ -227,7 +227,7 @@ def push_cmd(
     from annotate.push import PushSpec, push_frames
 
     spec = PushSpec(project, _labels(labels), weights, storage, document_root, score, batch, device)
-    bar = _Progress("push", "task")
+    bar = Progress("push", "task")
     with _client(url, api_key, retries) as client:
         try:
             res = push_frames(frames_dir, client, spec, progress=bar)
@@ -300,7 +300,7 @@ def _print_dataset(res: Any) -> None:
     type=click.Path(file_okay=False),
     help="Where local-files images are on this machine (default: LOCAL_FILES_DOCUMENT_ROOT); else they are downloaded.",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@json_option()
 def pull_cmd(
     url: str,
     project: str,
@@ -361,7 +361,7 @@ def pull_cmd(
 )
 @click.option("--val", "val_fraction", default=0.1, show_default=True, type=click.FloatRange(0, 1, max_open=True))
 @click.option("--test", "test_fraction", default=0.1, show_default=True, type=click.FloatRange(0, 1, max_open=True))
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@json_option()
 def convert_cmd(
     export_file: str,
     out_dir: str,
@@ -406,7 +406,7 @@ def convert_cmd(
 @click.option("--storage", type=click.Choice(["auto", "local", "upload"]), default="auto", show_default=True, help="As for push.")
 @click.option("--document-root", default=None, type=click.Path(file_okay=False), help="As for push.")
 @config_option
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@json_option()
 def propose_cmd(
     session: str,
     frames_dir: str,
@@ -434,7 +434,7 @@ def propose_cmd(
     from annotate.propose import ProposeSpec, propose_frames
 
     spec = ProposeSpec(project, span, every, storage, document_root)
-    bar = _Progress("propose", "seed")
+    bar = Progress("propose", "seed")
     with _client(url, api_key, retries) as client:
         try:
             res = propose_frames(session, frames_dir, client, spec, load_config(config_path), progress=bar)

@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from replay.run import TruthDetector, replay
+from replay.run import replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
+from toolkit.pipeline import make_detector
 from toolkit.provenance import environment, path_checksum
 from toolkit.sim.session import truth_path
 
@@ -61,19 +62,10 @@ def bench_replay(
     src = Path(session)
     tf = truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
-    if detector_kind == "truth":
-        if truth is None:
-            raise UsageError(f"--detector truth needs the ground truth beside the session ({tf} is missing)")
-        det: Any = TruthDetector(truth)
-        classes = det.classes
-        name = "ground-truth oracle"
-    else:
-        from toolkit.detector import Detector
-
-        det = Detector.from_config(cfg.detector, weights)
-        classes = tuple(det.classes)
-        name = f"Light_L ({cfg.detector.runtime} on {det.device})"
-        det([np.zeros((480, 640, 3), np.uint8)])  # warm-up, untimed
+    det, name = make_detector(detector_kind, cfg.detector, weights, truth, tf)
+    classes = tuple(det.classes)
+    if detector_kind != "truth":
+        det([np.zeros((480, 640, 3), np.uint8)])  # type: ignore[operator]  # warm-up, untimed
     if truth is not None and list(truth["classes"]) != list(classes):
         truth = None  # a session from another class list: no scores, only speed
     rows = []

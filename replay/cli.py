@@ -4,11 +4,20 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import click
 
-from toolkit.cli.core import config_option
 from toolkit.cli.main import CONTEXT
+from toolkit.cli.options import (
+    config_option,
+    detector_kind_option,
+    device_option,
+    json_option,
+    json_out_options,
+    runtime_option,
+    weights_option,
+)
 from toolkit.config import load_config
 
 
@@ -18,20 +27,8 @@ from toolkit.config import load_config
 @click.option(
     "--out", "out_dir", default=None, type=click.Path(file_okay=False), help="Run folder (default: runs/replay/<session name>)."
 )
-@click.option(
-    "--weights",
-    default=None,
-    type=click.Path(dir_okay=False),
-    help="Detector checkpoint (default: config, then the bundled model).",
-)
-@click.option(
-    "--detector",
-    "detector_kind",
-    type=click.Choice(["model", "truth"]),
-    default="model",
-    show_default=True,
-    help="'truth' uses a simulated session's ground-truth boxes (an oracle that isolates the mapping stages).",
-)
+@weights_option("Detector checkpoint (default: config, then the bundled model).", exists=False)
+@detector_kind_option()
 @click.option(
     "--truth",
     "truth_file",
@@ -39,7 +36,7 @@ from toolkit.config import load_config
     type=click.Path(exists=True, dir_okay=False),
     help="Ground truth (default: <SESSION>.truth.json when present).",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Override detector.device.")
+@device_option(None)
 @click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
 @click.option(
     "--mgp",
@@ -51,20 +48,7 @@ from toolkit.config import load_config
 @click.option("--no-mgp", is_flag=True, help="Do not propagate boxes between frames.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run in --out from its state.npz.")
-def replay(
-    session: str,
-    config_path: str | None,
-    out_dir: str | None,
-    weights: str | None,
-    detector_kind: str,
-    truth_file: str | None,
-    device: str | None,
-    detect_every: int | None,
-    mgp_direction: str | None,
-    no_mgp: bool,
-    limit: int | None,
-    resume: bool,
-) -> None:
+def replay(session: str, config_path: str | None, mgp_direction: str | None, **rest: Any) -> None:
     """Replay a session through repair, detection, MGP, localisation and Bayes fusion into a semantic map.
 
     Writes semantic_map.png / semantic_map_raw.png, semantic_map.txt (id label x y w h in cells) and
@@ -83,13 +67,13 @@ def replay(
     cfg = load_config(config_path)
     if mgp_direction is not None:
         cfg = dataclasses.replace(cfg, mgp=dataclasses.replace(cfg.mgp, direction=mgp_direction))
-    run_replay(session, cfg, out_dir, weights, detector_kind, truth_file, device, detect_every, no_mgp, limit, resume)
+    run_replay(session, cfg, **rest)
 
 
 @click.command("query", context_settings=CONTEXT)
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.argument("label")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+@json_option("Print JSON.")
 def query(run_dir: str, label: str, as_json: bool) -> None:
     """Map positions (metres) of every object of LABEL in a replay run.
 
@@ -188,8 +172,7 @@ def demo(out_dir: str, config_path: str | None, frames: int) -> None:
 @click.command("map", context_settings=CONTEXT)
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.argument("truth_file", required=False, type=click.Path(exists=True, dir_okay=False))
-@click.option("--json", "as_json", is_flag=True, help="Print the whole evaluation as JSON.")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Also write the JSON here.")
+@json_out_options
 def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str | None) -> None:
     """Score a replay run's semantic map against the ground truth of its simulated session.
 
@@ -242,15 +225,8 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
 @click.command("replay", context_settings=CONTEXT)
 @click.argument("session", type=click.Path(exists=True))
 @config_option
-@click.option("--weights", default=None, type=click.Path(exists=True, dir_okay=False), help="Detector checkpoint.")
-@click.option(
-    "--detector",
-    "detector_kind",
-    type=click.Choice(["model", "truth"]),
-    default="model",
-    show_default=True,
-    help="'truth' times the mapping stages alone with the ground-truth oracle.",
-)
+@weights_option("Detector checkpoint (default: config, then the bundled model).")
+@detector_kind_option(help="'truth' times the mapping stages alone with the ground-truth oracle.")
 @click.option(
     "--case",
     "cases",
@@ -258,10 +234,9 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
     metavar="N[:MGP]",
     help="Detect every N frames, MGP forward|backward|both|off (repeatable; default 1:forward 3:forward 3:both).",
 )
-@click.option("--runtime", type=click.Choice(["torch", "onnxruntime"]), default=None, help="Override detector.runtime.")
+@runtime_option(None)
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames per case.")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+@json_out_options
 def bench_replay_cmd(
     session: str,
     config_path: str | None,
@@ -283,7 +258,7 @@ def bench_replay_cmd(
       semmap bench replay demo_out/sim_apartment_tour_1000.bag --limit 300 --out bench_replay.json
     """
     from replay.bench import DEFAULT_CASES, bench_replay, parse_case
-    from toolkit.cli.core import write_json_or_echo
+    from toolkit.cli.options import write_json_or_echo
 
     parsed = tuple(parse_case(c) for c in cases) or DEFAULT_CASES
     res = bench_replay(
@@ -296,4 +271,4 @@ def bench_replay_cmd(
         runtime,
         progress=lambda m: click.echo(m, err=True),
     )
-    write_json_or_echo(res, out)
+    write_json_or_echo(res, out, as_json)

@@ -8,9 +8,10 @@ from pathlib import Path
 
 import click
 
-from replay.run import TruthDetector, replay
+from replay.run import replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
+from toolkit.pipeline import make_detector
 from toolkit.sim.session import truth_path
 
 __all__ = ["run_replay"]
@@ -38,19 +39,10 @@ def run_replay(
     src = Path(session)
     tf = Path(truth_file) if truth_file else truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
-    if detector_kind == "truth":
-        if truth is None:
-            raise UsageError(f"--detector truth needs the ground truth ({tf} is missing; pass --truth)")
-        det = TruthDetector(truth)
-        classes = det.classes
-    else:
-        from toolkit.detector import Detector
-
-        model = Detector.from_config(cfg.detector, weights)
-        det = model  # type: ignore[assignment]
-        classes = tuple(model.classes)
-        if truth is not None and list(truth["classes"]) != list(classes):
-            raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")
+    det, _ = make_detector(detector_kind, cfg.detector, weights, truth, tf)
+    classes = tuple(det.classes)
+    if truth is not None and list(truth["classes"]) != list(classes):
+        raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")
     out = Path(out_dir) if out_dir else Path("runs") / "replay" / src.name.replace(".", "_")
     bar = tqdm(desc="replay", unit="frame", total=limit, dynamic_ncols=True, leave=False)
 

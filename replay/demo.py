@@ -74,20 +74,16 @@ def run_demo(
             pass
         stats = it.stats
     picture = draw_session_preview(session_path, truth_path(session_path), out / "demo_overview.png")
-    from replay.run import TruthDetector, replay
+    from replay.run import replay
     from toolkit.detector import BUNDLED_WEIGHTS
-    from toolkit.pipeline import FrameDetector
+    from toolkit.pipeline import make_detector
 
     truth = json.loads(truth_path(session_path).read_text())
-    if BUNDLED_WEIGHTS.exists():
-        from toolkit.detector import Detector
-
-        model = Detector.from_config(cfg.detector, BUNDLED_WEIGHTS)
-        det: FrameDetector = model
-        kind, classes = "bundled Light_L model", tuple(model.classes)
-    else:
-        oracle = TruthDetector(truth)
-        det, kind, classes = oracle, "ground-truth oracle (no bundled weights in this checkout yet)", oracle.classes
+    det, _ = make_detector("auto", cfg.detector, BUNDLED_WEIGHTS, truth)
+    classes = tuple(det.classes)
+    kind = (
+        "bundled Light_L model" if BUNDLED_WEIGHTS.exists() else "ground-truth oracle (no bundled weights in this checkout yet)"
+    )
     res = replay(session_path, out / "replay", cfg, det, classes, truth=truth, progress=replay_progress)
     return DemoResult(
         session_path,

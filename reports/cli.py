@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from toolkit.cli.main import CONTEXT
+from toolkit.cli.options import detector_kind_option, realdata_option, weights_option
 
 __all__ = ["build_cmd", "paper_cmd", "report"]
 
@@ -42,12 +43,7 @@ def report() -> None:
     "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Report folder (report.html, report.md, figures/)."
 )
 @click.option("--title", default=None, help="Report title.")
-@click.option(
-    "--realdata",
-    default=None,
-    type=click.Path(exists=True, file_okay=False),
-    help="Real-data folder for the before/after depth pictures (default: $SEMMAP_REALDATA, then ../shared/realdata).",
-)
+@realdata_option("Real-data folder for the before/after depth pictures (default: $SEMMAP_REALDATA, then ../shared/realdata).")
 def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata: str | None) -> None:
     """Write report.html (self-contained), report.md and figures/*.png from runs, benchmarks and evaluations.
 
@@ -74,19 +70,11 @@ def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata
 @report.command("paper", context_settings=CONTEXT)
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Folder for the work and the report.")
 @click.option("--quick", is_flag=True, help="CI-sized: small sessions, dataset and benchmark times (a few minutes on 2 cores).")
-@click.option(
-    "--weights",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="Detector checkpoint (default: the bundled model when this checkout has it).",
-)
-@click.option(
-    "--detector",
-    "detector_kind",
-    type=click.Choice(["auto", "model", "truth"]),
-    default="auto",
-    show_default=True,
-    help="auto: the model when weights are found, else the ground-truth oracle (the report says so); model: fail without weights.",
+@weights_option("Detector checkpoint (default: the bundled model when this checkout has it).")
+@detector_kind_option(
+    ("auto", "model", "truth"),
+    "auto",
+    "auto: the model when weights are found, else the ground-truth oracle (the report says so); model: fail without weights.",
 )
 @click.option(
     "--detect-every",

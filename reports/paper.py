@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -36,6 +35,8 @@ from typing import Any
 from reports.build import ReportResult, build_report
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_text
+from toolkit.pipeline import make_detector
+from toolkit.realdata import realdata_root
 
 __all__ = ["FULL", "QUICK", "PaperPlan", "PaperResult", "SessionPlan", "evaluate_detector", "run_paper"]
 
@@ -124,14 +125,6 @@ class PaperResult:
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(data, indent=1, default=str) + "\n")
-
-
-def _realdata() -> Path | None:
-    root = Path(os.environ.get("SEMMAP_REALDATA", "../shared/realdata"))
-    if root.is_dir():
-        return root
-    alt = Path(__file__).resolve().parents[2] / "shared" / "realdata"
-    return alt if alt.is_dir() else None
 
 
 class _Steps:
@@ -270,7 +263,7 @@ def run_paper(
     Raises:
         UsageError: ``detector="model"`` without weights, or weights whose classes are not the simulator's.
     """
-    from replay.run import TruthDetector, replay
+    from replay.run import replay
     from toolkit.config import PipelineConfig, RepairConfig
     from toolkit.provenance import environment, path_checksum
     from toolkit.sim.dataset import DatasetSpec, simulate_dataset
@@ -291,7 +284,7 @@ def run_paper(
         if list(meta["classes"]) != list(CLASSES):
             raise UsageError(f"{wpath}: classes {meta['classes']} are not the simulator's {list(CLASSES)}")
     wsum = path_checksum(wpath) if wpath is not None else None
-    realdata = _realdata()
+    realdata = realdata_root()
     n_steps = len(plan.sessions) * 3 + 7 + (1 if plan.bench_replay_limit else 0)
     steps = _Steps(work, force, progress, n_steps)
     inputs: list[str] = []
@@ -368,14 +361,12 @@ def run_paper(
             def do(rdir: Path = rdir, mgp: bool = mgp, path: Path = path, truth: dict[str, Any] = truth) -> None:
                 nonlocal model
                 if kind == "truth":
-                    det: Any = TruthDetector(truth)
-                    classes = det.classes
+                    det, _ = make_detector("truth", cfg.detector, None, truth)
                 else:
                     if model is None:
-                        from toolkit.detector import Detector
-
-                        model = Detector.from_config(cfg.detector, wpath)
-                    det, classes = model, tuple(model.classes)
+                        model, _ = make_detector("model", cfg.detector, wpath)
+                    det = model
+                classes = tuple(det.classes)
                 resume = (rdir / "state.npz").exists()
                 if rdir.exists() and not resume:
                     shutil.rmtree(rdir)

@@ -8,7 +8,6 @@ point into the sources; figures are written under ``figures/``.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from reports import figures as figs
 from reports.collect import Inputs, ReplayRun, Source, TrainRun, pointer
 from reports.document import NA, Cell, Figure, FigureRow, Para, Section, Table, derived, num, text
 from toolkit.files import atomic_output
+from toolkit.realdata import realdata_root
 
 __all__ = ["BuildContext", "build_sections"]
 
@@ -214,15 +214,6 @@ def _repair_quality(ctx: BuildContext, e: Source) -> list[Table]:
     return out
 
 
-def _realdata(ctx: BuildContext) -> Path | None:
-    if ctx.realdata is not None:
-        return ctx.realdata if ctx.realdata.is_dir() else None
-    env = os.environ.get("SEMMAP_REALDATA")
-    cands = [Path(env)] if env else []
-    cands += [Path("../shared/realdata"), Path(__file__).resolve().parents[2] / "shared" / "realdata"]
-    return next((c for c in cands if c.is_dir()), None)
-
-
 def _repair_figure(ctx: BuildContext, e: Source) -> Figure | Para:
     import dataclasses
 
@@ -230,7 +221,7 @@ def _repair_figure(ctx: BuildContext, e: Source) -> Figure | Para:
     from toolkit.repair import repair_depth
     from toolkit.repair_eval import masked_real_samples
 
-    root = _realdata(ctx)
+    root = realdata_root(ctx.realdata)
     names = (e.data.get("sources", {}).get("masked_real") or {}).get("samples") or []
     if root is None or not names:
         why = "no real frames in this evaluation" if not names else "$SEMMAP_REALDATA is not set or absent"

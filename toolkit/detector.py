@@ -26,6 +26,7 @@ from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
 from torchvision.models.detection.ssd import SSD, SSDHead
 
 from toolkit.config import DetectorConfig
+from toolkit.devices import resolve_device
 from toolkit.errors import UsageError
 from toolkit.geometry import nms
 from toolkit.records import Detections, Frame
@@ -433,7 +434,7 @@ class Detector:
         nms_iou: float = 0.45,
         max_detections: int = 200,
     ) -> None:
-        dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+        dev = resolve_device(device, "detector device")
         path = Path(weights) if weights else BUNDLED_WEIGHTS
         if weights is None and not path.exists():
             raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")

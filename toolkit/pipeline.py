@@ -2,7 +2,7 @@
 
 Example (a notebook user's loop)::
 
-    from toolkit.config import PipelineConfig
+    from toolkit.config import DetectorConfig, PipelineConfig
     from toolkit.detector import Detector
     from toolkit.pipeline import ReplayPipeline
     from toolkit.session.reader import open_session
@@ -32,16 +32,18 @@ ground-truth oracle (:class:`toolkit.sim.oracle.TruthDetector`) both are.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from toolkit.config import PipelineConfig
+from toolkit.config import DetectorConfig, PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.mapping import FrameObservations, MapBuilder
 from toolkit.mgp import Propagator, merge
@@ -49,7 +51,7 @@ from toolkit.records import Detections, Frame
 from toolkit.repair import repair_depth
 from toolkit.semantic_map import SemanticMap
 
-__all__ = ["STAGES", "FrameDetector", "FrameResult", "ReplayPipeline"]
+__all__ = ["STAGES", "FrameDetector", "FrameResult", "ReplayPipeline", "make_detector"]
 
 STAGES = ("repair", "detect", "mgp", "localise", "fusion")
 """The timed stages of :attr:`ReplayPipeline.timings` (seconds, summed over frames)."""
@@ -62,6 +64,39 @@ class FrameDetector(Protocol):
     def classes(self) -> Sequence[str]: ...
 
     def detect(self, frame: Frame) -> Detections: ...
+
+
+def make_detector(
+    kind: str,
+    cfg: DetectorConfig,
+    weights: str | Path | None = None,
+    truth: Mapping[str, Any] | None = None,
+    truth_file: str | os.PathLike[str] | None = None,
+) -> tuple[FrameDetector, str]:
+    """The detector a command asked for, and a name for it in reports.
+
+    ``kind`` is ``model`` (the Light_L checkpoint ``weights``, else ``cfg.weights``, else the bundled
+    model), ``truth`` (the simulated session's ground-truth oracle; needs ``truth``, which
+    ``truth_file`` names in the error when it is missing) or ``auto`` (the model when its weights
+    exist, else the oracle)."""
+    from toolkit.detector import BUNDLED_WEIGHTS
+
+    if kind not in ("model", "truth", "auto"):
+        raise UsageError(f"--detector {kind!r}: choose model, truth or auto")
+    if kind == "auto":
+        path = weights or cfg.weights or BUNDLED_WEIGHTS
+        kind = "model" if Path(path).exists() or truth is None else "truth"
+    if kind == "truth":
+        if truth is None:
+            where = f" ({truth_file} is missing; pass --truth)" if truth_file is not None else ""
+            raise UsageError(f"--detector truth needs the ground truth of a simulated session{where}")
+        from toolkit.sim.oracle import TruthDetector
+
+        return TruthDetector(dict(truth)), "ground-truth oracle"
+    from toolkit.detector import Detector
+
+    model = Detector.from_config(cfg, weights)
+    return model, f"Light_L ({cfg.runtime} on {model.device})"
 
 
 @dataclass(frozen=True)

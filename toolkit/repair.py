@@ -211,11 +211,9 @@ def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> 
 def _torch_device(cfg: RepairConfig) -> Any:
     import torch
 
-    if cfg.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise UsageError("repair device = cuda, but torch sees no CUDA device")
-    return torch.device(cfg.device)
+    from toolkit.devices import resolve_device
+
+    return torch.device(resolve_device(cfg.device, "repair.device"))
 
 
 def _stable_weights(ws: Any, valid: Any, expo: Any) -> Any:

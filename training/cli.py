@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
-import sys
+from typing import Any
 
 import click
 
-from toolkit.cli.core import config_option, write_json_or_echo
 from toolkit.cli.main import CONTEXT
+from toolkit.cli.options import (
+    command_line,
+    config_option,
+    device_option,
+    json_option,
+    json_out_options,
+    runtime_option,
+    weights_option,
+    write_json_or_echo,
+)
 
 
 @click.command("train", context_settings=CONTEXT)
@@ -30,7 +39,7 @@ from toolkit.cli.main import CONTEXT
     help="Base learning rate (the paper: 0.001).",
 )
 @click.option("--warmup-iters", default=500, show_default=True, type=click.IntRange(min=0), help="Linear warm-up iterations.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@device_option()
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="Data-loading processes.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--limit", default=None, type=click.IntRange(min=1), help="Use only the first N training images (smoke runs).")
@@ -75,12 +84,12 @@ def train(
         data=data[0] if len(data) == 1 else data, out=out, init_weights=init_weights, base_net=base_net, epochs=epochs, batch=batch, lr=lr, warmup_iters=warmup_iters,
         device=device, workers=workers, seed=seed, limit=limit,
     )  # fmt: skip
-    summary = run(spec, resume=resume, progress=lambda m: click.echo(m, err=True), command=" ".join(["semmap", *sys.argv[1:]]))
+    summary = run(spec, resume=resume, progress=lambda m: click.echo(m, err=True), command=command_line())
     click.echo(f"best val VOC mAP@0.5 {summary['best_val_voc_map']:.3f}; checkpoints in {summary['out']} (best.pt, last.pt)")
 
 
 @click.command("detect", context_settings=CONTEXT)
-@click.option("--weights", default=None, type=click.Path(dir_okay=False), help="Checkpoint (default: the bundled model).")
+@weights_option(exists=False)
 @click.option("--data", default=None, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder to score.")
 @click.option("--split", default="test", show_default=True)
 @click.option(
@@ -90,10 +99,8 @@ def train(
     type=click.Path(exists=True, file_okay=False),
     help="Unlabelled images to draw detections on (not scored).",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option(
-    "--runtime", type=click.Choice(["torch", "onnxruntime"]), default="torch", show_default=True, help="Inference runtime."
-)
+@device_option()
+@runtime_option()
 @click.option(
     "--plots", "plots_dir", default=None, type=click.Path(file_okay=False), help="Write PR curves and the confusion matrix here."
 )
@@ -107,21 +114,8 @@ def train(
     type=click.FloatRange(0, 1),
     help="Score threshold for --draw and the confusion matrix.",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
-def eval_cmd(
-    weights: str | None,
-    data: str | None,
-    split: str,
-    images_dir: str | None,
-    device: str,
-    runtime: str,
-    plots_dir: str | None,
-    draw_path: str | None,
-    score: float,
-    as_json: bool,
-    out: str | None,
-) -> None:
+@json_out_options
+def eval_cmd(**opts: Any) -> None:
     """Evaluate a detector: VOC mAP@0.5 (all-point and VOC07 11-point) per class and COCO mAP@[.5:.95].
 
     With --images instead of --data, the detections on unlabelled images are only drawn (--draw).
@@ -134,21 +128,15 @@ def eval_cmd(
     """
     from training.evaluate_cli import run_eval
 
-    run_eval(weights, data, split, images_dir, device, runtime, plots_dir, draw_path, score, as_json, out)
+    run_eval(**opts)
 
 
 @click.command("detect", context_settings=CONTEXT)
-@click.option(
-    "--weights",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="Trained Light_L checkpoint (default: random weights).",
-)
+@weights_option("Trained Light_L checkpoint (default: random weights).")
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(min=1), help="Batched case size.")
 @click.option("--min-seconds", default=3.0, show_default=True, type=float, help="Time each case for at least this long.")
 @click.option("--no-vgg", is_flag=True, help="Skip the VGG16 baseline.")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON (the default when --out is not given).")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")
+@json_out_options
 def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bool, as_json: bool, out: str | None) -> None:
     """Frames/s of Light_L and the VGG16 baseline (whole model), batch 1 and batched, with params and GFLOPs.
 
@@ -158,11 +146,11 @@ def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bo
     """
     from training.bench import bench_detect as run
 
-    write_json_or_echo(run(weights, batch, min_seconds, not no_vgg), out)
+    write_json_or_echo(run(weights, batch, min_seconds, not no_vgg), out, as_json)
 
 
 @click.command("export", context_settings=CONTEXT)
-@click.option("--weights", required=True, type=click.Path(exists=True, dir_okay=False), help="Checkpoint to export.")
+@weights_option("Checkpoint to export.", required=True)
 @click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True)
 @click.option("--out", default=None, type=click.Path(dir_okay=False), help="Output file (default: <weights>.onnx).")
 @click.option("--opset", default=18, show_default=True, type=click.IntRange(min=13))
@@ -188,9 +176,7 @@ def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
 @click.command("mine", context_settings=CONTEXT)
 @click.argument("sessions", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write the hard frames into.")
-@click.option(
-    "--weights", default=None, type=click.Path(exists=True, dir_okay=False), help="Checkpoint (default: the bundled model)."
-)
+@weights_option()
 @config_option
 @click.option("--score", default=0.5, show_default=True, type=click.FloatRange(0, 1), help="Boxes at least this confident count.")
 @click.option(
@@ -199,10 +185,10 @@ def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
 @click.option("--min-gap", default=5, show_default=True, type=click.IntRange(min=1), help="Frames between two kept frames.")
 @click.option("--max-per-session", default=100, show_default=True, type=click.IntRange(min=1), help="Frames kept per session.")
 @click.option("--every", default=1, show_default=True, type=click.IntRange(min=1), help="Look at every N-th frame.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option("--runtime", type=click.Choice(["torch", "onnxruntime"]), default="torch", show_default=True)
+@device_option()
+@runtime_option()
 @click.option("--force", is_flag=True, help="Replace OUT if it holds something else.")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@json_option()
 def mine(
     sessions: tuple[str, ...],
     out: str,
@@ -251,7 +237,7 @@ def mine(
         res = mine_sessions(
             list(sessions), out, det, spec, config=cfg, weights_id=wid, overwrite=force,
             progress=lambda m: tqdm.write(m, file=sys.stderr), tick=lambda: bar.update(1),
-            command=" ".join(["semmap", *sys.argv[1:]]),
+            command=command_line(),
         )  # fmt: skip
     finally:
         bar.close()

@@ -7,10 +7,10 @@ from pathlib import Path
 import click
 import cv2
 import numpy as np
-import torch
 
-from toolkit.cli.core import write_json_or_echo
+from toolkit.cli.options import write_json_or_echo
 from toolkit.detector import BUNDLED_WEIGHTS, Detector
+from toolkit.devices import resolve_device
 from toolkit.errors import UsageError
 from toolkit.records import Detections
 from training.data import load_split
@@ -67,8 +67,7 @@ def run_eval(
     if (data is None) == (images_dir is None):
         raise UsageError("give exactly one of --data (score a dataset) or --images (draw on unlabelled images)")
     path = weights or str(BUNDLED_WEIGHTS)
-    dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
-    det = Detector(path, dev, 0.0, runtime)
+    det = Detector(path, resolve_device(device, "--device"), 0.0, runtime)
     if images_dir is not None:
         paths = sorted(p for p in Path(images_dir).rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))[:12]
         if not paths:
@@ -104,7 +103,7 @@ def run_eval(
         dets = [_as_dets(det, r, score) for r in raws[:n]]
         draw_detections([_read(s.image) for s in samples[:n]], dets, Path(draw_path), [s.image.name for s in samples[:n]])
     if as_json or out:
-        write_json_or_echo(rep, out)
+        write_json_or_echo(rep, out, as_json)
         return
     click.echo(f"{path} on {data} [{split}, {len(samples)} images, {runtime}]")
     click.echo(f"  {'class':10s} {'AP@0.5':>7s} {'AP07':>7s} {'GT':>6s}")

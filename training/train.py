@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from toolkit.detector import IMAGE_MEAN, IMAGE_STD, build_model, load_checkpoint, save_checkpoint
+from toolkit.devices import resolve_device
 from toolkit.errors import SemmapError, UsageError
 from toolkit.files import atomic_write_text
 from training.data import DetectionDataset, collate, eval_transform, has_split, load_split, ssd_train_transform
@@ -71,11 +72,7 @@ class TrainSpec:
 
 
 def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda: torch sees no CUDA device")
-    return torch.device(name)
+    return torch.device(resolve_device(name, "--device"))
 
 
 def _seed(seed: int) -> None:

@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 import numpy as np
 
-from toolkit.config import PipelineConfig, RepairConfig
+from toolkit.cli.main import CONTEXT
+from toolkit.cli.options import config_option
+from toolkit.config import PipelineConfig, RepairConfig, load_config
 from toolkit.errors import UsageError
 from toolkit.repair import RepairResult, repair_depth
 from toolkit.repair_eval import load_depth, save_depth_png
 
-__all__ = ["run_repair"]
+__all__ = ["repair_cmd", "run_repair"]
 
 IMAGE_EXT = {".png", ".pgm", ".tif", ".tiff", ".exr", ".pfm", ".npy"}
 
@@ -154,3 +158,64 @@ def run_repair(
 
 def _is_session_dir(p: Path) -> bool:
     return (p / "metadata.yaml").exists() or any(p.glob("*.db3")) or any(p.glob("*.mcap"))
+
+
+def _repair_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    for opt in reversed(
+        [
+            click.option(
+                "--range-ref", type=click.Choice(["median", "guide", "none"]), default=None, help="Override repair.range_ref."
+            ),
+            click.option("--backend", type=click.Choice(["numba", "torch"]), default=None, help="Override repair.backend."),
+            click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Override repair.device."),
+        ]
+    ):
+        f = opt(f)
+    return f
+
+
+def _repair_cfg(config_path: str | None, **over: Any) -> Any:
+    cfg = load_config(config_path).repair
+    return dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
+
+
+@click.command("repair", context_settings=CONTEXT)
+@click.argument("input_path", metavar="INPUT", type=click.Path(exists=True))
+@click.argument("out", type=click.Path())
+@config_option
+@_repair_options
+@click.option("--depth-scale", type=float, default=None, help="Units per metre of integer depth (default 1000 = mm; TUM: 5000).")
+@click.option(
+    "--guide",
+    "guide_path",
+    type=click.Path(exists=True),
+    default=None,
+    help="Registered gray/color image or folder (range_ref=guide).",
+)
+@click.option("--topic", default=None, help="Depth topic of a session INPUT (default: the detected depth role).")
+@click.option("--limit", type=int, default=None, help="Repair at most this many images/messages.")
+@click.option("--preview", is_flag=True, help="Also write a colour-mapped before/after picture per image (<name>_preview.png).")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+def repair_cmd(
+    input_path: str,
+    out: str,
+    config_path: str | None,
+    range_ref: str | None,
+    backend: str | None,
+    device: str | None,
+    **rest: Any,
+) -> None:
+    """Fill invalid depth pixels with the paper's bilateral repair (window 11, range term).
+
+    INPUT is a depth image (16-bit PNG/PGM, float TIFF/EXR in metres, .npy), a folder of them, or a
+    session (bag, ROS2 folder, MCAP) whose depth topic is repaired. OUT is a 16-bit PNG in mm for one
+    image, else a folder (one PNG per image or message, named by the image or the header stamp).
+
+    \b
+    Examples:
+      semmap repair frame_depth.png repaired.png --preview
+      semmap repair tum/depth/ repaired/ --depth-scale 5000
+      semmap repair sim.bag repaired/ --limit 100
+    """
+    cfg = _repair_cfg(config_path, range_ref=range_ref, backend=backend, device=device)
+    run_repair(input_path, out, cfg, load_config(config_path), **rest)
