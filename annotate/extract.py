@@ -29,10 +29,10 @@ from numpy.typing import NDArray
 
 from annotate.manifest import IMAGES, FrameRecord, frame_key, read_manifest, write_manifest
 from toolkit.config import PipelineConfig
-from toolkit.errors import DecodeError, SyncError, TFError, UsageError
+from toolkit.errors import DecodeError, SyncError, UsageError
 from toolkit.files import atomic_write_bytes
-from toolkit.geometry import transform_from_tq
 from toolkit.session import decode as dec
+from toolkit.session.pose import CameraPoses, load_odometry
 from toolkit.session.reader import RawMessage, Session, open_session
 from toolkit.session.roles import detect_roles
 from toolkit.session.sync import load_tf
@@ -41,12 +41,12 @@ __all__ = [
     "ExtractResult",
     "ExtractSpec",
     "FrameSelector",
-    "PoseLookup",
     "SessionColor",
     "dhash64",
     "extract_frames",
     "hamming64",
     "rotation_angle_deg",
+    "session_poses",
     "sharpness",
 ]
 
@@ -134,48 +134,12 @@ class FrameSelector:
         self._last_pose = T
 
 
-class PoseLookup:
-    """The color camera's pose at a stamp: TF to the map, else TF to ``odom``, else the odometry topic.
-
-    Where TF has no robot -> camera link, the configured ``camera`` extrinsic is used (as the frame
-    iterator does). Returns ``(fixed frame, T_frame_cam)`` or ``None``.
-    """
-
-    def __init__(self, session: Session, config: PipelineConfig) -> None:
-        self.config = config
-        roles = detect_roles(session.topics, config.session)
-        self.tf, _ = load_tf(session, roles, int(config.session.tf_extrapolation_ms * 1e6))
-        self._odom: list[tuple[int, NDArray[np.float64]]] = []
-        if roles.odom is not None and session.topics[roles.odom].decodable:
-            for msg in session.messages([roles.odom]):
-                try:
-                    o = dec.decode_odometry(session.decode(msg))
-                except DecodeError:
-                    continue
-                self._odom.append((o.stamp_ns, transform_from_tq(o.translation, o.rotation_xyzw)))
-            self._odom.sort(key=lambda x: x[0])
-        self._odom_stamps = np.array([s for s, _ in self._odom], np.int64)
-        c = config.camera
-        self._T_base_cam = transform_from_tq(c.translation_m, c.rotation_xyzw)
-
-    def __call__(self, cam_frame: str, stamp_ns: int) -> tuple[str, NDArray[np.float64]] | None:
-        s = self.config.session
-        frame = self.config.camera.frame_id or cam_frame
-        for fixed in (s.map_frame, "odom"):
-            try:
-                if self.tf.can_transform(fixed, frame):
-                    return fixed, self.tf.lookup(fixed, frame, stamp_ns)
-                if self.tf.can_transform(fixed, s.robot_frame):
-                    return fixed, self.tf.lookup(fixed, s.robot_frame, stamp_ns) @ self._T_base_cam
-            except TFError:
-                continue
-        if len(self._odom):
-            i = int(np.clip(np.searchsorted(self._odom_stamps, stamp_ns), 1, len(self._odom)) - 1)
-            j = min(i + 1, len(self._odom) - 1)
-            k = i if abs(self._odom_stamps[i] - stamp_ns) <= abs(self._odom_stamps[j] - stamp_ns) else j
-            if abs(int(self._odom_stamps[k]) - stamp_ns) <= s.tf_extrapolation_ms * 1e6:
-                return "odom", self._odom[k][1] @ self._T_base_cam
-        return None
+def session_poses(session: Session, config: PipelineConfig) -> CameraPoses:
+    """The color camera's pose at a stamp: TF to the map, else TF to ``odom``, else the odometry topic
+    (:class:`toolkit.session.pose.CameraPoses`). Returns ``(fixed frame, T_frame_cam)`` or ``None``."""
+    roles = detect_roles(session.topics, config.session)
+    tf, _ = load_tf(session, roles, int(config.session.tf_extrapolation_ms * 1e6))
+    return CameraPoses(tf, config, (config.session.map_frame, "odom"), load_odometry(session, roles.odom))
 
 
 class SessionColor:
@@ -298,7 +262,7 @@ def extract_frames(
     name = path.name or str(path)
     with open_session(path) as session:
         color = SessionColor(session, cfg)
-        poses = PoseLookup(session, cfg)
+        poses = session_poses(session, cfg)
         res = ExtractResult(out, name, color.topic)
         selector = FrameSelector(spec)
         pending = 0

@@ -24,7 +24,7 @@ import numpy as np
 
 from annotate.client import LabelStudioClient
 from annotate.convert import choose_annotation
-from annotate.extract import PoseLookup, SessionColor, dhash64, encode_jpeg, sharpness
+from annotate.extract import SessionColor, dhash64, encode_jpeg, session_poses, sharpness
 from annotate.lsformat import LabelConfig, parse_label_config, prediction_result, rectangles_of
 from annotate.manifest import IMAGES, FrameRecord, frame_key, read_manifest, write_manifest
 from annotate.push import choose_storage, ensure_local_storage, image_url, make_task, task_frame_key
@@ -173,7 +173,7 @@ def propose_frames(
                     frame_ids[i] = fid
                 except DecodeError:
                     continue
-        poses = PoseLookup(session, cfg)
+        poses = session_poses(session, cfg)
         proposals: dict[int, tuple[Detections, str]] = {}
         done = 0
         for i, stamp in sorted(seed_idx.items()):

@@ -18,10 +18,11 @@ from typing import Any
 import numpy as np
 
 from replay.run import replay
+from toolkit.bench import Goal, envelope
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
-from toolkit.provenance import environment, path_checksum
+from toolkit.provenance import path_checksum
 from toolkit.sim.session import truth_path
 
 __all__ = ["DEFAULT_CASES", "bench_replay", "parse_case"]
@@ -97,24 +98,21 @@ def bench_replay(
                 row["mean_f1"] = res.evaluation["mean_f1"]
                 row["frame_recall"] = (fr.get("with_mgp") or {}).get("recall")
             rows.append(row)
-    goals = {}
+    goals: dict[str, Goal] = {}
     for row in rows:
-        if row["detect_every"] == 1 and "detect every frame" not in goals:
-            goals["detect every frame"] = {"x_real_time": row["x_real_time"], "goal": GOALS_X_REAL_TIME["detect every frame"]}
-        if row["detect_every"] == 3 and row["mgp"] != "off" and "detect every 3 frames with MGP" not in goals:
-            goals["detect every 3 frames with MGP"] = {
-                "x_real_time": row["x_real_time"],
-                "goal": GOALS_X_REAL_TIME["detect every 3 frames with MGP"],
-            }
-    for g in goals.values():
-        g["met"] = g["x_real_time"] is not None and g["x_real_time"] >= g["goal"]
-    return {
-        "bench": "replay",
+        if row["detect_every"] == 1:
+            key = "detect every frame"
+        elif row["detect_every"] == 3 and row["mgp"] != "off":
+            key = "detect every 3 frames with MGP"
+        else:
+            continue
+        if key not in goals:
+            goals[key] = Goal(key, row["x_real_time"], GOALS_X_REAL_TIME[key], "x real time")
+    results = {
         "session": str(src),
         "session_checksum": path_checksum(src),
         "detector": name,
         "weights": str(weights) if weights else None,
         "cases": rows,
-        "goals": goals,
-        "environment": environment(),
     }
+    return envelope("replay", results, list(goals.values()))

@@ -315,7 +315,8 @@ def run_paper(
     steps.run("simulate dataset", dataclasses.asdict(ds_spec), [ds_dir / "dataset.json"], dataset)
 
     # 2. repair
-    from toolkit.repair_eval import bench_repair, evaluate_repair
+    from toolkit.bench.repair import bench_repair
+    from toolkit.repair_eval import evaluate_repair
 
     rcfg = RepairConfig()
     steps.json_step("bench repair", {"batch": plan.repair_batch, "min_s": plan.repair_min_s}, work / "bench_repair.json",
@@ -340,8 +341,8 @@ def run_paper(
         steps.k += 1
 
     # 4. MGP and fusion speed
-    from toolkit.fusion_bench import bench_fusion
-    from toolkit.mgp_bench import bench_mgp
+    from toolkit.bench.fusion import bench_fusion
+    from toolkit.bench.mgp import bench_mgp
 
     steps.json_step("bench mgp", {"min_s": plan.mgp_min_s, "realdata": str(realdata)}, work / "bench_mgp.json",
                partial(bench_mgp, realdata, 10, plan.mgp_min_s))  # fmt: skip

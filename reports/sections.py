@@ -677,7 +677,7 @@ def timing_section(ctx: BuildContext) -> Section | None:
             for g in goals:
                 base = pointer("goals", g)
                 t.add(
-                    g, [num(b, base + "/x_real_time", ".3f", optional=True), num(b, base + "/goal", ".1f"), num(b, base + "/met")]
+                    g, [num(b, base + "/value", ".3f", optional=True), num(b, base + "/target", ".1f"), num(b, base + "/met")]
                 )
             s.blocks.append(t)
     for b in others["fusion"]:

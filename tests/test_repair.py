@@ -14,8 +14,9 @@ from click.testing import CliRunner
 
 from toolkit.cli.main import cli
 from toolkit.config import RepairConfig
+from toolkit.depthio import load_depth, save_depth_png
 from toolkit.repair import repair_depth, repair_reference
-from toolkit.repair_eval import load_depth, metrics, nearest_fill, normalized_convolution, save_depth_png
+from toolkit.repair_eval import metrics, nearest_fill, normalized_convolution
 
 
 def _scene(seed: int = 0, h: int = 36, w: int = 44) -> tuple[np.ndarray, np.ndarray]:

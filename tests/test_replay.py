@@ -250,7 +250,7 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
         assert set(r["ms_per_frame"]) >= {"read", "repair", "detect", "mgp", "localise", "fusion"}
     assert rows[2]["ms_per_frame"]["mgp"] < rows[1]["ms_per_frame"]["mgp"] / 10
     g = res["goals"]
-    assert g["detect every frame"]["x_real_time"] == rows[0]["x_real_time"]
+    assert g["detect every frame"]["value"] == rows[0]["x_real_time"]
     assert g["detect every 3 frames with MGP"]["met"] == (rows[1]["x_real_time"] >= 5.0)
     assert res["session_checksum"].startswith("sha256:") and res["environment"]["cpu_count"] >= 1
     assert parse_case("3:both") == (3, "both") and parse_case("2") == (2, "forward")

@@ -8,8 +8,6 @@ candidate threshold) is slower than a trained model's.
 
 from __future__ import annotations
 
-import os
-import platform
 import shutil
 from pathlib import Path
 from typing import Any
@@ -17,8 +15,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from toolkit.bench import Goal, envelope
+from toolkit.bench.timing import seconds_per_call
 from toolkit.detector import build_model, load_checkpoint, model_stats
-from toolkit.timing import seconds_per_call
 
 __all__ = ["bench_detect"]
 
@@ -53,15 +52,8 @@ def bench_detect(
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (540, 960, 3), dtype=np.uint8) for _ in range(batch)]
     res: dict[str, Any] = {
-        "benchmark": "detect",
         "input": "960x540 RGB uint8 frames (resized to 300x300)",
         "weights": str(weights) if weights else "random",
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        },
         "models": {},
     }
     with tempfile.TemporaryDirectory(prefix="semmap-bench-detect-") as tmp:
@@ -98,7 +90,18 @@ def bench_detect(
             res["light_l_torchvision_vs_vgg16_cpu_batch1"] = round(
                 entry["torchvision_ssd_cpu_batch1_fps"] / ve["torchvision_ssd_cpu_batch1_fps"], 2
             )
-    return res
+    goals = [
+        Goal("Light_L torch CPU batch 1: at least 60 frames/s", entry["semmap_torch_cpu_batch1_fps"], 60.0, "frames/s"),
+        Goal(
+            "Light_L ONNX Runtime CPU batch 1: at least 100 frames/s",
+            entry["semmap_onnxruntime_cpu_batch1_fps"],
+            100.0,
+            "frames/s",
+        ),
+    ]
+    if vgg:
+        goals.append(Goal("Light_L at least 40x VGG16 (CPU batch 1)", res["light_l_semmap_torch_vs_vgg16_cpu_batch1"], 40.0, "x"))
+    return envelope("detect", res, goals)
 
 
 def _fps_det(det: Any, frames: list[np.ndarray], batch: int, min_s: float) -> float:

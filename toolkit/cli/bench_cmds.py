@@ -50,7 +50,7 @@ def bench_read_cmd(
     """
     import cv2
 
-    from toolkit.session.bench import bench_read
+    from toolkit.bench.read import bench_read
 
     cfg = load_config(config_path)
     if not all_cores and hasattr(os, "sched_setaffinity"):
@@ -84,8 +84,8 @@ def bench_simulate_cmd(frames: int, formats: tuple[str, ...], world: str, jpeg: 
     Example:
       semmap bench simulate --frames 300 --out bench_simulate.json
     """
+    from toolkit.bench.simulate import bench_simulate
     from toolkit.session.writer import SESSION_FORMATS
-    from toolkit.sim.bench import bench_simulate
     from toolkit.sim.session import SimSpec
 
     spec = SimSpec(world=world, color_encoding="jpeg" if jpeg else "bgr8")
@@ -111,7 +111,7 @@ def bench_repair_cmd(
     Example:
       semmap bench repair --out bench_repair.json
     """
-    from toolkit.repair_eval import bench_repair
+    from toolkit.bench.repair import bench_repair
 
     write_json_or_echo(bench_repair(load_config(config_path).repair, batch, min_seconds, not no_reference), out, as_json)
 
@@ -129,7 +129,7 @@ def bench_mgp_cmd(boxes: int, min_seconds: float, as_json: bool, out: str | None
     Example:
       semmap bench mgp --out bench_mgp.json
     """
-    from toolkit.mgp_bench import bench_mgp
+    from toolkit.bench.mgp import bench_mgp
 
     write_json_or_echo(bench_mgp(realdata_root(), boxes, min_seconds), out, as_json)
 
@@ -146,7 +146,7 @@ def bench_fusion_cmd(size: int, classes: int, frames: int, as_json: bool, out: s
     Example:
       semmap bench fusion --out bench_fusion.json
     """
-    from toolkit.fusion_bench import bench_fusion
+    from toolkit.bench.fusion import bench_fusion
 
     write_json_or_echo(bench_fusion(size, classes, frames), out, as_json)
 

@@ -13,9 +13,9 @@ import numpy as np
 from toolkit.cli.main import CONTEXT
 from toolkit.cli.options import config_option
 from toolkit.config import PipelineConfig, RepairConfig, load_config
+from toolkit.depthio import load_depth, save_depth_png
 from toolkit.errors import UsageError
 from toolkit.repair import RepairResult, repair_depth
-from toolkit.repair_eval import load_depth, save_depth_png
 
 __all__ = ["repair_cmd", "run_repair"]
 

@@ -1,7 +1,8 @@
 """Opening logged robot sessions: ROS1 bags, ROS2 bag folders (sqlite3 or mcap storage) and bare MCAP.
 
 One :class:`Session` object serves every format. Storage files are read by *sources*, one per file,
-behind the :class:`StorageSource` protocol and the :data:`SOURCE_KINDS` registry: ROS1 ``.bag`` and
+behind the :class:`StorageSource` protocol and the :data:`SOURCE_KINDS` registry of
+:mod:`toolkit.session.sources` (one module per format): ROS1 ``.bag`` and
 ROS2 ``.db3`` through rosbags' readers, ``.mcap`` through the ``mcap`` library (which also reads the
 ROS1 profile, files without a summary section and files whose summary is damaged). Messages are
 decoded with a rosbags type store built from the definitions the files embed, falling back to the
@@ -20,27 +21,24 @@ from __future__ import annotations
 
 import contextlib
 import heapq
-import struct
 import tempfile
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-from rosbags.interfaces import MessageDefinitionFormat
-from rosbags.rosbag1 import Reader as Ros1Reader
-from rosbags.rosbag1.reader import IndexData
-from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from toolkit.errors import DecodeError, SessionError
+from toolkit.session.sources import SOURCE_KINDS, SourceTopic, StorageSource, open_source
 from toolkit.session.typestore import parse_definition, ros1_store, ros2_store
 
 __all__ = [
     "SOURCE_KINDS",
     "RawMessage",
     "Session",
+    "SourceTopic",
     "StorageSource",
     "TopicInfo",
     "detect_format",
@@ -82,267 +80,6 @@ class RawMessage:
     msgtype: str
     log_time_ns: int
     data: bytes | memoryview
-
-
-@dataclass
-class _SourceTopic:
-    msgtype: str
-    count: int
-    serialization: str
-    definition: tuple[str, str] | None  # (text, "msg" | "idl")
-
-
-class StorageSource(Protocol):
-    """One storage file of a session."""
-
-    path: Path
-    notes: list[str]
-
-    def topics(self) -> dict[str, _SourceTopic]:
-        """Topics in this file."""
-        ...
-
-    def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
-        """Yield ``(topic, msgtype, log_time_ns, data)`` in time order."""
-        ...
-
-    def close(self) -> None:
-        """Release the file."""
-        ...
-
-
-def _normalise_type(name: str) -> str:
-    """``sensor_msgs/Image`` -> ``sensor_msgs/msg/Image`` (types keep their interface folder)."""
-    parts = name.split("/")
-    if len(parts) == 2:
-        return f"{parts[0]}/msg/{parts[1]}"
-    return name
-
-
-# ------------------------------------------------------------------------------------------- ROS1
-
-
-class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
-    """rosbags' ROS1 reader that also reads index records whose declared data length is wrong.
-
-    Some bags (seen in a 2010 recording) carry an IndexData record whose ``data_len`` field disagrees
-    with ``count * 12``; the entries really are ``count`` long, so this reader walks by ``count`` as
-    the original ROS reader does, and records what it repaired.
-    """
-
-    repairs: list[str]
-
-    def read_index_data(self, pos: int, indexes: dict[int, list[IndexData]]) -> None:
-        assert self.bio
-        start = self.bio.tell()
-        try:
-            super().read_index_data(pos, indexes)
-            return
-        except AssertionError:
-            if not self.index_data_header_offsets:
-                raise
-        self.bio.seek(start)
-        head = self.bio.read(55)
-        connpos, countpos = self.index_data_header_offsets
-        (conn,) = struct.unpack_from("<I", head, connpos)
-        (count,) = struct.unpack_from("<I", head, countpos)
-        (size,) = struct.unpack_from("<I", head, 51)
-        body = self.bio.read(count * 12)
-        if len(body) != count * 12:
-            raise SessionError(f"index record at byte {start} is truncated")
-        index = indexes[conn]
-        for sec, nsec, offset in struct.iter_unpack("<III", body):
-            index.append(IndexData(sec * 10**9 + nsec, pos, offset))
-        if not hasattr(self, "repairs"):
-            self.repairs = []
-        self.repairs.append(
-            f"index record at byte {start} declares data_len {size} but holds {count} entries ({count * 12} bytes); read by count"
-        )
-
-
-class _RosbagsSource:
-    """What the ROS1 and sqlite3 sources share: message iteration and closing through a rosbags reader."""
-
-    path: Path
-    notes: list[str]
-    _reader: Any
-
-    def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
-        conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
-        if not conns:
-            return
-        for conn, t, data in self._reader.messages(connections=conns):
-            yield conn.topic, _normalise_type(conn.msgtype), t, data
-
-    def close(self) -> None:
-        self._reader.close()
-
-
-class Ros1Source(_RosbagsSource):
-    """A ROS1 bag v2.0 (uncompressed, bz2 or lz4 chunks) read with rosbags."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.notes: list[str] = []
-        self._reader = _TolerantRos1Reader(path)
-        self._reader.open()
-        self.notes.extend(getattr(self._reader, "repairs", []))
-
-    def topics(self) -> dict[str, _SourceTopic]:
-        out: dict[str, _SourceTopic] = {}
-        for conn in self._reader.connections:
-            d = (conn.msgdef.data, "msg") if conn.msgdef.format == MessageDefinitionFormat.MSG else None
-            prev = out.get(conn.topic)
-            count = conn.msgcount + (prev.count if prev else 0)
-            out[conn.topic] = _SourceTopic(_normalise_type(conn.msgtype), count, "ros1", d)
-        return out
-
-
-# ------------------------------------------------------------------------------------------- sqlite3
-
-
-class Sqlite3Source(_RosbagsSource):
-    """One ROS2 sqlite3 storage file, read directly (topic ids come from the file itself)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.notes: list[str] = []
-        self._reader = Ros2Reader(path)
-        self._reader.open()
-
-    def topics(self) -> dict[str, _SourceTopic]:
-        out: dict[str, _SourceTopic] = {}
-        for conn in self._reader.connections:
-            fmt = conn.msgdef.format
-            d = None
-            if fmt == MessageDefinitionFormat.MSG and conn.msgdef.data:
-                d = (conn.msgdef.data, "msg")
-            elif fmt == MessageDefinitionFormat.IDL and conn.msgdef.data:
-                d = (conn.msgdef.data, "idl")
-            ser = getattr(conn.ext, "serialization_format", "cdr")
-            prev = out.get(conn.topic)
-            count = conn.msgcount + (prev.count if prev else 0)
-            out[conn.topic] = _SourceTopic(_normalise_type(conn.msgtype), count, ser, d)
-        return out
-
-
-# ------------------------------------------------------------------------------------------- MCAP
-
-
-class McapSource:
-    """One MCAP file (ros1 or ros2 profile), read with the ``mcap`` library.
-
-    With an intact summary section, messages come through its index in log-time order. Without one
-    (or when it cannot be read), the file is scanned record by record; messages then come in file
-    order, and messages on channels the file never defines are counted and reported, not decoded.
-    """
-
-    def __init__(self, path: Path) -> None:
-        from mcap.reader import make_reader
-
-        self.path = path
-        self.notes: list[str] = []
-        self._fh = path.open("rb")
-        self._summary = None
-        self._topics: dict[str, _SourceTopic] = {}
-        try:
-            reader = make_reader(self._fh)
-            self.profile = reader.get_header().profile
-            try:
-                summary = reader.get_summary()
-            except Exception as err:  # a damaged summary still leaves the data section readable
-                self.notes.append(f"summary section unreadable ({err}); scanned the data section")
-                summary = None
-            if (
-                summary is not None
-                and summary.statistics is not None
-                and (summary.chunk_indexes or summary.statistics.message_count == 0)
-            ):
-                self._summary = summary
-                self._reader = reader
-                counts = summary.statistics.channel_message_counts
-                for cid, ch in summary.channels.items():
-                    self._add_channel(ch, summary.schemas.get(ch.schema_id), counts.get(cid, 0))
-            else:
-                if summary is None and not self.notes:
-                    self.notes.append("no summary section; scanned the data section in file order")
-                self._scan()
-        except SessionError:
-            self._fh.close()
-            raise
-        except Exception as err:
-            self._fh.close()
-            cause = f"{type(err).__name__}: {err}"
-            if type(err).__name__ == "EndOfFile":
-                cause = "truncated: the file ends in the middle of a record"
-            raise SessionError(f"{path}: not a readable MCAP file: {cause}") from err
-
-    def _add_channel(self, ch: Any, schema: Any, count: int) -> None:
-        name = _normalise_type(schema.name) if schema is not None and schema.name else "<no schema>"
-        d = None
-        if schema is not None and schema.data:
-            enc = "idl" if schema.encoding == "ros2idl" else "msg"
-            d = (schema.data.decode("utf-8", "replace"), enc)
-        ser = {"ros1": "ros1", "cdr": "cdr"}.get(ch.message_encoding, ch.message_encoding or "<none>")
-        prev = self._topics.get(ch.topic)
-        total = count + (prev.count if prev else 0)
-        self._topics[ch.topic] = _SourceTopic(name, total, ser, d)
-
-    def _stream(self) -> Iterator[Any]:
-        from mcap.stream_reader import StreamReader
-
-        self._fh.seek(0)
-        yield from StreamReader(self._fh, skip_magic=False, emit_chunks=False).records
-
-    def _scan(self) -> None:
-        from mcap import records
-
-        schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
-        counts: dict[int, int] = {}
-        orphans: dict[int, int] = {}
-        for rec in self._stream():
-            if isinstance(rec, records.Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, records.Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, records.Message):
-                if rec.channel_id in channels:
-                    counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
-                else:
-                    orphans[rec.channel_id] = orphans.get(rec.channel_id, 0) + 1
-        self._channels = channels
-        self._schemas = schemas
-        for cid, ch in channels.items():
-            self._add_channel(ch, schemas.get(ch.schema_id), counts.get(cid, 0))
-        for cid, n in orphans.items():
-            self.notes.append(f"{n} messages reference channel id {cid}, which the file never defines")
-
-    def topics(self) -> dict[str, _SourceTopic]:
-        return dict(self._topics)
-
-    def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
-        wanted = None if topics is None else set(topics)
-        if self._summary is not None:
-            it = self._reader.iter_messages(topics=list(wanted) if wanted is not None else None, log_time_order=True)
-            for _schema, ch, msg in it:
-                yield ch.topic, self._topics[ch.topic].msgtype, msg.log_time, msg.data
-            return
-        from mcap import records
-
-        for rec in self._stream():
-            if isinstance(rec, records.Message):
-                chan: Any = self._channels.get(rec.channel_id)
-                if chan is None or (wanted is not None and chan.topic not in wanted):
-                    continue
-                yield chan.topic, self._topics[chan.topic].msgtype, rec.log_time, rec.data
-
-    def close(self) -> None:
-        self._fh.close()
-
-
-SOURCE_KINDS: dict[str, type] = {".bag": Ros1Source, ".db3": Sqlite3Source, ".mcap": McapSource}
-"""Storage readers by file suffix."""
 
 
 # ------------------------------------------------------------------------------------------- detection
@@ -429,7 +166,7 @@ class Session:
 
     path: Path
     format: str
-    sources: list[Any]
+    sources: list[StorageSource]
     topics: dict[str, TopicInfo] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     _store: Typestore | None = None
@@ -515,20 +252,6 @@ def _zstd_decompress(data: bytes) -> bytes:
     return zstandard.ZstdDecompressor().decompressobj().decompress(data)
 
 
-def _open_source(path: Path) -> Any:
-    kind = SOURCE_KINDS.get(path.suffix)
-    if kind is None:
-        raise SessionError(f"{path}: unknown storage file type {path.suffix!r}")
-    try:
-        return kind(path)
-    except SessionError as err:
-        msg = str(err)
-        raise SessionError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from err
-    except Exception as err:
-        cause = str(err) or type(err).__name__
-        raise SessionError(f"{path}: cannot open ({type(err).__name__}): {cause}") from err
-
-
 def _ros2_files(folder: Path, notes: list[str]) -> tuple[list[Path], str | None, Any]:
     """Storage files of a ROS2 bag folder, its compression mode and a temp dir holding decompressed files."""
     files: list[Path] = []
@@ -577,7 +300,7 @@ def _ros2_files(folder: Path, notes: list[str]) -> tuple[list[Path], str | None,
     return files, mode, tmp
 
 
-def _build_store(session: Session, merged: dict[str, _SourceTopic]) -> None:
+def _build_store(session: Session, merged: dict[str, SourceTopic]) -> None:
     """Give every topic a decoder: embedded definitions first, the default store for the rest."""
     ros1 = any(t.serialization == "ros1" for t in merged.values())
     base = ros1_store() if ros1 else ros2_store()
@@ -629,7 +352,7 @@ def open_session(path: str | Path) -> Session:
     sources: list[Any] = []
     try:
         for f in files:
-            sources.append(_open_source(f))
+            sources.append(open_source(f))
     except BaseException:
         for s in sources:
             s.close()
@@ -637,7 +360,7 @@ def open_session(path: str | Path) -> Session:
             tmp.cleanup()
         raise
     session = Session(path=p, format=fmt, sources=sources, notes=notes, _tmp=tmp, _message_compression=mode == "message")
-    merged: dict[str, _SourceTopic] = {}
+    merged: dict[str, SourceTopic] = {}
     for src in sources:
         session.notes.extend(f"{src.path.name}: {n}" for n in src.notes)
         for name, t in src.topics().items():
@@ -645,7 +368,7 @@ def open_session(path: str | Path) -> Session:
                 prev = merged[name]
                 if prev.msgtype != t.msgtype:
                     session.notes.append(f"topic {name} changes type between files ({prev.msgtype}, {t.msgtype})")
-                merged[name] = _SourceTopic(
+                merged[name] = SourceTopic(
                     prev.msgtype, prev.count + t.count, prev.serialization, prev.definition or t.definition
                 )
             else:

@@ -27,10 +27,10 @@ from numpy.typing import NDArray
 
 from toolkit.config import PipelineConfig
 from toolkit.errors import DecodeError, SyncError, TFError
-from toolkit.geometry import transform_from_tq
 from toolkit.records import CameraIntrinsics, Frame, OccupancyGrid
 from toolkit.session import decode as dec
 from toolkit.session.intrinsics import load_camera_yaml
+from toolkit.session.pose import CameraPoses
 from toolkit.session.reader import RawMessage, Session
 from toolkit.session.register import needs_registration, register_depth
 from toolkit.session.roles import Roles, detect_roles
@@ -106,6 +106,7 @@ class FrameIterator:
         self.stats = SyncStats()
         self.roles = detect_roles(session.topics, self.config.session)
         self.tf: TFBuffer | None = None
+        self.poses: CameraPoses | None = None
         self._fallback_note = False
 
     # ------------------------------------------------------------------------------------------ setup
@@ -123,6 +124,7 @@ class FrameIterator:
             if not info.decodable:
                 raise SyncError(f"{self.session.path}: topic {t} cannot be decoded: {info.problem}")
         self.tf, _ = load_tf(self.session, roles, int(s.tf_extrapolation_ms * 1e6))
+        self.poses = CameraPoses(self.tf, self.config)
         if s.intrinsics_file:
             color_cam = load_camera_yaml(s.intrinsics_file)
         else:
@@ -156,21 +158,17 @@ class FrameIterator:
         return dec.decode_depth(obj, unit, msg.topic)
 
     def _pose(self, cam_frame: str, stamp_ns: int) -> NDArray[np.float64] | None:
-        assert self.tf is not None
-        s, c = self.config.session, self.config.camera
-        frame = c.frame_id or cam_frame
-        try:
-            if self.tf.can_transform(s.map_frame, frame):
-                return self.tf.lookup(s.map_frame, frame, stamp_ns)
-            T_map_base = self.tf.lookup(s.map_frame, s.robot_frame, stamp_ns)
-        except TFError:
+        assert self.poses is not None
+        hit = self.poses(cam_frame, stamp_ns)
+        if hit is None:
             return None
-        if not self._fallback_note:
+        if self.poses.used_extrinsic and not self._fallback_note:
+            s, c = self.config.session, self.config.camera
             self.stats.notes.append(
-                f"no TF from {s.robot_frame} to {frame}: used the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw)"
+                f"no TF from {s.robot_frame} to {c.frame_id or cam_frame}: used the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw)"
             )
             self._fallback_note = True
-        return T_map_base @ transform_from_tq(c.translation_m, c.rotation_xyzw)
+        return hit[1]
 
     # ------------------------------------------------------------------------------------------ iteration
     def __iter__(self) -> Iterator[Frame]:

@@ -8,13 +8,12 @@ the view. The visibility cast and the update are timed apart.
 from __future__ import annotations
 
 import math
-import os
-import platform
 import time
 from typing import Any
 
 import numpy as np
 
+from toolkit.bench.envelope import Goal, envelope
 from toolkit.config import FusionConfig
 from toolkit.fusion import Hit, SemanticFusion, visible_cells
 from toolkit.records import OccupancyGrid
@@ -59,8 +58,7 @@ def bench_fusion(
         hits = [Hit(int(rng.integers(classes)), int(rows[j]), int(cols[j])) for j in pick]
         fusion.update(hits, (rows, cols))
     t_upd = (time.perf_counter() - t0) / frames
-    return {
-        "benchmark": "fusion",
+    results = {
         "grid": f"{size}x{size} cells at 0.05 m",
         "classes": classes,
         "frames": frames,
@@ -72,5 +70,6 @@ def bench_fusion(
         "updates_per_s_with_visibility": round(1 / (t_vis + t_upd), 1),
         "updates_per_s": round(1 / t_upd, 1),
         "goal_updates_per_s": 1000,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
     }
+    goal = Goal("at least 1000 frame updates/s (hits and misses)", round(1 / t_upd, 1), 1000.0, "updates/s")
+    return envelope("fusion", results, [goal])

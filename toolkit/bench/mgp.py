@@ -4,18 +4,18 @@ beside the literal per-box algorithm in the same run."""
 from __future__ import annotations
 
 import os
-import platform
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from toolkit.bench.envelope import Goal, envelope
+from toolkit.bench.timing import seconds_per_call
 from toolkit.config import MgpConfig
 from toolkit.errors import UsageError
 from toolkit.mgp import Propagator, propagate_per_box
 from toolkit.records import Detections
-from toolkit.timing import seconds_per_call
 
 __all__ = ["bench_mgp"]
 
@@ -87,8 +87,7 @@ def _measure(realdata: Path | None, boxes: int, min_s: float, one_core: bool) ->
         )
     )
     ms = (t_pair - t_first) * 1000
-    return {
-        "benchmark": "mgp",
+    results = {
         "frames": what,
         "size": f"{w}x{h}",
         "boxes": boxes,
@@ -98,9 +97,12 @@ def _measure(realdata: Path | None, boxes: int, min_s: float, one_core: bool) ->
         "speedup_vs_literal": round(t_literal * 1000 / ms, 1) if ms > 0 else None,
         "goal_ms": 3.0,
         "one_core": one_core,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         "config": {
             k: getattr(MgpConfig(), k)
             for k in ("max_corners_per_box", "track_scale", "lk_window_px", "pyramid_levels", "fb_max_px")
         },
     }
+    goal = Goal(
+        f"{boxes} boxes propagated in at most 3 ms per frame on one core", round(ms, 3), 3.0, "ms", higher_is_better=False
+    )
+    return envelope("mgp", results, [goal])

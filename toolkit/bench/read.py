@@ -13,12 +13,11 @@ The figure that travels is the ratio ``images.mb_per_s / baseline.mb_per_s`` of 
 
 from __future__ import annotations
 
-import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
 
+from toolkit.bench.envelope import envelope
 from toolkit.config import PipelineConfig
 from toolkit.session import decode as dec
 from toolkit.session.reader import open_session
@@ -92,17 +91,12 @@ def bench_read(path: str | Path, config: PipelineConfig | None = None, repeats: 
     ratio = None
     if best_base and best_img and best_base.get("mb_per_s") and best_img.get("mb_per_s"):
         ratio = best_img["mb_per_s"] / best_base["mb_per_s"]
-    return {
-        "benchmark": "read",
+    results = {
         "session": str(p),
         "repeats": repeats,
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-        },
         "baseline_anyreader": best_base,
         "images": best_img,
         "frames": best_frames,
         "images_vs_baseline": ratio,
     }
+    return envelope("read", results)

@@ -7,7 +7,6 @@ of the budget the rest takes, independently of how fast or busy the machine is.
 
 from __future__ import annotations
 
-import platform
 import shutil
 import tempfile
 import time
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.bench.envelope import Goal, envelope
 from toolkit.geometry import quat_from_yaw, transform_from_tq
 from toolkit.session.writer import SESSION_FORMATS
 from toolkit.sim.render import Renderer
@@ -62,17 +62,16 @@ def bench_simulate(frames: int = 300, formats: tuple[str, ...] = SESSION_FORMATS
             }
             shutil.rmtree(out) if out.is_dir() else out.unlink()
             res.truth.unlink()
-    return {
-        "benchmark": "simulate",
+    results = {
         "frames": frames,
         "world": spec.world,
         "color": f"{cam_c.width}x{cam_c.height} {spec.color_encoding}",
         "depth": f"{cam_d.width}x{cam_d.height} 16UC1",
         "baseline": {"what": "ray casting only (color + depth rays per frame)", "frames_per_s": round(cast_fps, 2)},
         "formats": runs,
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": _cpus()},
-        "goal": "300 frames in under 60 s per format (>= 5 frames/s, writing included)",
     }
+    goals = [Goal(f"{fmt}: at least 5 frames/s, writing included", r["frames_per_s"], 5.0, "frames/s") for fmt, r in runs.items()]
+    return envelope("simulate", results, goals)
 
 
 def _cpus() -> int:

@@ -1,0 +1,108 @@
+"""The JSON envelope of every benchmark: which benchmark, on what machine and libraries, under which
+thread budget, with its goals and whether each was met, around the benchmark's own figures."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from toolkit.provenance import environment
+from toolkit.version import __version__
+
+__all__ = ["BENCH_SCHEMA", "ENVELOPE_KEYS", "Goal", "envelope", "set_thread_budget", "thread_budget"]
+
+BENCH_SCHEMA = 1
+"""Version of the envelope's layout (bumped when a key changes meaning)."""
+
+ENVELOPE_KEYS = ("benchmark", "schema", "semmap", "environment", "load_average", "threads", "goals", "goals_met")
+"""The keys :func:`envelope` owns; a benchmark's own figures never use them."""
+
+
+@dataclass(frozen=True)
+class Goal:
+    """One speed or memory goal: ``value`` against ``target`` (met when at least, or with
+    ``higher_is_better`` false at most, the target; unknown when the value is)."""
+
+    name: str
+    value: float | None
+    target: float
+    unit: str
+    higher_is_better: bool = True
+
+    @property
+    def met(self) -> bool | None:
+        if self.value is None:
+            return None
+        return self.value >= self.target if self.higher_is_better else self.value <= self.target
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "value": self.value,
+            "target": self.target,
+            "unit": self.unit,
+            "higher_is_better": self.higher_is_better,
+            "met": self.met,
+        }
+
+
+def thread_budget() -> dict[str, Any]:
+    """How many threads each library may use in this process now, and the CPUs it may run on."""
+    out: dict[str, Any] = {
+        "usable_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+    }
+    try:
+        import torch
+
+        out["torch"] = torch.get_num_threads()
+        out["torch_interop"] = torch.get_num_interop_threads()
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    import cv2
+
+    out["opencv"] = cv2.getNumThreads()
+    try:
+        import numba
+
+        out["numba"] = numba.get_num_threads()
+    except ImportError:  # pragma: no cover - numba is a dependency
+        pass
+    return out
+
+
+def set_thread_budget(threads: int) -> dict[str, Any]:
+    """Let torch, OpenCV and numba use at most ``threads`` threads each; returns :func:`thread_budget`."""
+    import cv2
+    import numba
+    import torch
+
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    return thread_budget()
+
+
+def envelope(
+    name: str, results: Mapping[str, Any], goals: Sequence[Goal] = (), threads: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """The benchmark's figures ``results`` inside the one envelope (see the module doc).
+
+    ``threads`` is the budget the figures were measured under (default: the budget now)."""
+    clash = sorted(set(results) & set(ENVELOPE_KEYS))
+    if clash:
+        raise ValueError(f"benchmark {name}: its results use the envelope's keys {clash}")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    met = [g.met for g in goals]
+    return {
+        "benchmark": name,
+        "schema": BENCH_SCHEMA,
+        "semmap": __version__,
+        "environment": environment(),
+        "load_average": [round(v, 2) for v in load] if load else None,
+        "threads": dict(threads) if threads is not None else thread_budget(),
+        "goals": {g.name: g.as_dict() for g in goals},
+        "goals_met": None if not goals or None in met else all(bool(m) for m in met),
+        **results,
+    }

@@ -1,0 +1,73 @@
+"""ROS1 ``.bag`` files (v2.0; uncompressed, bz2 or lz4 chunks), read with rosbags' reader."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+from rosbags.interfaces import MessageDefinitionFormat
+from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1.reader import IndexData
+
+from toolkit.errors import SessionError
+from toolkit.session.sources.base import RosbagsSource, SourceTopic, normalise_type
+
+__all__ = ["Ros1Source"]
+
+
+class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
+    """rosbags' ROS1 reader that also reads index records whose declared data length is wrong.
+
+    Some bags (seen in a 2010 recording) carry an IndexData record whose ``data_len`` field disagrees
+    with ``count * 12``; the entries really are ``count`` long, so this reader walks by ``count`` as
+    the original ROS reader does, and records what it repaired.
+    """
+
+    repairs: list[str]
+
+    def read_index_data(self, pos: int, indexes: dict[int, list[IndexData]]) -> None:
+        assert self.bio
+        start = self.bio.tell()
+        try:
+            super().read_index_data(pos, indexes)
+            return
+        except AssertionError:
+            if not self.index_data_header_offsets:
+                raise
+        self.bio.seek(start)
+        head = self.bio.read(55)
+        connpos, countpos = self.index_data_header_offsets
+        (conn,) = struct.unpack_from("<I", head, connpos)
+        (count,) = struct.unpack_from("<I", head, countpos)
+        (size,) = struct.unpack_from("<I", head, 51)
+        body = self.bio.read(count * 12)
+        if len(body) != count * 12:
+            raise SessionError(f"index record at byte {start} is truncated")
+        index = indexes[conn]
+        for sec, nsec, offset in struct.iter_unpack("<III", body):
+            index.append(IndexData(sec * 10**9 + nsec, pos, offset))
+        if not hasattr(self, "repairs"):
+            self.repairs = []
+        self.repairs.append(
+            f"index record at byte {start} declares data_len {size} but holds {count} entries ({count * 12} bytes); read by count"
+        )
+
+
+class Ros1Source(RosbagsSource):
+    """A ROS1 bag v2.0 (uncompressed, bz2 or lz4 chunks) read with rosbags."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.notes: list[str] = []
+        self._reader = _TolerantRos1Reader(path)
+        self._reader.open()
+        self.notes.extend(getattr(self._reader, "repairs", []))
+
+    def topics(self) -> dict[str, SourceTopic]:
+        out: dict[str, SourceTopic] = {}
+        for conn in self._reader.connections:
+            d = (conn.msgdef.data, "msg") if conn.msgdef.format == MessageDefinitionFormat.MSG else None
+            prev = out.get(conn.topic)
+            count = conn.msgcount + (prev.count if prev else 0)
+            out[conn.topic] = SourceTopic(normalise_type(conn.msgtype), count, "ros1", d)
+        return out
