@@ -3,62 +3,13 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
-from typing import Any
 
 import click
 
+from annotate.cli_common import nonnegative_option, open_client, parse_labels, print_dataset, server_options
 from toolkit.cli.main import CONTEXT
 from toolkit.cli.options import Progress, config_option, device_option, json_option
 from toolkit.config import load_config
-
-
-def _labels(value: str | None) -> tuple[str, ...] | None:
-    if value is None:
-        return None
-    names = tuple(dict.fromkeys(n.strip() for n in value.split(",") if n.strip()))
-    if not names:
-        raise click.BadParameter("give at least one class name, e.g. sofa,chair,desk", param_hint="--labels")
-    return names
-
-
-def server_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    """``--url``, ``--project``, ``--api-key`` (or LABEL_STUDIO_API_KEY) and ``--retries``."""
-    f = click.option(
-        "--retries",
-        default=4,
-        show_default=True,
-        type=click.IntRange(min=0),
-        help="Retries of a transient failure (connection, timeout, HTTP 429/5xx), with back-off.",
-    )(f)
-    f = click.option(
-        "--api-key",
-        envvar="LABEL_STUDIO_API_KEY",
-        default=None,
-        show_envvar=True,
-        help="Personal access token or legacy token. Prefer the environment variable: a command-line value shows in 'ps'.",
-    )(f)
-    f = click.option("--project", required=True, help="Project title (exact).")(f)
-    f = click.option(
-        "--url",
-        envvar="LABEL_STUDIO_URL",
-        show_envvar=True,
-        required=True,
-        help="Label Studio server, e.g. http://127.0.0.1:8080.",
-    )(f)
-    return f
-
-
-def _client(url: str, api_key: str | None, retries: int) -> Any:
-    from annotate.client import LabelStudioClient
-    from annotate.errors import LabelStudioAuthError
-
-    if not api_key or not api_key.strip():
-        raise LabelStudioAuthError(
-            f"{url}: no API key: set LABEL_STUDIO_API_KEY (or pass --api-key) to a personal access token "
-            "or legacy token (Label Studio: Account & Settings)"
-        )
-    return LabelStudioClient(url, api_key, retries=retries)
 
 
 @click.group("annotate", context_settings=CONTEXT)
@@ -82,27 +33,9 @@ def annotate() -> None:
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Frames folder (images/ + manifest.jsonl)."
 )
-@click.option(
-    "--every-m",
-    default=0.5,
-    show_default=True,
-    type=click.FloatRange(min=0),
-    help="Camera travel between frames, metres (0 = off).",
-)
-@click.option(
-    "--every-deg",
-    default=15.0,
-    show_default=True,
-    type=click.FloatRange(min=0),
-    help="Camera rotation between frames, degrees (0 = off).",
-)
-@click.option(
-    "--every-s",
-    default=0.0,
-    show_default=True,
-    type=click.FloatRange(min=0),
-    help="Time between frames, seconds (0 = off; frames without a pose are taken every 1 s).",
-)
+@nonnegative_option("--every-m", 0.5, "Camera travel between frames, metres (0 = off).")
+@nonnegative_option("--every-deg", 15.0, "Camera rotation between frames, degrees (0 = off).")
+@nonnegative_option("--every-s", 0.0, "Time between frames, seconds (0 = off; frames without a pose are taken every 1 s).")
 @click.option("--max", "max_frames", default=None, type=click.IntRange(min=1), help="At most this many new frames.")
 @click.option(
     "--min-sharpness",
@@ -226,9 +159,9 @@ def push_cmd(
     """
     from annotate.push import PushSpec, push_frames
 
-    spec = PushSpec(project, _labels(labels), weights, storage, document_root, score, batch, device)
+    spec = PushSpec(project, parse_labels(labels), weights, storage, document_root, score, batch, device)
     bar = Progress("push", "task")
-    with _client(url, api_key, retries) as client:
+    with open_client(url, api_key, retries) as client:
         try:
             res = push_frames(frames_dir, client, spec, progress=bar)
         finally:
@@ -247,25 +180,6 @@ def push_cmd(
             f"  predictions {res.model_version}: {res.predictions_new} new ({res.boxes} boxes{left}), {res.predictions_kept} kept"
         )
     click.echo(f"  label at {res.url}/projects/{res.project_id}/data")
-
-
-def _print_dataset(res: Any) -> None:
-    labelled = res.images
-    click.echo(
-        f"  {res.tasks} tasks: {labelled} labelled ({res.negatives} without boxes, kept as negatives), "
-        f"{res.unlabelled} still unlabelled, {res.skipped} skipped"
-    )
-    if res.classes:
-        width = max(5, *(len(c) for c in res.classes))
-        click.echo(f"  {'class':{width}s} {'boxes':>6s} {'images':>6s}")
-        for c in res.classes:
-            click.echo(f"  {c:{width}s} {res.boxes_per_class.get(c, 0):6d} {res.images_per_class.get(c, 0):6d}")
-    if res.unknown_labels:
-        click.echo(f"  labels not in the config (appended): {', '.join(res.unknown_labels)}")
-    if res.boxes_dropped:
-        click.echo(f"  {res.boxes_dropped} boxes under 1 px dropped")
-    splits = ", ".join(f"{k} {v}" for k, v in res.splits.items()) or "no images"
-    click.echo(f"wrote {res.out} ({res.fmt}: {splits})")
 
 
 @annotate.command("pull", context_settings=CONTEXT)
@@ -326,13 +240,13 @@ def pull_cmd(
     """
     from annotate.pull import PullSpec, pull_dataset
 
-    with _client(url, api_key, retries) as client:
+    with open_client(url, api_key, retries) as client:
         res, proj = pull_dataset(client, out_dir, PullSpec(project, fmt, val_fraction, test_fraction, images_root))
     if as_json:
         click.echo(json.dumps(res.as_dict(), indent=2))
         return
     click.echo(f"project {proj['title']!r} (id {proj['id']}) at {url.rstrip('/')}:")
-    _print_dataset(res)
+    print_dataset(res)
     click.echo(f"raw export: {res.out / 'labelstudio_export.json'}")
     if res.images and res.splits.get("val"):
         click.echo(f"train with: semmap train --data {res.out} --out runs/train/{res.out.name}")
@@ -382,13 +296,13 @@ def convert_cmd(
     """
     from annotate.convert import ConvertSpec, convert_export
 
-    spec = ConvertSpec(fmt, val_fraction, test_fraction, _labels(labels))
+    spec = ConvertSpec(fmt, val_fraction, test_fraction, parse_labels(labels))
     res = convert_export(export_file, out_dir, spec, images_root, label_config)
     if as_json:
         click.echo(json.dumps(res.as_dict(), indent=2))
         return
     click.echo(f"{export_file}:")
-    _print_dataset(res)
+    print_dataset(res)
 
 
 @annotate.command("propose", context_settings=CONTEXT)
@@ -435,7 +349,7 @@ def propose_cmd(
 
     spec = ProposeSpec(project, span, every, storage, document_root)
     bar = Progress("propose", "seed")
-    with _client(url, api_key, retries) as client:
+    with open_client(url, api_key, retries) as client:
         try:
             res = propose_frames(session, frames_dir, client, spec, load_config(config_path), progress=bar)
         finally:

@@ -74,9 +74,13 @@ def build_report(
     env_path = out / "environment.json"
     env = {"built": stamp, "semmap": __version__, "environment": environment()}
     atomic_write_text(env_path, json.dumps(env, indent=1) + "\n")
-    env_src = inp.sources.add(env_path, "json", env, "the machine this report was built on")
+    env_src = inp.sources.add(env_path, "json", env, "the machine this report was built on", "environment")
     paper_src = inp.sources.add(
-        Path(paper_values.__file__), "paper", paper_values.PAPER, "the paper's Tables 2-4 (reports.paper_values.PAPER)"
+        Path(paper_values.__file__),
+        "paper",
+        paper_values.PAPER,
+        "the paper's Tables 2-4 (reports.paper_values.PAPER)",
+        "paper_values",
     )
     ctx = BuildContext(inp, fig_dir, paper_src, env_src, Path(realdata) if realdata else None, progress)
     sections: list[Section] = build_sections(ctx)

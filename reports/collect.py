@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.errors import SemmapError, UsageError
+from toolkit.schema import check_read
 
 __all__ = [
     "BENCH_KINDS",
@@ -56,6 +57,8 @@ class Source:
             or ``paper`` (:data:`reports.paper_values.PAPER`).
         data: the loaded content the pointers resolve in.
         label: what the file is, in words.
+        doc: which semmap document it is, a key of :data:`toolkit.schema.DOCUMENTS` (``run``,
+            ``bench/repair``, ...): every pointer the report reads in it must be declared there.
     """
 
     id: str
@@ -63,9 +66,14 @@ class Source:
     kind: str
     data: Any
     label: str
+    doc: str
 
     def get(self, pointer: str, default: Any = ...) -> Any:
-        """The value at a JSON pointer; without a default, a missing key is a :class:`ReportInputError`."""
+        """The value at a JSON pointer; without a default, a missing key is a :class:`ReportInputError`.
+
+        The pointer must be one :data:`toolkit.schema.DOCUMENTS` declares for this document: what the
+        report reads is what its writer promises to write."""
+        check_read(self.doc, pointer)
         try:
             return resolve_pointer(self.data, pointer)
         except KeyError:
@@ -81,11 +89,11 @@ class SourceRegistry:
         self.sources: list[Source] = []
         self._by_path: dict[tuple[Path, str], Source] = {}
 
-    def add(self, path: Path, kind: str, data: Any, label: str) -> Source:
+    def add(self, path: Path, kind: str, data: Any, label: str, doc: str) -> Source:
         key = (path.resolve(), kind)
         if key in self._by_path:
             return self._by_path[key]
-        src = Source(f"S{len(self.sources) + 1}", path, kind, data, label)
+        src = Source(f"S{len(self.sources) + 1}", path, kind, data, label, doc)
         self.sources.append(src)
         self._by_path[key] = src
         return src
@@ -225,12 +233,24 @@ def _replay(folder: Path, reg: SourceRegistry, taken: set[str]) -> ReplayRun:
     if not isinstance(run, dict) or "frames_used" not in run or "timings_ms_per_frame" not in run:
         raise ReportInputError(f"{folder / 'run.json'}: not a semmap replay record (no frames_used/timings_ms_per_frame)")
     name = _unique(folder.name, taken)
-    src = reg.add(folder / "run.json", "json", run, f"replay run {name}: run.json")
+    src = reg.add(folder / "run.json", "json", run, f"replay run {name}: run.json", "run")
     ev = sm = None
     if (folder / "evaluation.json").exists():
-        ev = reg.add(folder / "evaluation.json", "json", _load_json(folder / "evaluation.json"), f"replay run {name}: evaluation")
+        ev = reg.add(
+            folder / "evaluation.json",
+            "json",
+            _load_json(folder / "evaluation.json"),
+            f"replay run {name}: evaluation",
+            "evaluation",
+        )
     if (folder / "semantic_map.json").exists():
-        sm = reg.add(folder / "semantic_map.json", "json", _load_json(folder / "semantic_map.json"), f"replay run {name}: map")
+        sm = reg.add(
+            folder / "semantic_map.json",
+            "json",
+            _load_json(folder / "semantic_map.json"),
+            f"replay run {name}: map",
+            "semantic_map",
+        )
 
     def opt(n: str) -> Path | None:
         return folder / n if (folder / n).exists() else None
@@ -264,16 +284,18 @@ def _train(folder: Path, reg: SourceRegistry, taken: set[str]) -> TrainRun:
     if not rows:
         raise ReportInputError(f"{csv_path}: no epoch finished yet (only the header)")
     name = _unique(folder.name, taken)
-    metrics = reg.add(csv_path, "csv", rows, f"training run {name}: metrics.csv")
+    metrics = reg.add(csv_path, "csv", rows, f"training run {name}: metrics.csv", "train_metrics")
     summary = None
     if (folder / "summary.json").exists():
-        summary = reg.add(folder / "summary.json", "json", _load_json(folder / "summary.json"), f"training run {name}: summary")
+        summary = reg.add(
+            folder / "summary.json", "json", _load_json(folder / "summary.json"), f"training run {name}: summary", "train_summary"
+        )
     ckpt = None
     for n in ("best.pt", "last.pt"):
         if (folder / n).exists():
             meta = _checkpoint_meta(folder / n)
             if meta is not None:
-                ckpt = reg.add(folder / n, "checkpoint", meta, f"training run {name}: {n} metadata")
+                ckpt = reg.add(folder / n, "checkpoint", meta, f"training run {name}: {n} metadata", "checkpoint")
                 break
     plots = {p.stem: p for p in sorted((folder / "plots").glob("*.png"))} if (folder / "plots").is_dir() else {}
     return TrainRun(folder, name, metrics, summary, ckpt, plots)
@@ -302,11 +324,13 @@ def _add_json(path: Path, inputs: Inputs) -> None:
     kind = _json_kind(path, data)
     if kind.startswith("bench:"):
         b = kind.split(":", 1)[1]
-        inputs.benches.setdefault(b, []).append(inputs.sources.add(path, "json", data, f"semmap bench {b}: {path.name}"))
+        inputs.benches.setdefault(b, []).append(
+            inputs.sources.add(path, "json", data, f"semmap bench {b}: {path.name}", f"bench/{b}")
+        )
     elif kind == "eval:repair":
-        inputs.eval_repair.append(inputs.sources.add(path, "json", data, f"semmap eval repair: {path.name}"))
+        inputs.eval_repair.append(inputs.sources.add(path, "json", data, f"semmap eval repair: {path.name}", "eval_repair"))
     else:
-        inputs.eval_detect.append(inputs.sources.add(path, "json", data, f"semmap eval detect: {path.name}"))
+        inputs.eval_detect.append(inputs.sources.add(path, "json", data, f"semmap eval detect: {path.name}", "eval_detect"))
 
 
 PAPER_FILE = "paper.json"
@@ -339,7 +363,9 @@ def collect_inputs(paths: Sequence[str | Path]) -> Inputs:
                 paper = _load_json(p / PAPER_FILE)
                 if not isinstance(paper, dict) or not isinstance(paper.get("inputs"), list):
                     raise ReportInputError(f"{p / PAPER_FILE}: not a semmap report paper record (no 'inputs' list)")
-                inputs.paper = inputs.sources.add(p / PAPER_FILE, "json", paper, "semmap report paper: the reproduction's record")
+                inputs.paper = inputs.sources.add(
+                    p / PAPER_FILE, "json", paper, "semmap report paper: the reproduction's record", "paper"
+                )
                 queue.extend(p / str(i) for i in paper["inputs"])
             elif (p / "run.json").exists():
                 inputs.replays.append(_replay(p, inputs.sources, taken))

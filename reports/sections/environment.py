@@ -1,0 +1,52 @@
+"""Environment and provenance: the machines and libraries every input was measured with."""
+
+from __future__ import annotations
+
+from reports.collect import Source, pointer
+from reports.document import Section, Table, num, text
+from reports.sections.context import BuildContext
+
+
+def _env_table(ctx: BuildContext, src: Source, base: str, caption: str) -> Table:
+    t = ctx.table(caption, ["item", "value"])
+    for k, label in (("semmap", "semmap version"), ("commit", "semmap commit"), ("python", "Python"), ("platform", "platform"),
+                     ("cpu", "CPU"), ("cpu_count", "CPUs"), ("usable_cpus", "usable CPUs"), ("gpu", "GPU")):  # fmt: skip
+        t.add(label, [num(src, base + "/" + k, "d" if k.endswith("cpus") or k == "cpu_count" else "", optional=True)])
+    for lib in src.get(base + "/libraries", {}) or {}:
+        t.add(lib, [num(src, base + pointer("libraries", lib), optional=True)])
+    return t
+
+
+def environment_section(ctx: BuildContext) -> Section:
+    s = Section("environment", "Environment and provenance")
+    runs = ctx.inputs.replays
+    if runs:
+        t = ctx.table(
+            "Replay runs: what produced them", ["run", "semmap", "commit", "config hash", "session", "session checksum"]
+        )
+        for r in runs:
+            t.add(r.name, [num(r.run, "/semmap", optional=True), num(r.run, "/commit", optional=True), num(r.run, "/config_hash", optional=True),
+                           num(r.run, "/session"), num(r.run, "/session_checksum", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+        t = ctx.table("Replay runs: devices", ["run", "detector device", "detector runtime", "repair"])
+        for r in runs:
+            t.add(r.name, [num(r.run, "/device/detector", optional=True), num(r.run, "/device/runtime", optional=True), num(r.run, "/device/repair", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+    bench = [b for bs in ctx.inputs.benches.values() for b in bs]
+    if bench:
+        t = ctx.table("Benchmarks: the machine each one recorded", ["file", "benchmark", "platform", "CPUs", "torch"])
+        for b in bench:
+            cpus = "/machine/cpus" if "cpus" in (b.data.get("machine") or {}) else "/machine/cpu_count"
+            t.add(b.path.name, [text(str(b.data.get("benchmark", b.data.get("bench")))), num(b, "/machine/platform", optional=True),
+                                num(b, cpus, "d", optional=True), num(b, "/torch", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+        for b in ctx.inputs.benches.get("replay", []):
+            if isinstance(b.data.get("environment"), dict):
+                s.blocks.append(_env_table(ctx, b, "/environment", f"Machine and libraries of {b.path.name}"))
+    p = ctx.inputs.paper
+    if p is not None and isinstance(p.data.get("environment"), dict):
+        s.blocks.append(_env_table(ctx, p, "/environment", "Machine and libraries the reproduction ran on (paper.json)"))
+    s.blocks.append(
+        _env_table(ctx, ctx.env_src, "/environment", "Machine and libraries this report was built on (environment.json)")
+    )
+    return s

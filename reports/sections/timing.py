@@ -1,0 +1,86 @@
+"""Timing: frames/s, x real time, ms per stage, peak memory, speed goals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from reports import figures as figs
+from reports.collect import pointer
+from reports.document import Section, derived, num
+from reports.sections.context import BuildContext
+
+
+def timing_section(ctx: BuildContext) -> Section | None:
+    runs = ctx.inputs.replays
+    others = {k: ctx.inputs.benches.get(k, []) for k in ("replay", "fusion", "read", "simulate")}
+    if not (runs or any(others.values())):
+        return None
+    s = Section("timing", "Timing")
+    if runs:
+        stages = list(figs.STAGES)
+        t = ctx.table(
+            "Replay speed per run (run.json): frames, wall time, × real time, milliseconds per frame and stage, peak memory",
+            ["run", "frames used", "seconds", "frames/s", "session seconds", "× real time", *[f"{st} ms" for st in stages], "all stages ms", "peak RSS MB"],
+            note="× real time: the session's duration over the replay's wall time (above 1 = faster than the robot recorded it). "
+            "Peak RSS: the replaying process's peak so far when the run ended (runs replayed in one process share it).",
+        )  # fmt: skip
+        for r in runs:
+            ms = r.run.data["timings_ms_per_frame"]
+            t.add(r.name, [num(r.run, "/frames_used", "d"), num(r.run, "/seconds", ".1f"),
+                           derived("div", [(r.run, "/frames_used"), (r.run, "/seconds")], ".2f"),
+                           num(r.run, "/session_seconds", ".2f", optional=True), num(r.run, "/x_real_time", ".3f", optional=True),
+                           *[num(r.run, f"/timings_ms_per_frame/{st}", ".2f", optional=True) for st in stages],
+                           derived("sum", [(r.run, f"/timings_ms_per_frame/{st}") for st in stages if st in ms], ".2f"),
+                           num(r.run, "/peak_rss_mb", ".0f", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+        s.blocks.append(ctx.fig(figs.stage_bars([r.name for r in runs], [r.run.data["timings_ms_per_frame"] for r in runs], ctx.fig_dir / "timing_stages.png")))  # fmt: skip
+    for b in others["replay"]:
+        t = ctx.table(
+            f"semmap bench replay: {Path(str(b.data.get('session', '?'))).name}, detector {b.data.get('detector', '?')}",
+            ["case", "frames", "frames/s", "× real time", "detect ms", "mgp ms", "peak RSS MB", "objects", "frame recall"],
+        )
+        for k, c in enumerate(b.get("/cases")):
+            base = pointer("cases", k)
+            t.add(f"detect every {c.get('detect_every')}, MGP {c.get('mgp')}",
+                  [num(b, base + "/frames", "d"), num(b, base + "/frames_per_s", ".2f"), num(b, base + "/x_real_time", ".3f", optional=True),
+                   num(b, base + "/ms_per_frame/detect", ".2f", optional=True), num(b, base + "/ms_per_frame/mgp", ".2f", optional=True),
+                   num(b, base + "/peak_rss_mb", ".0f", optional=True), num(b, base + "/objects", "d", optional=True),
+                   num(b, base + "/frame_recall", ".3f", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+        goals = b.data.get("goals") or {}
+        if goals:
+            t = ctx.table("Replay speed goals (semmap bench replay)", ["goal", "× real time", "goal × real time", "met"])
+            for g in goals:
+                base = pointer("goals", g)
+                t.add(g, [num(b, base + "/value", ".3f", optional=True), num(b, base + "/target", ".1f"), num(b, base + "/met")])
+            s.blocks.append(t)
+    for b in others["fusion"]:
+        t = ctx.table(
+            f"Bayes fusion speed (semmap bench fusion): {b.data.get('grid', '?')}, {b.data.get('classes', '?')} classes",
+            ["measure", "value"],
+        )
+        t.add("frame updates/s with the visibility cast", [num(b, "/updates_per_s_with_visibility", ".1f")])
+        t.add("frame updates/s, update alone", [num(b, "/updates_per_s", ".1f")])
+        t.add("visibility cast ms", [num(b, "/visibility_ms", ".3f")])
+        t.add("update ms", [num(b, "/update_ms", ".3f")])
+        t.add("visible cells per frame", [num(b, "/visible_cells_per_frame", ".1f", optional=True)])
+        t.add("goal updates/s", [num(b, "/goal_updates_per_s", "d", optional=True)])
+        s.blocks.append(t)
+    for b in others["read"]:
+        t = ctx.table(
+            f"Session reading speed (semmap bench read): {Path(str(b.data.get('session', '?'))).name}", ["measure", "value"]
+        )
+        t.add("image payload MB/s, semmap decoding", [num(b, "/images/mb_per_s", ".1f", optional=True)])
+        t.add("MB/s, rosbags AnyReader loop (baseline)", [num(b, "/baseline_anyreader/mb_per_s", ".1f", optional=True)])
+        t.add("images vs baseline", [num(b, "/images_vs_baseline", ".3f", optional=True)])
+        t.add("synchronised frames/s", [num(b, "/frames/frames_per_s", ".1f", optional=True)])
+        s.blocks.append(t)
+    for b in others["simulate"]:
+        t = ctx.table(f"Simulator speed (semmap bench simulate): {b.data.get('frames', '?')} frames, {b.data.get('color', '?')}",
+                      ["format", "seconds", "frames/s", "vs ray casting alone", "bytes"])  # fmt: skip
+        for fmt in b.get("/formats"):
+            base = pointer("formats", fmt)
+            t.add(fmt, [num(b, base + "/seconds", ".1f"), num(b, base + "/frames_per_s", ".2f"), num(b, base + "/ratio_to_cast_only", ".3f", optional=True),
+                        num(b, base + "/bytes", ",d", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+    return s
