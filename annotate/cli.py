@@ -8,7 +8,7 @@ import click
 
 from annotate.cli_common import nonnegative_option, open_client, parse_labels, print_dataset, server_options
 from toolkit.cli.main import CONTEXT
-from toolkit.cli.options import Progress, config_option, device_option, json_option
+from toolkit.cli.options import Progress, config_option, device_option, fraction_option, int_option, json_option
 from toolkit.config import load_config
 
 
@@ -192,22 +192,8 @@ def push_cmd(
     help="Dataset folder to write (replaced if semmap wrote it).",
 )
 @click.option("--format", "fmt", type=click.Choice(["coco", "voc"]), default="coco", show_default=True)
-@click.option(
-    "--val",
-    "val_fraction",
-    default=0.1,
-    show_default=True,
-    type=click.FloatRange(0, 1, max_open=True),
-    help="Share of each session's frames for validation (the later ones).",
-)
-@click.option(
-    "--test",
-    "test_fraction",
-    default=0.1,
-    show_default=True,
-    type=click.FloatRange(0, 1, max_open=True),
-    help="Share of each session's frames for testing (the last ones).",
-)
+@fraction_option("--val", 0.1, "Share of each session's frames for validation (the later ones).", dest="val_fraction")
+@fraction_option("--test", 0.1, "Share of each session's frames for testing (the last ones).", dest="test_fraction")
 @click.option(
     "--images-root",
     default=None,
@@ -273,8 +259,8 @@ def pull_cmd(
     type=click.Path(exists=True, dir_okay=False),
     help="The project's labelling config XML (class order, image field).",
 )
-@click.option("--val", "val_fraction", default=0.1, show_default=True, type=click.FloatRange(0, 1, max_open=True))
-@click.option("--test", "test_fraction", default=0.1, show_default=True, type=click.FloatRange(0, 1, max_open=True))
+@fraction_option("--val", 0.1, "Share of each session's frames for validation (the later ones).", dest="val_fraction")
+@fraction_option("--test", 0.1, "Share of each session's frames for testing (the last ones).", dest="test_fraction")
 @json_option()
 def convert_cmd(
     export_file: str,
@@ -309,13 +295,7 @@ def convert_cmd(
 @click.argument("session", type=click.Path(exists=True))
 @click.argument("frames_dir", type=click.Path(file_okay=False))
 @server_options
-@click.option(
-    "--span",
-    default=15,
-    show_default=True,
-    type=click.IntRange(min=1),
-    help="Session frames to carry boxes forward and backward.",
-)
+@int_option("--span", 15, "Session frames to carry boxes forward and backward.")
 @click.option("--every", default=5, show_default=True, type=click.IntRange(min=1), help="Propose every this many session frames.")
 @click.option("--storage", type=click.Choice(["auto", "local", "upload"]), default="auto", show_default=True, help="As for push.")
 @click.option("--document-root", default=None, type=click.Path(file_okay=False), help="As for push.")

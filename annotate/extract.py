@@ -305,24 +305,9 @@ def extract_frames(
                     res.duplicates += 1
                     selector.taken(stamp, T)
                     continue
-                image_rel = f"{IMAGES}/{key}.jpg"
-                atomic_write_bytes(out / image_rel, encode_jpeg(rgb, spec.jpeg_quality))
-                records.append(
-                    FrameRecord(
-                        key=key,
-                        image=image_rel,
-                        session=name,
-                        topic=color.topic,
-                        stamp_ns=int(stamp),
-                        width=int(rgb.shape[1]),
-                        height=int(rgb.shape[0]),
-                        pose_frame=found[0] if found else None,
-                        T_frame_cam=[[round(float(v), 6) for v in row] for row in T] if T is not None else None,
-                        sharpness=round(sharp, 1),
-                        dhash=f"{h:016x}",
-                        reason=reason,
-                    )
-                )
+                rec = FrameRecord.of_frame(key, name, color.topic, stamp, (rgb.shape[1], rgb.shape[0]), found, sharp, h, reason)
+                atomic_write_bytes(out / rec.image, encode_jpeg(rgb, spec.jpeg_quality))
+                records.append(rec)
                 keys.add(key)
                 hashes = np.append(hashes, np.uint64(h))
                 res.new.append(key)

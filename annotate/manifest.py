@@ -66,6 +66,28 @@ class FrameRecord:
     seed: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def of_frame(
+        cls,
+        key: str,
+        session: str,
+        topic: str,
+        stamp_ns: int,
+        size: tuple[int, int],
+        pose: tuple[str, Any] | None,
+        sharpness: float,
+        dhash: int,
+        reason: str,
+        seed: str | None = None,
+    ) -> FrameRecord:
+        """The record of a frame taken now: its image goes to ``images/<key>.jpg``; ``size`` is
+        ``(width, height)``, ``pose`` ``(fixed frame, T_frame_cam)`` or ``None``."""
+        T = [[round(float(v), 6) for v in row] for row in pose[1]] if pose is not None else None
+        return cls(
+            key, f"{IMAGES}/{key}.jpg", session, topic, int(stamp_ns), int(size[0]), int(size[1]),
+            pose[0] if pose is not None else None, T, round(sharpness, 1), f"{dhash:016x}", reason, seed,
+        )  # fmt: skip
+
     def to_json(self) -> str:
         """One manifest line (no newline)."""
         d = asdict(self)

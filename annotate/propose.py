@@ -220,20 +220,17 @@ def propose_frames(
             if rec is None:
                 rgb = frames[j]
                 found = poses(frame_ids[j], stamp)
-                rec = FrameRecord(
-                    key=key,
-                    image=f"{IMAGES}/{key}.jpg",
-                    session=name,
-                    topic=color.topic,
-                    stamp_ns=int(stamp),
-                    width=int(rgb.shape[1]),
-                    height=int(rgb.shape[0]),
-                    pose_frame=found[0] if found else None,
-                    T_frame_cam=[[round(float(v), 6) for v in row] for row in found[1]] if found else None,
-                    sharpness=round(sharpness(rgb), 1),
-                    dhash=f"{dhash64(rgb):016x}",
-                    reason="propose",
-                    seed=seed_key,
+                rec = FrameRecord.of_frame(
+                    key,
+                    name,
+                    color.topic,
+                    stamp,
+                    (rgb.shape[1], rgb.shape[0]),
+                    found,
+                    sharpness(rgb),
+                    dhash64(rgb),
+                    "propose",
+                    seed_key,
                 )
                 atomic_write_bytes(folder / rec.image, encode_jpeg(rgb, 95))
                 new_records.append(rec)

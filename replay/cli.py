@@ -13,6 +13,7 @@ from toolkit.cli.options import (
     config_option,
     detector_kind_option,
     device_option,
+    int_option,
     json_option,
     json_out_options,
     runtime_option,
@@ -108,12 +109,11 @@ def query(run_dir: str, label: str, as_json: bool) -> None:
 @click.command("demo", context_settings=CONTEXT)
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="demo_out", show_default=True, help="Output folder.")
 @config_option
-@click.option(
+@int_option(
     "--frames",
-    default=1000,
-    show_default=True,
-    type=click.IntRange(min=10),
-    help="Frames (5 Hz) of the simulated apartment tour generated on the first run (cached in --out); 1000 visit every room.",
+    1000,
+    "Frames (5 Hz) of the simulated apartment tour generated on the first run (cached in --out); 1000 visit every room.",
+    min=10,
 )
 def demo(out_dir: str, config_path: str | None, frames: int) -> None:
     """Run the main job on the embedded default input (a simulated apartment tour) and say where the results are.

@@ -38,7 +38,7 @@ from toolkit.files import atomic_write_text
 from toolkit.pipeline import make_detector
 from toolkit.realdata import realdata_root
 
-__all__ = ["FULL", "QUICK", "PaperPlan", "PaperResult", "SessionPlan", "evaluate_detector", "run_paper"]
+__all__ = ["FULL", "QUICK", "PaperPlan", "PaperResult", "SessionPlan", "run_paper"]
 
 
 @dataclass(frozen=True)
@@ -170,57 +170,6 @@ class _Steps:
             self.progress(f"[{self.k}/{self.total}] {name}: {dt:.1f} s")
 
 
-def evaluate_detector(weights: str | Path, data: str | Path, split: str = "test", runtime: str = "torch") -> dict[str, Any]:
-    """What ``semmap eval detect --json`` reports (VOC and COCO mAP, per-class AP), plus ``pr_curves``:
-    per class the VOC precision-recall curve at IoU 0.5 (at most 200 points)."""
-    import numpy as np
-
-    from toolkit.detector import Detector
-    from training.data import load_split
-    from training.evaluate import DetectionSet, pr_curve
-    from training.train import evaluate_model
-
-    det = Detector(weights, "auto", 0.0, runtime)
-    classes, samples, fingerprint = load_split(data, split)
-    if classes != det.classes:
-        raise UsageError(f"{data}: classes {classes} differ from the checkpoint's {det.classes}")
-    import cv2
-
-    raws = []
-    for start in range(0, len(samples), 8):
-        ims = []
-        for s in samples[start : start + 8]:
-            im = cv2.imread(str(s.image), cv2.IMREAD_COLOR)
-            if im is None:
-                raise UsageError(f"{s.image}: cannot read image")
-            ims.append(np.ascontiguousarray(im[..., ::-1]))
-        for b, lab, sc in det.raw(ims):
-            raws.append((b.numpy(), lab.numpy(), sc.numpy()))
-    ds = DetectionSet([(s.boxes, s.labels, s.difficult) for s in samples], raws)
-    rep = evaluate_model(ds, classes)
-    curves = {}
-    for k, name in enumerate(classes, 1):
-        rec, prec, _ = pr_curve(ds, k)
-        idx = np.unique(np.linspace(0, len(rec) - 1, min(len(rec), 200)).round().astype(int)) if len(rec) else np.zeros(0, int)
-        curves[name] = {
-            "recall": [round(float(rec[i]), 4) for i in idx],
-            "precision": [round(float(prec[i]), 4) for i in idx],
-            "ap": rep["per_class"][name]["ap"],
-        }
-    rep.update(
-        {
-            "weights": str(weights),
-            "runtime": runtime,
-            "data": str(data),
-            "split": split,
-            "images": len(samples),
-            "dataset_fingerprint": fingerprint,
-            "pr_curves": curves,
-        }
-    )
-    return rep
-
-
 def _resolve_detector(weights: str | None, detector: str) -> tuple[str, Path | None, str]:
     from toolkit.detector import BUNDLED_WEIGHTS
 
@@ -328,6 +277,7 @@ def run_paper(
 
     # 3. detector
     from training.bench import bench_detect
+    from training.evaluate_cli import evaluate_detector
 
     wp = {"weights": str(wpath), "checksum": wsum}
     steps.json_step("bench detect", {**wp, "batch": plan.detect_batch, "min_s": plan.detect_min_s}, work / "bench_detect.json",

@@ -232,7 +232,7 @@ def test_a_frame_without_pose_is_refused() -> None:
 
 
 def test_regions_holding_one_instance_become_one_object() -> None:
-    from toolkit.mapping import _without_fragments
+    from toolkit.map_rules import without_fragments
     from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
     def obj(i: int, label: str, cells: int, instances: tuple[int, ...]) -> MapObject:
@@ -251,7 +251,7 @@ def test_regions_holding_one_instance_become_one_object() -> None:
         10,
         10,
     )
-    out = _without_fragments(smap, 0.3)
+    out = without_fragments(smap, 0.3)
     # The small sofa piece of instance 0 goes; the chair (another class), the sofa of another
     # instance and the sofa of similar size sharing instance 2 (two sofas side by side) stay.
     assert [(o.id, o.label, o.cells) for o in out.objects] == [
@@ -263,7 +263,7 @@ def test_regions_holding_one_instance_become_one_object() -> None:
 
 
 def test_an_object_inside_a_much_better_seen_object_of_another_class_is_a_confusion() -> None:
-    from toolkit.mapping import without_confusions
+    from toolkit.map_rules import without_confusions
     from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
     def obj(i: int, label: str, rect: tuple[int, int, int, int], frames: int) -> MapObject:

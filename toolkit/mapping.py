@@ -34,7 +34,6 @@ so a resumed replay ends with the identical map.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -47,10 +46,10 @@ from numpy.typing import NDArray
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
-from toolkit.geometry import iou_matrix
 from toolkit.localise import box_pixels, footprint_cells, localise, segment_object, to_cell, to_map
+from toolkit.map_rules import without_confusions, without_fragments
 from toolkit.records import Detections, Frame, OccupancyGrid
-from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap, extract_objects
+from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
 
 __all__ = ["FrameObservations", "MapBuilder", "Observation", "object_depths"]
 
@@ -150,55 +149,6 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
 
 def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
     return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
-
-
-def _without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
-    """One object per instance: where regions of one class hold the same object instance and one of
-    them has fewer than ``share`` of the cells of a larger one, it is a piece of that object's
-    evidence that the closing did not join (a shadow cast past its end) and goes. Regions of similar
-    size stay: association can join two objects that stand side by side into one instance. Ids are
-    renumbered in order."""
-    kept: list[MapObject] = []
-    for o in sorted(smap.objects, key=lambda o: -o.cells):
-        mine = set(o.support.instances) if o.support is not None else set()
-        if any(
-            k.label == o.label and k.support is not None and mine & set(k.support.instances) and o.cells < share * k.cells
-            for k in kept
-        ):
-            continue
-        kept.append(o)
-    kept.sort(key=lambda o: o.id)
-    objects = tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept))
-    return dataclasses.replace(smap, objects=objects)
-
-
-def without_confusions(smap: SemanticMap, support_share: float, overlap: float, stacked: tuple[str, ...] = ()) -> SemanticMap:
-    """Two objects do not stand on the same floor: where an object's rectangle lies at least
-    ``overlap`` inside the rectangle of an object of another class that was observed in more than
-    ``1 / support_share`` times as many frames, it is the detector confusing that object for
-    another class, and goes (a chair seen edge-on called a cabinet now and then). Classes in
-    ``stacked`` (a tv stands on a desk or cabinet) are never compared. ``support_share`` 0 keeps all.
-    Ids are renumbered in order."""
-    if support_share <= 0:
-        return smap
-
-    objs = smap.objects
-    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
-    inside = iou_matrix(rects, rects, over_a=True)  # [i, j]: the share of i's rectangle inside j's
-    frames = [o.support.frames if o.support is not None else 0 for o in objs]
-    gone = {
-        o.id
-        for i, o in enumerate(objs)
-        if o.label not in stacked
-        and any(
-            k.label != o.label and k.label not in stacked and frames[i] < support_share * frames[j] and inside[i, j] >= overlap
-            for j, k in enumerate(objs)
-        )
-    }
-    if not gone:
-        return smap
-    kept = [o for o in smap.objects if o.id not in gone]
-    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
 
 
 class MapBuilder:
@@ -435,7 +385,7 @@ class MapBuilder:
         )
         m = self.cfg.mapping
         if m.one_object_per_instance:
-            smap = _without_fragments(smap, m.fragment_share)
+            smap = without_fragments(smap, m.fragment_share)
         return without_confusions(smap, m.confusion_support_share, m.confusion_overlap, tuple(m.stacked_classes))
 
     @property

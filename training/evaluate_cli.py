@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 import cv2
@@ -14,11 +15,11 @@ from toolkit.devices import resolve_device
 from toolkit.errors import UsageError
 from toolkit.records import Detections
 from training.data import load_split
-from training.evaluate import DetectionSet
+from training.evaluate import DetectionSet, pr_curve
 from training.plots import draw_detections, plot_confusion, plot_pr_curves
 from training.train import evaluate_model
 
-__all__ = ["run_eval"]
+__all__ = ["evaluate_detector", "run_eval", "score_split"]
 
 Raw = tuple[np.ndarray, np.ndarray, np.ndarray]
 
@@ -50,6 +51,49 @@ def _as_dets(det: Detector, raw: Raw, score: float) -> Detections:
     )
 
 
+def score_split(
+    det: Detector, data: str | Path, split: str, weights: str | Path, runtime: str
+) -> tuple[dict[str, Any], DetectionSet, list[Any], list[Raw]]:
+    """The detector on one split of a dataset: the ``eval detect`` report (VOC and COCO mAP,
+    per-class AP; then the weights, runtime, data, split, images and the dataset fingerprint), the
+    detections, the samples and the raw candidates."""
+    classes, samples, fingerprint = load_split(data, split)
+    if classes != det.classes:
+        raise UsageError(f"{data}: classes {classes} differ from the checkpoint's {det.classes}")
+    raws = _run(det, [s.image for s in samples])
+    ds = DetectionSet([(s.boxes, s.labels, s.difficult) for s in samples], raws)
+    rep = evaluate_model(ds, classes)
+    rep.update(
+        {
+            "weights": str(weights),
+            "runtime": runtime,
+            "data": str(data),
+            "split": split,
+            "images": len(samples),
+            "dataset_fingerprint": fingerprint,
+        }
+    )
+    return rep, ds, samples, raws
+
+
+def evaluate_detector(weights: str | Path, data: str | Path, split: str = "test", runtime: str = "torch") -> dict[str, Any]:
+    """What ``semmap eval detect --json`` reports, plus ``pr_curves``: per class the VOC
+    precision-recall curve at IoU 0.5 (at most 200 points)."""
+    det = Detector(weights, "auto", 0.0, runtime)
+    rep, ds, _, _ = score_split(det, data, split, weights, runtime)
+    curves = {}
+    for k, name in enumerate(det.classes, 1):
+        rec, prec, _ = pr_curve(ds, k)
+        idx = np.unique(np.linspace(0, len(rec) - 1, min(len(rec), 200)).round().astype(int)) if len(rec) else np.zeros(0, int)
+        curves[name] = {
+            "recall": [round(float(rec[i]), 4) for i in idx],
+            "precision": [round(float(prec[i]), 4) for i in idx],
+            "ap": rep["per_class"][name]["ap"],
+        }
+    rep["pr_curves"] = curves
+    return rep
+
+
 def run_eval(
     weights: str | None,
     data: str | None,
@@ -78,22 +122,8 @@ def run_eval(
         click.echo(f"wrote {target} ({len(paths)} images, score >= {score})")
         return
     assert data is not None
-    classes, samples, fingerprint = load_split(data, split)
-    if classes != det.classes:
-        raise UsageError(f"{data}: classes {classes} differ from the checkpoint's {det.classes}")
-    raws = _run(det, [s.image for s in samples])
-    ds = DetectionSet([(s.boxes, s.labels, s.difficult) for s in samples], raws)
-    rep = evaluate_model(ds, classes)
-    rep.update(
-        {
-            "weights": path,
-            "runtime": runtime,
-            "data": data,
-            "split": split,
-            "images": len(samples),
-            "dataset_fingerprint": fingerprint,
-        }
-    )
+    rep, ds, samples, raws = score_split(det, data, split, path, runtime)
+    classes = det.classes
     if plots_dir:
         Path(plots_dir).mkdir(parents=True, exist_ok=True)
         plot_pr_curves(ds, classes, Path(plots_dir) / f"pr_{split}.png")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from reports.collect import Source, pointer
-from reports.document import Section, Table, num, text
+from reports.document import Section, Table, num
 from reports.sections.context import BuildContext
 
 
@@ -34,11 +34,14 @@ def environment_section(ctx: BuildContext) -> Section:
         s.blocks.append(t)
     bench = [b for bs in ctx.inputs.benches.values() for b in bs]
     if bench:
-        t = ctx.table("Benchmarks: the machine each one recorded", ["file", "benchmark", "platform", "CPUs", "torch"])
+        t = ctx.table(
+            "Benchmarks: the machine and thread budget each one recorded",
+            ["file", "benchmark", "platform", "usable CPUs", "torch", "torch threads", "OpenCV threads", "load (1 min)"],
+        )
         for b in bench:
-            cpus = "/machine/cpus" if "cpus" in (b.data.get("machine") or {}) else "/machine/cpu_count"
-            t.add(b.path.name, [text(str(b.data.get("benchmark", b.data.get("bench")))), num(b, "/machine/platform", optional=True),
-                                num(b, cpus, "d", optional=True), num(b, "/torch", optional=True)])  # fmt: skip
+            t.add(b.path.name, [num(b, "/benchmark"), num(b, "/environment/platform"), num(b, "/environment/usable_cpus", "d"),
+                                num(b, "/environment/libraries/torch", optional=True), num(b, "/threads/torch", "d", optional=True),
+                                num(b, "/threads/opencv", "d", optional=True), num(b, "/load_average/0", ".2f", optional=True)])  # fmt: skip
         s.blocks.append(t)
         for b in ctx.inputs.benches.get("replay", []):
             if isinstance(b.data.get("environment"), dict):

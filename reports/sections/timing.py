@@ -13,7 +13,8 @@ from reports.sections.context import BuildContext
 def timing_section(ctx: BuildContext) -> Section | None:
     runs = ctx.inputs.replays
     others = {k: ctx.inputs.benches.get(k, []) for k in ("replay", "fusion", "read", "simulate")}
-    if not (runs or any(others.values())):
+    every = [b for bs in ctx.inputs.benches.values() for b in bs]
+    if not (runs or every):
         return None
     s = Section("timing", "Timing")
     if runs:
@@ -47,13 +48,6 @@ def timing_section(ctx: BuildContext) -> Section | None:
                    num(b, base + "/peak_rss_mb", ".0f", optional=True), num(b, base + "/objects", "d", optional=True),
                    num(b, base + "/frame_recall", ".3f", optional=True)])  # fmt: skip
         s.blocks.append(t)
-        goals = b.data.get("goals") or {}
-        if goals:
-            t = ctx.table("Replay speed goals (semmap bench replay)", ["goal", "× real time", "goal × real time", "met"])
-            for g in goals:
-                base = pointer("goals", g)
-                t.add(g, [num(b, base + "/value", ".3f", optional=True), num(b, base + "/target", ".1f"), num(b, base + "/met")])
-            s.blocks.append(t)
     for b in others["fusion"]:
         t = ctx.table(
             f"Bayes fusion speed (semmap bench fusion): {b.data.get('grid', '?')}, {b.data.get('classes', '?')} classes",
@@ -82,5 +76,17 @@ def timing_section(ctx: BuildContext) -> Section | None:
             base = pointer("formats", fmt)
             t.add(fmt, [num(b, base + "/seconds", ".1f"), num(b, base + "/frames_per_s", ".2f"), num(b, base + "/ratio_to_cast_only", ".3f", optional=True),
                         num(b, base + "/bytes", ",d", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+    with_goals = [b for b in every if b.data.get("goals")]
+    if with_goals:
+        t = ctx.table(
+            "Speed goals of every benchmark (its JSON envelope's goals): measured value, target, met",
+            ["goal", "benchmark", "value", "target", "unit", "met"],
+        )
+        for b in with_goals:
+            for g in b.get("/goals"):
+                base = pointer("goals", g)
+                t.add(g, [num(b, "/benchmark"), num(b, base + "/value", ".3g", optional=True), num(b, base + "/target", "g"),
+                                    num(b, base + "/unit"), num(b, base + "/met", optional=True)])  # fmt: skip
         s.blocks.append(t)
     return s

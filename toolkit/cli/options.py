@@ -26,6 +26,8 @@ __all__ = [
     "config_option",
     "detector_kind_option",
     "device_option",
+    "fraction_option",
+    "int_option",
     "json_option",
     "json_out_options",
     "load_effective_config",
@@ -57,6 +59,18 @@ def load_effective_config(config_path: str | None, **session_overrides: Any) -> 
     if overrides:
         cfg = dataclasses.replace(cfg, session=dataclasses.replace(cfg.session, **overrides))
     return cfg
+
+
+def int_option(name: str, default: int, help: str, *, min: int = 1, dest: str | None = None) -> Decorator:
+    """An integer option of at least ``min`` with its default shown."""
+    decls = (name, dest) if dest else (name,)
+    return click.option(*decls, default=default, show_default=True, type=click.IntRange(min=min), help=help)
+
+
+def fraction_option(name: str, default: float, help: str, *, dest: str | None = None) -> Decorator:
+    """A share in ``[0, 1)`` with its default shown."""
+    decls = (name, dest) if dest else (name,)
+    return click.option(*decls, default=default, show_default=True, type=click.FloatRange(0, 1, max_open=True), help=help)
 
 
 def json_option(help: str = "Print the summary as JSON.") -> Decorator:

@@ -1,52 +1,12 @@
-"""Typed pipeline configuration: one dataclass per stage, collected in :class:`PipelineConfig`.
+"""The config sections: one dataclass per pipeline stage, collected in :class:`PipelineConfig`.
 
-A run is described by one YAML file whose top-level sections are the fields of
-:class:`PipelineConfig` (``session``, ``camera``, ``repair``, ``detector``, ``mgp``, ``fusion``,
-``postprocess``). Every key is optional; a missing key keeps its default. Loading checks types, ranges
-and allowed values, and rejects unknown keys naming the key, the file and the allowed keys.
-
-Example:
-    >>> cfg = config_from_dict({"repair": {"window_px": 7}})
-    >>> cfg.repair.window_px
-    7
+Every field carries its help text, allowed range or values in its metadata (:func:`param`).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import os
-import types
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
-
-import yaml
-
-from toolkit.errors import ConfigError
-from toolkit.files import atomic_write_text
-
-__all__ = [
-    "CameraConfig",
-    "DetectorConfig",
-    "FusionConfig",
-    "GeometricLikelihoods",
-    "LocaliseConfig",
-    "MappingConfig",
-    "MgpConfig",
-    "PipelineConfig",
-    "PostprocessConfig",
-    "RepairConfig",
-    "SessionConfig",
-    "config_from_dict",
-    "config_hash",
-    "config_to_dict",
-    "dump_config_yaml",
-    "load_config",
-    "write_config_file",
-]
 
 
 def param(
@@ -75,6 +35,11 @@ def param(
         items = list(default)
         return field(default_factory=lambda: list(items), metadata=meta)
     return field(default=default, metadata=meta)
+
+
+def share(default: float, help: str) -> Any:
+    """A :func:`param` that is a fraction, 0 to 1."""
+    return param(default, help, min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)
@@ -142,8 +107,8 @@ class DetectorConfig:
     weights: str | None = param(None, "checkpoint file; null = the bundled model")
     runtime: str = param("torch", "inference runtime", choices=("torch", "onnxruntime"))
     device: str = param("auto", "torch device", choices=("auto", "cpu", "cuda"))
-    score_threshold: float = param(0.5, "minimum class score of a kept box", min=0.0, max=1.0)
-    nms_iou: float = param(0.45, "IoU above which same-class boxes are suppressed", min=0.0, max=1.0)
+    score_threshold: float = share(0.5, "minimum class score of a kept box")
+    nms_iou: float = share(0.45, "IoU above which same-class boxes are suppressed")
     max_detections: int = param(100, "boxes kept per image", min=1, max=10000)
     detect_every: int = param(1, "run the detector every N frames (MGP fills the rest)", min=1, max=1000)
 
@@ -162,17 +127,15 @@ class MgpConfig:
     min_distance_px: float = param(5.0, "minimum distance between corners, pixels", min=0.0, max=1000.0)
     lk_window_px: int = param(11, "Lucas-Kanade window side, pixels of the tracking image", min=3, max=101, odd=True)
     pyramid_levels: int = param(2, "pyramid levels above the tracking image", min=0, max=8)
-    min_tracked_fraction: float = param(0.5, "drop a box when tracked/total corners is below this", min=0.0, max=1.0)
+    min_tracked_fraction: float = share(0.5, "drop a box when tracked/total corners is below this")
     fb_max_px: float = param(
         1.0, "a corner counts as tracked when tracking it back lands this close (0 = LK status only)", min=0.0, max=100.0
     )
-    score_decay: float = param(1.0, "a propagated box's score is multiplied by this per frame", min=0.0, max=1.0)
-    min_score: float = param(
+    score_decay: float = share(1.0, "a propagated box's score is multiplied by this per frame")
+    min_score: float = share(
         0.7,
         "a box whose (decayed) score is below this is not propagated: the detector's unsure boxes are its false ones "
         "more often, and MGP would repeat them in every frame",
-        min=0.0,
-        max=1.0,
     )
     max_scale_step: float = param(
         1.1, "a box also scales by its corners' spread, by at most this factor per frame (1 = move only)", min=1.0, max=2.0
@@ -181,7 +144,7 @@ class MgpConfig:
     max_age_frames: int = param(
         5, "a box is carried at most this many frames after a detection last confirmed it (0 = no limit)", min=0, max=100000
     )
-    nms_iou: float = param(0.5, "IoU for merging propagated and fresh boxes", min=0.0, max=1.0)
+    nms_iou: float = share(0.5, "IoU for merging propagated and fresh boxes")
     fresh_wins: bool = param(
         True,
         "a fresh detection replaces the propagated box of its class it overlaps by more than nms_iou, whatever "
@@ -205,11 +168,8 @@ class LocaliseConfig:
     edge_margin_px: int = param(
         -1, "a box this close to the image border is cut off and not localised (-1: localise every box)", min=-1, max=1000
     )
-    min_raw_fraction: float = param(
-        0.1,
-        "a box whose share of valid depth before repair is below this is not localised (the repair only invents its depth)",
-        min=0.0,
-        max=1.0,
+    min_raw_fraction: float = share(
+        0.1, "a box whose share of valid depth before repair is below this is not localised (the repair only invents its depth)"
     )
 
 
@@ -217,10 +177,10 @@ class LocaliseConfig:
 class GeometricLikelihoods:
     """P(M(G) | L): probability of a cell's geometric class given that the object is there."""
 
-    obstacle: float = param(0.55, "M1: the cell is occupied in the SLAM grid", min=0.0, max=1.0)
-    unknown: float = param(0.15, "M2: the cell is unknown", min=0.0, max=1.0)
-    near_obstacle: float = param(0.2, "M3: free, within near_m of an obstacle", min=0.0, max=1.0)
-    free: float = param(0.1, "M4: free, far from obstacles", min=0.0, max=1.0)
+    obstacle: float = share(0.55, "M1: the cell is occupied in the SLAM grid")
+    unknown: float = share(0.15, "M2: the cell is unknown")
+    near_obstacle: float = share(0.2, "M3: free, within near_m of an obstacle")
+    free: float = share(0.1, "M4: free, far from obstacles")
 
 
 @dataclass(frozen=True)
@@ -243,7 +203,7 @@ class FusionConfig:
     )
     clamp_min: float = param(0.12, "lowest stored probability (clamped log-odds)", min=0.001, max=0.5)
     clamp_max: float = param(0.97, "highest stored probability (clamped log-odds)", min=0.5, max=0.999)
-    threshold: float = param(0.7, "a cell holds the object when P(L) ends above this", min=0.0, max=1.0)
+    threshold: float = share(0.7, "a cell holds the object when P(L) ends above this")
     max_range_m: float = param(4.5, "misses are counted only up to this depth", min=0.1, max=50.0)
     view_heights_m: list[float] = param(
         [0.3, 0.7],
@@ -277,8 +237,8 @@ class MappingConfig:
         "typical depth (front to back) of each class, metres, as class=depth; evidence reaches this far behind the visible face",
     )
     default_depth_m: float = param(0.6, "object depth of a class object_depth_m does not name", min=0.0, max=10.0)
-    behind_weight: float = param(
-        0.5, "evidence on the cells behind the visible face counts this much of a hit on the face itself", min=0.0, max=1.0
+    behind_weight: float = share(
+        0.5, "evidence on the cells behind the visible face counts this much of a hit on the face itself"
     )
     max_box_pixels: int = param(
         3000,
@@ -302,23 +262,18 @@ class MappingConfig:
     one_object_per_instance: bool = param(
         True, "a region that holds an instance of a larger region of its class, with few cells, is a fragment of it and goes"
     )
-    fragment_share: float = param(
-        0.3,
-        "... few cells: less than this share of the larger region's (similar sizes are two objects side by side)",
-        min=0.0,
-        max=1.0,
+    fragment_share: float = share(
+        0.3, "... few cells: less than this share of the larger region's (similar sizes are two objects side by side)"
     )
-    association_overlap: float = param(
-        0.2, "an observation joins the object instance that owns at least this share of its footprint cells", min=0.0, max=1.0
+    association_overlap: float = share(
+        0.2, "an observation joins the object instance that owns at least this share of its footprint cells"
     )
-    confusion_support_share: float = param(
+    confusion_support_share: float = share(
         0.3,
         "an object whose rectangle lies inside one of another class seen in many more frames (this share or less of "
         "them) is the detector confusing that object, and goes (0 = keep all)",
-        min=0.0,
-        max=1.0,
     )
-    confusion_overlap: float = param(0.3, "... inside: at least this share of the weaker object's rectangle", min=0.0, max=1.0)
+    confusion_overlap: float = share(0.3, "... inside: at least this share of the weaker object's rectangle")
     stacked_classes: list[str] = param(["tv"], "classes that stand on others (a tv on a desk) and are never compared so")
 
 
@@ -334,11 +289,9 @@ class PostprocessConfig:
         "an object's position: the centre of its rectangle, or the mean of its cells weighted by their observations",
         choices=("rectangle", "evidence"),
     )
-    min_evidence_share: float = param(
+    min_evidence_share: float = share(
         0.3,
         "a region's rectangle bounds only its cells observed at least this share as often as its most observed cell (0 = all)",
-        min=0.0,
-        max=1.0,
     )
 
 
@@ -355,196 +308,3 @@ class PipelineConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig, metadata={"help": "Bayes fusion"})
     mapping: MappingConfig = field(default_factory=MappingConfig, metadata={"help": "object extent and instances"})
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig, metadata={"help": "map post-processing"})
-
-
-# ---------------------------------------------------------------------------------------------- loading
-
-
-def _type_name(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_type_name(a) for a in typing.get_args(tp))
-    if origin is list:
-        return f"list of {_type_name(typing.get_args(tp)[0])}"
-    if tp is type(None):
-        return "null"
-    return getattr(tp, "__name__", str(tp))
-
-
-def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any]) -> Any:
-    """Check ``value`` against type ``tp`` and the field's checks; return the converted value."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        non_null = [a for a in args if a is not type(None)]
-        return _convert(value, non_null[0], where, meta)
-    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping of keys, got {type(value).__name__}")
-        return _build(tp, value, where)
-    if origin is list:
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        if meta.get("length") is not None and len(value) != meta["length"]:
-            raise ConfigError(f"{where}: expected {meta['length']} values, got {len(value)}")
-        (item_tp,) = typing.get_args(tp)
-        return [_convert(v, item_tp, f"{where}[{i}]", meta) for i, v in enumerate(value)]
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-        out: Any = value
-    elif tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        out = value
-    elif tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        out = float(value)
-    elif tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        out = value
-    else:  # pragma: no cover - a field type this loader does not know is a programming error
-        raise AssertionError(f"unsupported config type {tp!r} at {where}")
-    choices = meta.get("choices")
-    if choices is not None and out not in choices:
-        raise ConfigError(f"{where}: {out!r} is not one of {', '.join(map(str, choices))}")
-    lo, hi = meta.get("min"), meta.get("max")
-    if lo is not None and out < lo:
-        raise ConfigError(f"{where}: {out!r} is below the minimum {lo}")
-    if hi is not None and out > hi:
-        raise ConfigError(f"{where}: {out!r} is above the maximum {hi}")
-    if meta.get("odd") and out % 2 == 0:
-        raise ConfigError(f"{where}: {out!r} must be odd")
-    return out
-
-
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    for key in data:
-        if key not in fields:
-            raise ConfigError(f"{where}: unknown key {key!r}; allowed keys: {', '.join(fields)}")
-    kwargs = {}
-    for name, value in data.items():
-        kwargs[name] = _convert(value, hints[name], f"{where}.{name}" if where else name, dict(fields[name].metadata))
-    return cls(**kwargs)
-
-
-def config_from_dict(data: dict[str, Any] | None, source: str = "<config>") -> PipelineConfig:
-    """Build and validate a :class:`PipelineConfig` from plain data.
-
-    Args:
-        data: nested mapping as read from YAML; ``None`` gives all defaults.
-        source: name used in error messages (usually the file path).
-
-    Raises:
-        ConfigError: a key is unknown, or a value has the wrong type or lies out of range. The message
-            starts with ``source`` and the dotted key.
-    """
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: the top level must be a mapping of sections, got {type(data).__name__}")
-    hints = typing.get_type_hints(PipelineConfig)
-    fields = [f.name for f in dataclasses.fields(PipelineConfig)]
-    kwargs = {}
-    for key, value in data.items():
-        if key not in fields:
-            raise ConfigError(f"{source}: unknown key {key!r}; allowed keys: {', '.join(fields)}")
-        if value is None:
-            value = {}
-        kwargs[key] = _convert(value, hints[key], f"{source}: {key}", {})
-    return PipelineConfig(**kwargs)
-
-
-def load_config(path: str | os.PathLike[str] | None) -> PipelineConfig:
-    """Load a pipeline config from a YAML file; ``None`` gives the defaults.
-
-    Raises:
-        ConfigError: the file is missing, not YAML, or holds invalid keys or values.
-    """
-    if path is None:
-        return PipelineConfig()
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError as err:
-        raise ConfigError(f"{p}: config file not found") from err
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read config file: {err.strerror}") from err
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        line = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{line}: {getattr(err, 'problem', err)}") from err
-    return config_from_dict(data, source=str(p))
-
-
-def config_to_dict(cfg: Any) -> dict[str, Any]:
-    """Plain nested dict of a config dataclass (JSON- and YAML-safe)."""
-    return dataclasses.asdict(cfg)
-
-
-def config_hash(cfg: PipelineConfig) -> str:
-    """Stable short hash of the effective config (sha256 of its canonical JSON, 16 hex digits)."""
-    blob = json.dumps(config_to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
-
-
-def _yaml_scalar(value: Any) -> str:
-    return (
-        json.dumps(value)
-        if isinstance(value, str)
-        else yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
-    )
-
-
-def _dump_section(obj: Any, indent: int, lines: list[str]) -> None:
-    pad = "  " * indent
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        help_text = f.metadata.get("help", "")
-        if dataclasses.is_dataclass(value):
-            lines.append(f"{pad}# {help_text}")
-            lines.append(f"{pad}{f.name}:")
-            _dump_section(value, indent + 1, lines)
-            continue
-        extra = []
-        if f.metadata.get("choices"):
-            extra.append("one of " + ", ".join(map(str, f.metadata["choices"])))
-        if f.metadata.get("min") is not None or f.metadata.get("max") is not None:
-            extra.append(f"range [{f.metadata.get('min')}, {f.metadata.get('max')}]")
-        comment = help_text + (f" ({'; '.join(extra)})" if extra else "")
-        lines.append(f"{pad}{f.name}: {_yaml_scalar(value)}  # {comment}")
-
-
-def dump_config_yaml(cfg: PipelineConfig, header: str | None = None) -> str:
-    """YAML text of ``cfg`` with every key and a comment on each, loadable by :func:`load_config`."""
-    lines: list[str] = []
-    if header:
-        lines.extend(f"# {h}" for h in header.splitlines())
-    for f in dataclasses.fields(cfg):
-        lines.append("")
-        lines.append(f"# {f.metadata['help']}")
-        lines.append(f"{f.name}:")
-        _dump_section(getattr(cfg, f.name), 1, lines)
-    return "\n".join(lines).lstrip("\n") + "\n"
-
-
-def write_config_file(path: str | os.PathLike[str], cfg: PipelineConfig | None = None, *, overwrite: bool = False) -> Path:
-    """Write a commented config file atomically (temp file, then rename).
-
-    Raises:
-        UsageError-derived ConfigError: the file exists and ``overwrite`` is false.
-    """
-    p = Path(path)
-    if p.exists() and not overwrite:
-        raise ConfigError(f"{p}: file exists; pass --force to overwrite it")
-    text = dump_config_yaml(cfg or PipelineConfig(), header="semmap pipeline config; every key is optional.")
-    atomic_write_text(p, text)
-    return p

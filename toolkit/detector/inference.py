@@ -1,0 +1,229 @@
+"""Inference: pre-processing, torchvision SSD's post-processing in numpy, ONNX export, and the
+:class:`Detector` that runs a checkpoint with torch or ONNX Runtime."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from toolkit.config import DetectorConfig
+from toolkit.detector.model import (
+    BUNDLED_WEIGHTS,
+    IMAGE_MEAN,
+    IMAGE_STD,
+    SSDCore,
+    default_boxes,
+    fuse_batchnorm,
+    load_checkpoint,
+)
+from toolkit.devices import resolve_device
+from toolkit.errors import UsageError
+from toolkit.geometry import nms
+from toolkit.records import Detections, Frame
+
+__all__ = ["Detector", "export_onnx", "postprocess", "preprocess"]
+
+
+def preprocess(images: list[np.ndarray], size: int, mean: list[float], std: list[float]) -> np.ndarray:
+    """RGB ``uint8`` images of any size -> normalised ``(N, 3, size, size)`` float32 (bilinear resize)."""
+    import cv2
+
+    m = np.array(mean, np.float32) * 255.0
+    sd = np.array(std, np.float32) * 255.0
+    out = np.empty((len(images), 3, size, size), np.float32)
+    for k, im in enumerate(images):
+        r = cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        out[k] = ((r - m) / sd).transpose(2, 0, 1)
+    return out
+
+
+BOX_CODER_WEIGHTS = (10.0, 10.0, 5.0, 5.0)  # torchvision SSD's
+BOX_XFORM_CLIP = math.log(1000.0 / 16)
+
+
+def _decode(rel: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """torchvision's ``BoxCoder.decode_single`` in numpy: ``(N, 4)`` offsets on ``(N, 4)`` XYXY anchors."""
+    wx, wy, ww, wh = BOX_CODER_WEIGHTS
+    w = anchors[:, 2] - anchors[:, 0]
+    h = anchors[:, 3] - anchors[:, 1]
+    cx = anchors[:, 0] + 0.5 * w
+    cy = anchors[:, 1] + 0.5 * h
+    dw = np.minimum(rel[:, 2] / ww, BOX_XFORM_CLIP)
+    dh = np.minimum(rel[:, 3] / wh, BOX_XFORM_CLIP)
+    pcx, pcy = rel[:, 0] / wx * w + cx, rel[:, 1] / wy * h + cy
+    pw, ph = np.exp(dw) * w, np.exp(dh) * h
+    return np.stack([pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw, pcy + 0.5 * ph], 1)
+
+
+def postprocess(
+    cls_logits: torch.Tensor | np.ndarray,
+    bbox_regression: torch.Tensor | np.ndarray,
+    anchors: torch.Tensor | np.ndarray,
+    sizes: list[tuple[int, int]],
+    input_size: int,
+    score_thresh: float = 0.01,
+    nms_thresh: float = 0.45,
+    topk: int = 200,
+    max_det: int = 200,
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """torchvision SSD's post-processing: softmax, per-class threshold and top-k, decode, batched NMS;
+    boxes scaled from the network input to each image's ``(height, width)``.
+
+    Done in numpy (single-threaded, no torch thread pool to wake, which matters beside ONNX
+    Runtime's threads), and only the (anchor, class) pairs above the threshold are decoded: a few
+    dozen of 8,732 x classes. The test suite checks it against torchvision's ``postprocess_detections``."""
+    logits_all = np.asarray(cls_logits, np.float32)
+    regs_all = np.asarray(bbox_regression, np.float32)
+    anc = np.asarray(anchors, np.float32)
+    out = []
+    for regs, logits, (h, w) in zip(regs_all, logits_all, sizes, strict=True):
+        e = np.exp(logits - logits.max(1, keepdims=True))
+        fg = (e / e.sum(1, keepdims=True))[:, 1:]
+        a_idx, c_idx = np.nonzero(fg > score_thresh)
+        sc = fg[a_idx, c_idx]
+        counts = np.bincount(c_idx, minlength=fg.shape[1])
+        if (counts > topk).any():  # torchvision keeps the top-k candidates of each class
+            keep_mask = np.ones(len(sc), bool)
+            for c in np.nonzero(counts > topk)[0]:
+                idx = np.nonzero(c_idx == c)[0]
+                keep_mask[idx[np.argsort(-sc[idx], kind="stable")[topk:]]] = False
+            a_idx, c_idx, sc = a_idx[keep_mask], c_idx[keep_mask], sc[keep_mask]
+        boxes = np.clip(_decode(regs[a_idx], anc[a_idx]), 0.0, float(input_size))
+        lab = (c_idx + 1).astype(np.int64)
+        keep = nms(boxes, sc, nms_thresh, lab)[:max_det]
+        scale = np.array([w / input_size, h / input_size, w / input_size, h / input_size], np.float32)
+        out.append(
+            (
+                torch.from_numpy((boxes[keep] * scale).astype(np.float32)),
+                torch.from_numpy(lab[keep]),
+                torch.from_numpy(sc[keep].astype(np.float32)),
+            )
+        )
+    return out
+
+
+def export_onnx(weights: str | Path, out: str | Path, opset: int = 18) -> Path:
+    """Write the network of a checkpoint (:class:`SSDCore`, dynamic batch) as ONNX, with its metadata."""
+    import json
+
+    model, meta, _ = load_checkpoint(weights)
+    core = fuse_batchnorm(SSDCore(model).eval())
+    size = int(meta["input_size"])
+    x = torch.zeros(2, 3, size, size)
+    from toolkit.files import atomic_output
+
+    target = Path(out)
+    with atomic_output(target) as tmp:
+        torch.onnx.export(
+            core,
+            (x,),
+            str(tmp),
+            input_names=["images"],
+            output_names=["cls_logits", "bbox_regression"],
+            dynamic_axes={"images": {0: "batch"}, "cls_logits": {0: "batch"}, "bbox_regression": {0: "batch"}},
+            opset_version=opset,
+            dynamo=False,
+        )
+        import onnx
+
+        proto = onnx.load(str(tmp))
+        entry = proto.metadata_props.add()
+        info = {"classes": meta["classes"], "input_size": size, "base_net": meta["base_net"]}
+        info.update(mean=meta.get("mean", IMAGE_MEAN), std=meta.get("std", IMAGE_STD))
+        entry.key, entry.value = "semmap", json.dumps(info)
+        onnx.save(proto, str(tmp))
+    return target
+
+
+class Detector:
+    """A loaded model for inference on RGB ``uint8`` images of any size.
+
+    ``runtime = torch`` runs :class:`SSDCore` in torch (channels-last); ``onnxruntime`` runs its ONNX
+    export (written next to the checkpoint as ``<weights>.onnx`` when missing). Pre- and
+    post-processing are shared, so the two differ only by the network's arithmetic.
+    """
+
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        device: str = "auto",
+        score_threshold: float = 0.5,
+        runtime: str = "torch",
+        nms_iou: float = 0.45,
+        max_detections: int = 200,
+    ) -> None:
+        dev = resolve_device(device, "detector device")
+        path = Path(weights) if weights else BUNDLED_WEIGHTS
+        if weights is None and not path.exists():
+            raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")
+        model, meta, _ = load_checkpoint(path, "cpu")
+        self.meta = meta
+        self.weights_path = path
+        self.classes: list[str] = list(meta["classes"])
+        self.size = int(meta["input_size"])
+        self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
+        self.score_threshold = score_threshold
+        self.nms_iou, self.max_detections = nms_iou, max_detections
+        self.anchors = default_boxes(model, self.size).numpy()
+        self.runtime = runtime
+        self.device = torch.device(dev)
+        if runtime == "torch":
+            core = fuse_batchnorm(SSDCore(model).eval())
+            self.core = core.to(self.device).to(memory_format=torch.channels_last)
+        elif runtime == "onnxruntime":
+            import onnxruntime as ort
+
+            onnx_path = path.with_suffix(".onnx")
+            if not onnx_path.exists() or onnx_path.stat().st_mtime < path.stat().st_mtime:
+                export_onnx(path, onnx_path)
+            opts = ort.SessionOptions()
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            # ORT threads spin-wait after a run and then starve the torch ops of the post-processing.
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        else:
+            raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
+
+    @classmethod
+    def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None) -> Detector:
+        """The detector a pipeline config describes; ``weights`` overrides ``cfg.weights``."""
+        return cls(weights or cfg.weights, cfg.device, cfg.score_threshold, cfg.runtime, cfg.nms_iou, cfg.max_detections)
+
+    @torch.inference_mode()
+    def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Candidates after NMS (score > ``min_score``), boxes in image pixels, labels 1-based.
+
+        Dropping candidates below a threshold before NMS keeps the same boxes above it (a box only
+        suppresses lower-scored ones), so :meth:`__call__` filters first and saves the NMS work."""
+        x = preprocess(images, self.size, self.mean, self.std)
+        if self.runtime == "torch":
+            t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
+            logits, regs = (o.float().cpu().numpy() for o in self.core(t))
+        else:
+            logits, regs = self.session.run(None, {"images": x})
+        sizes = [im.shape[:2] for im in images]
+        return postprocess(logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections)
+
+    def detect(self, frame: Frame) -> Detections:
+        """The boxes of one frame's color image (the :class:`toolkit.pipeline.FrameDetector` protocol)."""
+        return self([frame.color])[0]
+
+    def __call__(self, images: list[np.ndarray]) -> list[Detections]:
+        """Detections at or above the score threshold (labels index :attr:`classes`)."""
+        out = []
+        names = tuple(self.classes)
+        for b, lab, s in self.raw(images, max(0.01, float(np.nextafter(np.float32(self.score_threshold), np.float32(-1.0))))):
+            keep = s >= self.score_threshold
+            out.append(
+                Detections(
+                    b[keep].numpy().astype(np.float32),
+                    lab[keep].numpy().astype(np.int64) - 1,
+                    s[keep].numpy().astype(np.float32),
+                    np.zeros(int(keep.sum()), bool),
+                    names,
+                )
+            )
+        return out

@@ -1,0 +1,62 @@
+"""Clean-ups of a finished semantic map: fragments of a better-seen object of the same class, and
+detector confusions inside a much better-seen object of another class."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from toolkit.geometry import iou_matrix
+from toolkit.semantic_map import MapObject, SemanticMap
+
+__all__ = ["without_confusions", "without_fragments"]
+
+
+def without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
+    """One object per instance: where regions of one class hold the same object instance and one of
+    them has fewer than ``share`` of the cells of a larger one, it is a piece of that object's
+    evidence that the closing did not join (a shadow cast past its end) and goes. Regions of similar
+    size stay: association can join two objects that stand side by side into one instance. Ids are
+    renumbered in order."""
+    kept: list[MapObject] = []
+    for o in sorted(smap.objects, key=lambda o: -o.cells):
+        mine = set(o.support.instances) if o.support is not None else set()
+        if any(
+            k.label == o.label and k.support is not None and mine & set(k.support.instances) and o.cells < share * k.cells
+            for k in kept
+        ):
+            continue
+        kept.append(o)
+    kept.sort(key=lambda o: o.id)
+    objects = tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept))
+    return dataclasses.replace(smap, objects=objects)
+
+
+def without_confusions(smap: SemanticMap, support_share: float, overlap: float, stacked: tuple[str, ...] = ()) -> SemanticMap:
+    """Two objects do not stand on the same floor: where an object's rectangle lies at least
+    ``overlap`` inside the rectangle of an object of another class that was observed in more than
+    ``1 / support_share`` times as many frames, it is the detector confusing that object for
+    another class, and goes (a chair seen edge-on called a cabinet now and then). Classes in
+    ``stacked`` (a tv stands on a desk or cabinet) are never compared. ``support_share`` 0 keeps all.
+    Ids are renumbered in order."""
+    if support_share <= 0:
+        return smap
+
+    objs = smap.objects
+    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
+    inside = iou_matrix(rects, rects, over_a=True)  # [i, j]: the share of i's rectangle inside j's
+    frames = [o.support.frames if o.support is not None else 0 for o in objs]
+    gone = {
+        o.id
+        for i, o in enumerate(objs)
+        if o.label not in stacked
+        and any(
+            k.label != o.label and k.label not in stacked and frames[i] < support_share * frames[j] and inside[i, j] >= overlap
+            for j, k in enumerate(objs)
+        )
+    }
+    if not gone:
+        return smap
+    kept = [o for o in smap.objects if o.id not in gone]
+    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
