@@ -234,23 +234,11 @@ def _replay(folder: Path, reg: SourceRegistry, taken: set[str]) -> ReplayRun:
         raise ReportInputError(f"{folder / 'run.json'}: not a semmap replay record (no frames_used/timings_ms_per_frame)")
     name = _unique(folder.name, taken)
     src = reg.add(folder / "run.json", "json", run, f"replay run {name}: run.json", "run")
-    ev = sm = None
-    if (folder / "evaluation.json").exists():
-        ev = reg.add(
-            folder / "evaluation.json",
-            "json",
-            _load_json(folder / "evaluation.json"),
-            f"replay run {name}: evaluation",
-            "evaluation",
-        )
-    if (folder / "semantic_map.json").exists():
-        sm = reg.add(
-            folder / "semantic_map.json",
-            "json",
-            _load_json(folder / "semantic_map.json"),
-            f"replay run {name}: map",
-            "semantic_map",
-        )
+    found = {}
+    for fname, what, doc in (("evaluation.json", "evaluation", "evaluation"), ("semantic_map.json", "map", "semantic_map")):
+        if (folder / fname).exists():
+            found[doc] = reg.add(folder / fname, "json", _load_json(folder / fname), f"replay run {name}: {what}", doc)
+    ev, sm = found.get("evaluation"), found.get("semantic_map")
 
     def opt(n: str) -> Path | None:
         return folder / n if (folder / n).exists() else None

@@ -10,10 +10,10 @@ from pathlib import Path
 
 from reports import figures as figs
 from reports.collect import Inputs, ReplayRun, Source
-from reports.document import Figure, Table
+from reports.document import Figure, Table, num
 from toolkit.files import atomic_output
 
-__all__ = ["BuildContext", "copy_png", "detector_name", "safe_name", "session_name"]
+__all__ = ["BuildContext", "copy_png", "detector_name", "measures_table", "safe_name", "session_name"]
 
 
 @dataclass
@@ -63,3 +63,14 @@ def detector_name(r: ReplayRun) -> str:
         return "ground-truth oracle"
     dev = r.run.data.get("device") or {}
     return f"Light_L ({dev.get('runtime', '?')}, {dev.get('detector', '?')})"
+
+
+def measures_table(
+    ctx: BuildContext, caption: str, src: Source, rows: list[tuple[str, str, str]], optional: tuple[str, ...] = ()
+) -> Table:
+    """A two-column table of one source's figures: ``(label, JSON pointer, format)`` per row; the
+    pointers in ``optional`` print a dash when absent."""
+    t = ctx.table(caption, ["measure", "value"])
+    for label, ptr, fmt in rows:
+        t.add(label, [num(src, ptr, fmt, optional=ptr in optional)])
+    return t

@@ -7,7 +7,7 @@ from pathlib import Path
 from reports import figures as figs
 from reports.collect import ReplayRun, pointer
 from reports.document import Figure, Para, Section, Table, derived, num, text
-from reports.sections.context import BuildContext, detector_name, safe_name, session_name
+from reports.sections.context import BuildContext, detector_name, measures_table, safe_name, session_name
 
 
 def _table4(ctx: BuildContext, runs: list[ReplayRun]) -> Table:
@@ -121,13 +121,15 @@ def mgp_section(ctx: BuildContext) -> Section | None:
                     t.add(r.name, [text(d), num(r.run, ms + "/propagated", "d"), num(r.run, ms + "/dropped", "d"), num(r.run, ms + "/kept_after_nms", "d", optional=True)])  # fmt: skip
         s.blocks.append(t)
     for b in benches:
-        t = ctx.table(f"MGP speed (semmap bench mgp): {b.data.get('frames', '?')}, {b.data.get('size', '?')}", ["case", "value"])
-        t.add("boxes per frame", [num(b, "/boxes", "d")])
-        t.add("ms per frame, semmap Propagator", [num(b, "/propagator_ms_per_frame", ".3f")])
-        t.add("ms per frame, literal per-box algorithm", [num(b, "/literal_per_box_ms_per_frame", ".3f")])
-        t.add("speed-up over the literal algorithm", [num(b, "/speedup_vs_literal", ".1f", optional=True)])
-        t.add("goal ms per frame", [num(b, "/goal_ms", ".1f", optional=True)])
-        s.blocks.append(t)
+        rows = [
+            ("boxes per frame", "/boxes", "d"),
+            ("ms per frame, semmap Propagator", "/propagator_ms_per_frame", ".3f"),
+            ("ms per frame, literal per-box algorithm", "/literal_per_box_ms_per_frame", ".3f"),
+            ("speed-up over the literal algorithm", "/speedup_vs_literal", ".1f"),
+            ("goal ms per frame", "/goal_ms", ".1f"),
+        ]
+        title = f"MGP speed (semmap bench mgp): {b.data.get('frames', '?')}, {b.data.get('size', '?')}"
+        s.blocks.append(measures_table(ctx, title, b, rows, ("/speedup_vs_literal", "/goal_ms")))
     done: set[str] = set()
     for r in mgp_runs:
         if r.session_key in done or len(done) >= 4:

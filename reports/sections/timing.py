@@ -7,7 +7,7 @@ from pathlib import Path
 from reports import figures as figs
 from reports.collect import pointer
 from reports.document import Section, derived, num
-from reports.sections.context import BuildContext
+from reports.sections.context import BuildContext, measures_table
 
 
 def timing_section(ctx: BuildContext) -> Section | None:
@@ -49,26 +49,25 @@ def timing_section(ctx: BuildContext) -> Section | None:
                    num(b, base + "/frame_recall", ".3f", optional=True)])  # fmt: skip
         s.blocks.append(t)
     for b in others["fusion"]:
-        t = ctx.table(
-            f"Bayes fusion speed (semmap bench fusion): {b.data.get('grid', '?')}, {b.data.get('classes', '?')} classes",
-            ["measure", "value"],
-        )
-        t.add("frame updates/s with the visibility cast", [num(b, "/updates_per_s_with_visibility", ".1f")])
-        t.add("frame updates/s, update alone", [num(b, "/updates_per_s", ".1f")])
-        t.add("visibility cast ms", [num(b, "/visibility_ms", ".3f")])
-        t.add("update ms", [num(b, "/update_ms", ".3f")])
-        t.add("visible cells per frame", [num(b, "/visible_cells_per_frame", ".1f", optional=True)])
-        t.add("goal updates/s", [num(b, "/goal_updates_per_s", "d", optional=True)])
-        s.blocks.append(t)
+        rows = [
+            ("frame updates/s with the visibility cast", "/updates_per_s_with_visibility", ".1f"),
+            ("frame updates/s, update alone", "/updates_per_s", ".1f"),
+            ("visibility cast ms", "/visibility_ms", ".3f"),
+            ("update ms", "/update_ms", ".3f"),
+            ("visible cells per frame", "/visible_cells_per_frame", ".1f"),
+            ("goal updates/s", "/goal_updates_per_s", "d"),
+        ]
+        title = f"Bayes fusion speed (semmap bench fusion): {b.data.get('grid', '?')}, {b.data.get('classes', '?')} classes"
+        s.blocks.append(measures_table(ctx, title, b, rows, ("/visible_cells_per_frame", "/goal_updates_per_s")))
     for b in others["read"]:
-        t = ctx.table(
-            f"Session reading speed (semmap bench read): {Path(str(b.data.get('session', '?'))).name}", ["measure", "value"]
-        )
-        t.add("image payload MB/s, semmap decoding", [num(b, "/images/mb_per_s", ".1f", optional=True)])
-        t.add("MB/s, rosbags AnyReader loop (baseline)", [num(b, "/baseline_anyreader/mb_per_s", ".1f", optional=True)])
-        t.add("images vs baseline", [num(b, "/images_vs_baseline", ".3f", optional=True)])
-        t.add("synchronised frames/s", [num(b, "/frames/frames_per_s", ".1f", optional=True)])
-        s.blocks.append(t)
+        rows = [
+            ("image payload MB/s, semmap decoding", "/images/mb_per_s", ".1f"),
+            ("MB/s, rosbags AnyReader loop (baseline)", "/baseline_anyreader/mb_per_s", ".1f"),
+            ("images vs baseline", "/images_vs_baseline", ".3f"),
+            ("synchronised frames/s", "/frames/frames_per_s", ".1f"),
+        ]
+        title = f"Session reading speed (semmap bench read): {Path(str(b.data.get('session', '?'))).name}"
+        s.blocks.append(measures_table(ctx, title, b, rows, tuple(r[1] for r in rows)))
     for b in others["simulate"]:
         t = ctx.table(f"Simulator speed (semmap bench simulate): {b.data.get('frames', '?')} frames, {b.data.get('color', '?')}",
                       ["format", "seconds", "frames/s", "vs ray casting alone", "bytes"])  # fmt: skip
