@@ -106,31 +106,12 @@ def _repair_quality(ctx: BuildContext, e: Source) -> list[Table]:
 
 
 def _repair_figure(ctx: BuildContext, e: Source) -> Figure | Para:
-    import dataclasses
+    from reports.recompute import repaired_examples
 
-    from toolkit.config import RepairConfig
-    from toolkit.repair import repair_depth
-    from toolkit.repair_eval import masked_real_samples
-
-    root = realdata_root(ctx.realdata)
-    names = (e.data.get("sources", {}).get("masked_real") or {}).get("samples") or []
-    if root is None or not names:
-        why = "no real frames in this evaluation" if not names else "$SEMMAP_REALDATA is not set or absent"
-        return Para(f"Before/after depth pictures (Fig. 8) not drawn: {why}.", note=True)
-    known = {f.name for f in dataclasses.fields(RepairConfig)}
-    cfg = RepairConfig(**{k: v for k, v in (e.data.get("config") or {}).items() if k in known})
-    samples = [s for s in masked_real_samples(root) if s[0] in names]
-    if not samples:
-        return Para(
-            f"Before/after depth pictures (Fig. 8) not drawn: the frames of the evaluation are not under {root}.", note=True
-        )
-    pick = sorted({round(i * (len(samples) - 1) / 3) for i in range(4)}) if len(samples) > 4 else list(range(len(samples)))
-    rows = []
-    for i in pick:
-        name, _, raw, _, guide = samples[i]
-        g = guide if cfg.range_ref == "guide" and guide is not None else None
-        c = cfg if cfg.range_ref != "guide" or g is not None else dataclasses.replace(cfg, range_ref="median")
-        rows.append((name, raw, repair_depth(raw, c, g).depth))
+    got = repaired_examples(e.data, realdata_root(ctx.realdata))
+    if isinstance(got, str):
+        return Para(f"Before/after depth pictures (Fig. 8) not drawn: {got}.", note=True)
+    cfg, rows = got
     f = figs.repair_before_after(rows, ctx.fig_dir / "repair_before_after.png")
     f.caption = (
         f"Fig. 8 analogue: real depth frames from $SEMMAP_REALDATA as recorded (top, invalid pixels black) and after the "
