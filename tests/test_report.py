@@ -251,19 +251,16 @@ def test_small_report_loads_in_chromium(paper: dict[str, Any], extra: dict[str, 
 # ------------------------------------------------------------------------------------------------ bad inputs
 def test_bad_inputs_fail_in_one_line_naming_the_file(tmp_path: Path) -> None:
     out = str(tmp_path / "out")
-    cases = []
-    f = tmp_path / "list.json"
-    f.write_text("[1, 2]")
-    cases.append((f, 1, f"Error: {f}: a JSON list, not a semmap benchmark or evaluation object"))
-    f = tmp_path / "broken.json"
-    f.write_text('{"benchmark": ')
-    cases.append((f, 1, f"Error: {f}: not valid JSON (line 1, column 15: Expecting value)"))
-    f = tmp_path / "other.json"
-    f.write_text('{"benchmark": "teleport", "x": 1}')
-    cases.append((f, 1, f"Error: {f}: unknown benchmark 'teleport' (known: repair, detect, mgp, fusion, replay, read, simulate)"))
-    f = tmp_path / "plain.json"
-    f.write_text('{"a": 1}')
-    cases.append((f, 1, f"Error: {f}: not a semmap benchmark or evaluation (no 'benchmark' key"))
+    cases: list[tuple[Path, int, str]] = []
+    for name, content, why in [
+        ("list.json", "[1, 2]", "a JSON list, not a semmap benchmark or evaluation object"),
+        ("broken.json", '{"benchmark": ', "not valid JSON (line 1, column 15: Expecting value)"),
+        ("other.json", '{"benchmark": "teleport", "x": 1}', "unknown benchmark 'teleport' (known: repair, detect, mgp, fusion, replay, read, simulate)"),
+        ("plain.json", '{"a": 1}', "not a semmap benchmark or evaluation (no 'benchmark' key"),
+    ]:  # fmt: skip
+        f = tmp_path / name
+        f.write_text(content)
+        cases.append((f, 1, f"Error: {f}: {why}"))
     d = tmp_path / "empty_dir"
     d.mkdir()
     cases.append((d, 1, f"Error: {d}: not a replay run (no run.json), a training run (no metrics.csv) or a report paper folder"))
