@@ -50,21 +50,7 @@ from toolkit.cli.options import (
     help="Start from this checkpoint's weights (fine-tuning; same classes and base net).",
 )
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
-def train(
-    data: tuple[str, ...],
-    out: str,
-    base_net: str,
-    epochs: int,
-    batch: int,
-    lr: float,
-    warmup_iters: int,
-    device: str,
-    workers: int,
-    seed: int,
-    limit: int | None,
-    init_weights: str | None,
-    resume: bool,
-) -> None:
+def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
     """Train the SSD detector (Light_L base, or the VGG16 baseline) on a COCO or VOC dataset.
 
     SGD with momentum 0.9 and weight decay 0.0005; warm-up, then x0.1 at 2/3 and 5/6 of the
@@ -80,10 +66,7 @@ def train(
     from training.train import TrainSpec
     from training.train import train as run
 
-    spec = TrainSpec(
-        data=data[0] if len(data) == 1 else data, out=out, init_weights=init_weights, base_net=base_net, epochs=epochs, batch=batch, lr=lr, warmup_iters=warmup_iters,
-        device=device, workers=workers, seed=seed, limit=limit,
-    )  # fmt: skip
+    spec = TrainSpec(data=data[0] if len(data) == 1 else data, **opts)
     summary = run(spec, resume=resume, progress=lambda m: click.echo(m, err=True), command=command_line())
     click.echo(f"best val VOC mAP@0.5 {summary['best_val_voc_map']:.3f}; checkpoints in {summary['out']} (best.pt, last.pt)")
 
@@ -194,15 +177,11 @@ def mine(
     out: str,
     weights: str | None,
     config_path: str | None,
-    score: float,
-    kinds: str,
-    min_gap: int,
-    max_per_session: int,
-    every: int,
     device: str,
     runtime: str,
     force: bool,
     as_json: bool,
+    **spec_opts: Any,
 ) -> None:
     """Mine hard examples from simulated sessions: the frames where the detector is wrong, with their true boxes.
 
@@ -229,9 +208,9 @@ def mine(
 
     cfg = load_config(config_path)
     wpath = weights or str(BUNDLED_WEIGHTS)
-    det = Detector(wpath, device, score, runtime, cfg.detector.nms_iou, cfg.detector.max_detections)
+    spec = MineSpec(**spec_opts)
+    det = Detector(wpath, device, spec.score, runtime, cfg.detector.nms_iou, cfg.detector.max_detections)
     wid = hashlib.sha256(open(wpath, "rb").read()).hexdigest()[:16]  # noqa: SIM115
-    spec = MineSpec(score=score, kinds=kinds, min_gap=min_gap, max_per_session=max_per_session, every=every)
     bar = tqdm(desc="mine", unit="frame", dynamic_ncols=True, leave=False, mininterval=0.1 if sys.stderr.isatty() else 10.0)
     try:
         res = mine_sessions(
