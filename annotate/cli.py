@@ -8,7 +8,7 @@ import click
 
 from annotate.cli_common import nonnegative_option, open_client, parse_labels, print_dataset, server_options
 from toolkit.cli.main import CONTEXT
-from toolkit.cli.options import Progress, config_option, device_option, fraction_option, int_option, json_option
+from toolkit.cli.options import Progress, config_option, device_option, fraction_option, int_option, json_option, path_option
 from toolkit.config import load_config
 
 
@@ -30,9 +30,7 @@ def annotate() -> None:
 
 @annotate.command("extract", context_settings=CONTEXT)
 @click.argument("session", type=click.Path(exists=True))
-@click.option(
-    "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Frames folder (images/ + manifest.jsonl)."
-)
+@path_option("--out", "Frames folder (images/ + manifest.jsonl).", kind="dir", dest="out_dir", required=True)
 @nonnegative_option("--every-m", 0.5, "Camera travel between frames, metres (0 = off).")
 @nonnegative_option("--every-deg", 15.0, "Camera rotation between frames, degrees (0 = off).")
 @nonnegative_option("--every-s", 0.0, "Time between frames, seconds (0 = off; frames without a pose are taken every 1 s).")
@@ -105,12 +103,7 @@ def extract_cmd(
     default=None,
     help="Class list, comma-separated (default: the project's, else the checkpoint's, else the six simulated classes).",
 )
-@click.option(
-    "--weights",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="Detector checkpoint: its boxes become predictions (pre-annotations).",
-)
+@path_option("--weights", "Detector checkpoint: its boxes become predictions (pre-annotations).", exists=True)
 @click.option(
     "--score", default=0.5, show_default=True, type=click.FloatRange(0, 1), help="Lowest detector score kept as a pre-annotation."
 )
@@ -121,11 +114,10 @@ def extract_cmd(
     show_default=True,
     help="local: the server serves the folder from its LOCAL_FILES_DOCUMENT_ROOT; upload: send the images; auto: local when the folder is under LOCAL_FILES_DOCUMENT_ROOT.",
 )
-@click.option(
+@path_option(
     "--document-root",
-    default=None,
-    type=click.Path(file_okay=False),
-    help="The server's LOCAL_FILES_DOCUMENT_ROOT as seen from here (default: that environment variable).",
+    "The server's LOCAL_FILES_DOCUMENT_ROOT as seen from here (default: that environment variable).",
+    kind="dir",
 )
 @device_option()
 @click.option("--batch", default=50, show_default=True, type=click.IntRange(1, 100), help="Tasks per import request.")
@@ -184,21 +176,14 @@ def push_cmd(
 
 @annotate.command("pull", context_settings=CONTEXT)
 @server_options
-@click.option(
-    "--out",
-    "out_dir",
-    required=True,
-    type=click.Path(file_okay=False),
-    help="Dataset folder to write (replaced if semmap wrote it).",
-)
+@path_option("--out", "Dataset folder to write (replaced if semmap wrote it).", kind="dir", dest="out_dir", required=True)
 @click.option("--format", "fmt", type=click.Choice(["coco", "voc"]), default="coco", show_default=True)
 @fraction_option("--val", 0.1, "Share of each session's frames for validation (the later ones).", dest="val_fraction")
 @fraction_option("--test", 0.1, "Share of each session's frames for testing (the last ones).", dest="test_fraction")
-@click.option(
+@path_option(
     "--images-root",
-    default=None,
-    type=click.Path(file_okay=False),
-    help="Where local-files images are on this machine (default: LOCAL_FILES_DOCUMENT_ROOT); else they are downloaded.",
+    "Where local-files images are on this machine (default: LOCAL_FILES_DOCUMENT_ROOT); else they are downloaded.",
+    kind="dir",
 )
 @json_option()
 def pull_cmd(
@@ -242,7 +227,7 @@ def pull_cmd(
 
 @annotate.command("convert", context_settings=CONTEXT)
 @click.argument("export_file", type=click.Path(exists=True, dir_okay=False))
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Dataset folder to write.")
+@path_option("--out", "Dataset folder to write.", kind="dir", dest="out_dir", required=True)
 @click.option("--format", "fmt", type=click.Choice(["coco", "voc"]), default="coco", show_default=True)
 @click.option(
     "--images-root",
@@ -253,12 +238,7 @@ def pull_cmd(
     help="Where /data/local-files/?d=PATH images live (Label Studio's LOCAL_FILES_DOCUMENT_ROOT); uploads are looked for under it too.",
 )
 @click.option("--labels", default=None, help="Class order, comma-separated (default: from --label-config, else sorted names).")
-@click.option(
-    "--label-config",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="The project's labelling config XML (class order, image field).",
-)
+@path_option("--label-config", "The project's labelling config XML (class order, image field).", exists=True)
 @fraction_option("--val", 0.1, "Share of each session's frames for validation (the later ones).", dest="val_fraction")
 @fraction_option("--test", 0.1, "Share of each session's frames for testing (the last ones).", dest="test_fraction")
 @json_option()
@@ -298,7 +278,7 @@ def convert_cmd(
 @int_option("--span", 15, "Session frames to carry boxes forward and backward.")
 @click.option("--every", default=5, show_default=True, type=click.IntRange(min=1), help="Propose every this many session frames.")
 @click.option("--storage", type=click.Choice(["auto", "local", "upload"]), default="auto", show_default=True, help="As for push.")
-@click.option("--document-root", default=None, type=click.Path(file_okay=False), help="As for push.")
+@path_option("--document-root", "As for push.", kind="dir")
 @config_option
 @json_option()
 def propose_cmd(

@@ -16,6 +16,7 @@ from toolkit.cli.options import (
     int_option,
     json_option,
     json_out_options,
+    path_option,
     runtime_option,
     weights_option,
 )
@@ -25,18 +26,10 @@ from toolkit.config import load_config
 @click.command("replay", context_settings=CONTEXT)
 @click.argument("session", type=click.Path(exists=True))
 @config_option
-@click.option(
-    "--out", "out_dir", default=None, type=click.Path(file_okay=False), help="Run folder (default: runs/replay/<session name>)."
-)
+@path_option("--out", "Run folder (default: runs/replay/<session name>).", kind="dir", dest="out_dir")
 @weights_option("Detector checkpoint (default: config, then the bundled model).", exists=False)
 @detector_kind_option()
-@click.option(
-    "--truth",
-    "truth_file",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="Ground truth (default: <SESSION>.truth.json when present).",
-)
+@path_option("--truth", "Ground truth (default: <SESSION>.truth.json when present).", dest="truth_file", exists=True)
 @device_option(None)
 @click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
 @click.option(
@@ -107,7 +100,7 @@ def query(run_dir: str, label: str, as_json: bool) -> None:
 
 
 @click.command("demo", context_settings=CONTEXT)
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="demo_out", show_default=True, help="Output folder.")
+@path_option("--out", "Output folder.", kind="dir", dest="out_dir", default="demo_out")
 @config_option
 @int_option(
     "--frames",

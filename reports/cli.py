@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from toolkit.cli.main import CONTEXT
-from toolkit.cli.options import detector_kind_option, realdata_option, weights_option
+from toolkit.cli.options import detector_kind_option, path_option, realdata_option, weights_option
 
 __all__ = ["build_cmd", "paper_cmd", "report"]
 
@@ -39,9 +39,7 @@ def report() -> None:
 
 @report.command("build", context_settings=CONTEXT)
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option(
-    "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Report folder (report.html, report.md, figures/)."
-)
+@path_option("--out", "Report folder (report.html, report.md, figures/).", kind="dir", dest="out_dir", required=True)
 @click.option("--title", default=None, help="Report title.")
 @realdata_option("Real-data folder for the before/after depth pictures (default: $SEMMAP_REALDATA, then ../shared/realdata).")
 def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata: str | None) -> None:
@@ -68,7 +66,7 @@ def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata
 
 
 @report.command("paper", context_settings=CONTEXT)
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Folder for the work and the report.")
+@path_option("--out", "Folder for the work and the report.", kind="dir", dest="out_dir", required=True)
 @click.option("--quick", is_flag=True, help="CI-sized: small sessions, dataset and benchmark times (a few minutes on 2 cores).")
 @weights_option("Detector checkpoint (default: the bundled model when this checkout has it).")
 @detector_kind_option(

@@ -13,6 +13,7 @@ from toolkit.cli.options import (
     device_option,
     json_option,
     json_out_options,
+    path_option,
     runtime_option,
     weights_option,
     write_json_or_echo,
@@ -27,7 +28,7 @@ from toolkit.cli.options import (
     type=click.Path(exists=True, file_okay=False),
     help="COCO or VOC dataset folder; repeat to train on several (val: those with a val split).",
 )
-@click.option("--out", default="runs/train/light_l", show_default=True, type=click.Path(file_okay=False), help="Run folder.")
+@path_option("--out", "Run folder.", kind="dir", default="runs/train/light_l")
 @click.option("--base-net", type=click.Choice(["light_l", "vgg16"]), default="light_l", show_default=True)
 @click.option("--epochs", default=120, show_default=True, type=click.IntRange(min=1))
 @click.option("--batch", default=16, show_default=True, type=click.IntRange(min=1), help="Batch size (the paper: 16).")
@@ -43,12 +44,7 @@ from toolkit.cli.options import (
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="Data-loading processes.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--limit", default=None, type=click.IntRange(min=1), help="Use only the first N training images (smoke runs).")
-@click.option(
-    "--init-weights",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False),
-    help="Start from this checkpoint's weights (fine-tuning; same classes and base net).",
-)
+@path_option("--init-weights", "Start from this checkpoint's weights (fine-tuning; same classes and base net).", exists=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
     """Train the SSD detector (Light_L base, or the VGG16 baseline) on a COCO or VOC dataset.
@@ -73,23 +69,13 @@ def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
 
 @click.command("detect", context_settings=CONTEXT)
 @weights_option(exists=False)
-@click.option("--data", default=None, type=click.Path(exists=True, file_okay=False), help="COCO or VOC dataset folder to score.")
+@path_option("--data", "COCO or VOC dataset folder to score.", kind="dir", exists=True)
 @click.option("--split", default="test", show_default=True)
-@click.option(
-    "--images",
-    "images_dir",
-    default=None,
-    type=click.Path(exists=True, file_okay=False),
-    help="Unlabelled images to draw detections on (not scored).",
-)
+@path_option("--images", "Unlabelled images to draw detections on (not scored).", kind="dir", dest="images_dir", exists=True)
 @device_option()
 @runtime_option()
-@click.option(
-    "--plots", "plots_dir", default=None, type=click.Path(file_okay=False), help="Write PR curves and the confusion matrix here."
-)
-@click.option(
-    "--draw", "draw_path", default=None, type=click.Path(dir_okay=False), help="Draw detections on up to 12 images into this PNG."
-)
+@path_option("--plots", "Write PR curves and the confusion matrix here.", kind="dir", dest="plots_dir")
+@path_option("--draw", "Draw detections on up to 12 images into this PNG.", dest="draw_path")
 @click.option(
     "--score",
     default=0.5,
@@ -135,7 +121,7 @@ def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bo
 @click.command("export", context_settings=CONTEXT)
 @weights_option("Checkpoint to export.", required=True)
 @click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True)
-@click.option("--out", default=None, type=click.Path(dir_okay=False), help="Output file (default: <weights>.onnx).")
+@path_option("--out", "Output file (default: <weights>.onnx).")
 @click.option("--opset", default=18, show_default=True, type=click.IntRange(min=13))
 def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
     """Export a detector checkpoint's network to ONNX (dynamic batch; classes and input size in its metadata).
@@ -158,7 +144,7 @@ def export(weights: str, fmt: str, out: str | None, opset: int) -> None:
 
 @click.command("mine", context_settings=CONTEXT)
 @click.argument("sessions", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write the hard frames into.")
+@path_option("--out", "Dataset folder to write the hard frames into.", kind="dir", required=True)
 @weights_option()
 @config_option
 @click.option("--score", default=0.5, show_default=True, type=click.FloatRange(0, 1), help="Boxes at least this confident count.")

@@ -8,7 +8,7 @@ from typing import Any
 import click
 
 from toolkit.cli.main import CONTEXT
-from toolkit.cli.options import config_option, json_option, load_effective_config
+from toolkit.cli.options import config_option, json_option, load_effective_config, path_option
 
 __all__ = ["inspect_cmd"]
 
@@ -54,10 +54,8 @@ def _print_report(report: dict[str, Any]) -> None:
 @click.command("inspect", context_settings=CONTEXT)
 @click.argument("session", type=click.Path())
 @config_option
-@click.option("--intrinsics", type=click.Path(dir_okay=False), default=None, help="camera_calibration YAML of the color camera.")
-@click.option(
-    "--depth-intrinsics", type=click.Path(dir_okay=False), default=None, help="camera_calibration YAML of the depth camera."
-)
+@path_option("--intrinsics", "camera_calibration YAML of the color camera.")
+@path_option("--depth-intrinsics", "camera_calibration YAML of the depth camera.")
 @json_option("Print the stable JSON report (schema in the README).")
 @click.option("--strict", is_flag=True, help="Exit 1 when the report lists an error.")
 def inspect_cmd(

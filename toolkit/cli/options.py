@@ -31,6 +31,7 @@ __all__ = [
     "json_option",
     "json_out_options",
     "load_effective_config",
+    "path_option",
     "realdata_option",
     "runtime_option",
     "weights_option",
@@ -71,6 +72,23 @@ def fraction_option(name: str, default: float, help: str, *, dest: str | None = 
     """A share in ``[0, 1)`` with its default shown."""
     decls = (name, dest) if dest else (name,)
     return click.option(*decls, default=default, show_default=True, type=click.FloatRange(0, 1, max_open=True), help=help)
+
+
+def path_option(
+    name: str,
+    help: str,
+    *,
+    kind: str = "file",
+    dest: str | None = None,
+    exists: bool = False,
+    required: bool = False,
+    default: str | None = None,
+) -> Decorator:
+    """A file (``kind="file"``) or folder (``kind="dir"``) option; ``exists`` makes Click refuse a missing path."""
+    decls = (name, dest) if dest else (name,)
+    ptype = click.Path(exists=exists, dir_okay=kind != "file", file_okay=kind == "file")
+    shown = default is not None
+    return click.option(*decls, default=default, required=required, show_default=shown, type=ptype, help=help)
 
 
 def json_option(help: str = "Print the summary as JSON.") -> Decorator:
