@@ -8,6 +8,8 @@ from typing import Any
 
 import click
 
+from toolkit.cli.options import int_option
+
 __all__ = ["nonnegative_option", "open_client", "parse_labels", "print_dataset", "server_options"]
 
 
@@ -27,13 +29,7 @@ def parse_labels(value: str | None) -> tuple[str, ...] | None:
 
 def server_options(f: Callable[..., Any]) -> Callable[..., Any]:
     """``--url``, ``--project``, ``--api-key`` (or LABEL_STUDIO_API_KEY) and ``--retries``."""
-    f = click.option(
-        "--retries",
-        default=4,
-        show_default=True,
-        type=click.IntRange(min=0),
-        help="Retries of a transient failure (connection, timeout, HTTP 429/5xx), with back-off.",
-    )(f)
+    f = int_option("--retries", 4, "Retries of a transient failure (connection, timeout, HTTP 429/5xx), with back-off.", min=0)(f)
     f = click.option(
         "--api-key",
         envvar="LABEL_STUDIO_API_KEY",

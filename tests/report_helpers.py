@@ -107,11 +107,10 @@ def load_source(src: dict[str, str]) -> Any:
 
 
 def lookup(data: Any, ptr: str) -> Any:
-    cur = data
-    for tok in ptr.lstrip("/").split("/") if ptr not in ("", "/") else []:
-        tok = tok.replace("~1", "/").replace("~0", "~")
-        cur = cur[int(tok)] if isinstance(cur, list) else cur[tok]
-    return cur
+    """The value at a JSON pointer (the report's own resolver, RFC 6901)."""
+    from reports.collect import resolve_pointer
+
+    return resolve_pointer(data, ptr)
 
 
 def shown(value: Any, fmt: str) -> str:
