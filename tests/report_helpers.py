@@ -4,7 +4,6 @@ Markdown against its HTML, its figures as PNGs, and the page loaded in headless 
 from __future__ import annotations
 
 import base64
-import csv
 import html.parser
 import io
 import json
@@ -18,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from reports.collect import read_csv_rows
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -76,25 +77,12 @@ def parse_report(path: Path) -> _ReportParser:
     return p
 
 
-def _csv_rows(path: Path) -> list[dict[str, Any]]:
-    def conv(v: str) -> Any:
-        if re.fullmatch(r"-?\d+", v):
-            return int(v)
-        try:
-            return float(v)
-        except ValueError:
-            return v
-
-    with path.open(newline="") as f:
-        return [{k: conv(v) for k, v in r.items()} for r in csv.DictReader(f)]
-
-
 def load_source(src: dict[str, str]) -> Any:
     path = Path(src["path"])
     if src["kind"] == "json":
         return json.loads(path.read_text())
     if src["kind"] == "csv":
-        return _csv_rows(path)
+        return read_csv_rows(path)
     if src["kind"] == "checkpoint":
         import torch
 
