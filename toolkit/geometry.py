@@ -153,22 +153,17 @@ def nms(
     """Greedy non-maximum suppression of XYXY boxes: the indices kept, by decreasing score (ties in
     input order). A box goes when a higher-scored kept box overlaps it with IoU above ``iou``; with
     ``labels``, only a box of its own class can suppress it (torchvision's ``batched_nms``)."""
-    n = len(boxes)
-    if n == 0:
+    if len(boxes) == 0:
         return np.zeros(0, np.int64)
     order = np.argsort(-np.asarray(scores), kind="stable")
-    b = np.asarray(boxes, np.float64)[order]
-    lab = None if labels is None else np.asarray(labels)[order]
-    alive = np.ones(n, bool)
-    keep = []
-    for i in range(n):
-        if not alive[i]:
-            continue
-        keep.append(i)
-        rest = np.nonzero(alive[i + 1 :])[0] + i + 1
-        if rest.size == 0:
-            break
-        if lab is not None:
-            rest = rest[lab[rest] == lab[i]]
-        alive[rest[iou_matrix(b[i : i + 1], b[rest])[0] > iou]] = False
-    return order[np.array(keep, np.int64)]
+    b = np.asarray(boxes, np.float64)
+    groups = [order] if labels is None else [order[np.asarray(labels)[order] == c] for c in np.unique(labels)]
+    kept = np.zeros(len(b), bool)
+    for idx in groups:  # one IoU matrix per class, then the greedy pass over it in score order
+        over = iou_matrix(b[idx], b[idx]) > iou
+        alive = np.ones(len(idx), bool)
+        for i in range(len(idx)):
+            if alive[i]:
+                alive[i + 1 :] &= ~over[i, i + 1 :]
+        kept[idx[alive]] = True
+    return order[kept[order]]
