@@ -63,6 +63,11 @@ def peak_rss_mb() -> float:
     return round(r / (1024 * 1024 if sys.platform == "darwin" else 1024), 1)
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), or all of them where there is no affinity."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -96,7 +101,7 @@ def environment() -> dict[str, Any]:
         "platform": platform.platform(),
         "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
-        "usable_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "usable_cpus": usable_cpus(),
         "gpu": gpu,
         "libraries": libs,
     }

@@ -11,7 +11,6 @@ blank table.
 
 from __future__ import annotations
 
-import os
 from functools import cache
 
 __all__ = ["DOCUMENTS", "SchemaError", "check_read", "declared", "missing_pointers"]
@@ -279,11 +278,6 @@ def declared(doc: str, pointer: str) -> bool:
 
 def check_read(doc: str, pointer: str) -> None:
     """Refuse a read of an undeclared pointer (:class:`SchemaError`)."""
-    log = os.environ.get("SEMMAP_SCHEMA_LOG")
-    if log:
-        with open(log, "a") as fh:
-            fh.write(f"{doc}\t{pointer}\n")
-        return
     if not declared(doc, pointer):
         raise SchemaError(f"{doc}: {pointer!r} is read but not declared in toolkit.schema.DOCUMENTS")
 

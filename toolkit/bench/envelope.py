@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from toolkit.provenance import environment
+from toolkit.provenance import environment, usable_cpus
 from toolkit.version import __version__
 
 __all__ = ["BENCH_SCHEMA", "ENVELOPE_KEYS", "Goal", "envelope", "set_thread_budget", "thread_budget"]
@@ -49,27 +49,18 @@ class Goal:
 
 def thread_budget() -> dict[str, Any]:
     """How many threads each library may use in this process now, and the CPUs it may run on."""
-    out: dict[str, Any] = {
-        "usable_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
-    }
-    try:
-        import torch
-
-        out["torch"] = torch.get_num_threads()
-        out["torch_interop"] = torch.get_num_interop_threads()
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
     import cv2
+    import numba
+    import torch
 
-    out["opencv"] = cv2.getNumThreads()
-    try:
-        import numba
-
-        out["numba"] = numba.get_num_threads()
-    except ImportError:  # pragma: no cover - numba is a dependency
-        pass
-    return out
+    return {
+        "usable_cpus": usable_cpus(),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+        "torch": torch.get_num_threads(),
+        "torch_interop": torch.get_num_interop_threads(),
+        "opencv": cv2.getNumThreads(),
+        "numba": numba.get_num_threads(),
+    }
 
 
 def set_thread_budget(threads: int) -> dict[str, Any]:
@@ -84,12 +75,9 @@ def set_thread_budget(threads: int) -> dict[str, Any]:
     return thread_budget()
 
 
-def envelope(
-    name: str, results: Mapping[str, Any], goals: Sequence[Goal] = (), threads: Mapping[str, Any] | None = None
-) -> dict[str, Any]:
-    """The benchmark's figures ``results`` inside the one envelope (see the module doc).
-
-    ``threads`` is the budget the figures were measured under (default: the budget now)."""
+def envelope(name: str, results: Mapping[str, Any], goals: Sequence[Goal] = ()) -> dict[str, Any]:
+    """The benchmark's figures ``results`` inside the one envelope (see the module doc); ``threads``
+    is the thread budget when it is called, which is the one the benchmark ran under."""
     clash = sorted(set(results) & set(ENVELOPE_KEYS))
     if clash:
         raise ValueError(f"benchmark {name}: its results use the envelope's keys {clash}")
@@ -101,7 +89,7 @@ def envelope(
         "semmap": __version__,
         "environment": environment(),
         "load_average": [round(v, 2) for v in load] if load else None,
-        "threads": dict(threads) if threads is not None else thread_budget(),
+        "threads": thread_budget(),
         "goals": {g.name: g.as_dict() for g in goals},
         "goals_met": None if not goals or None in met else all(bool(m) for m in met),
         **results,

@@ -72,9 +72,3 @@ def bench_simulate(frames: int = 300, formats: tuple[str, ...] = SESSION_FORMATS
     }
     goals = [Goal(f"{fmt}: at least 5 frames/s, writing included", r["frames_per_s"], 5.0, "frames/s") for fmt, r in runs.items()]
     return envelope("simulate", results, goals)
-
-
-def _cpus() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

@@ -41,15 +41,27 @@ __all__ = [
 Decorator = Callable[[Callable[..., Any]], Callable[..., Any]]
 
 
+def path_option(
+    name: str,
+    help: str,
+    *,
+    kind: str = "file",
+    dest: str | None = None,
+    exists: bool = False,
+    required: bool = False,
+    default: str | None = None,
+) -> Decorator:
+    """A file (``kind="file"``) or folder (``kind="dir"``) option; ``exists`` makes Click refuse a missing path."""
+    decls = (name, dest) if dest else (name,)
+    ptype = click.Path(exists=exists, dir_okay=kind != "file", file_okay=kind == "file")
+    shown = default is not None
+    return click.option(*decls, default=default, required=required, show_default=shown, type=ptype, help=help)
+
+
 def config_option(f: Callable[..., Any]) -> Callable[..., Any]:
     """``--config FILE``: the pipeline config (defaults when omitted), passed as ``config_path``."""
     return click.option(
-        "--config",
-        "-c",
-        "config_path",
-        type=click.Path(dir_okay=False),
-        default=None,
-        help="Pipeline config YAML (see 'semmap config init').",
+        "--config", "-c", "config_path", type=click.Path(dir_okay=False), help="Pipeline config YAML (see 'semmap config init')."
     )(f)
 
 
@@ -74,23 +86,6 @@ def fraction_option(name: str, default: float, help: str, *, dest: str | None = 
     return click.option(*decls, default=default, show_default=True, type=click.FloatRange(0, 1, max_open=True), help=help)
 
 
-def path_option(
-    name: str,
-    help: str,
-    *,
-    kind: str = "file",
-    dest: str | None = None,
-    exists: bool = False,
-    required: bool = False,
-    default: str | None = None,
-) -> Decorator:
-    """A file (``kind="file"``) or folder (``kind="dir"``) option; ``exists`` makes Click refuse a missing path."""
-    decls = (name, dest) if dest else (name,)
-    ptype = click.Path(exists=exists, dir_okay=kind != "file", file_okay=kind == "file")
-    shown = default is not None
-    return click.option(*decls, default=default, required=required, show_default=shown, type=ptype, help=help)
-
-
 def json_option(help: str = "Print the summary as JSON.") -> Decorator:
     """``--json``, passed as ``as_json``."""
     return click.option("--json", "as_json", is_flag=True, help=help)
@@ -99,7 +94,7 @@ def json_option(help: str = "Print the summary as JSON.") -> Decorator:
 def json_out_options(f: Callable[..., Any]) -> Callable[..., Any]:
     """``--json`` and ``--out FILE`` of a command that writes one JSON document (a benchmark, an
     evaluation): it goes to ``--out``, and to stdout with ``--json`` or when ``--out`` is not given."""
-    f = click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the JSON here.")(f)
+    f = path_option("--out", "Write the JSON here.")(f)
     return click.option("--json", "as_json", is_flag=True, help="Print the JSON (also when --out is given).")(f)
 
 
@@ -139,7 +134,7 @@ def weights_option(
     help: str = "Detector checkpoint (default: the bundled model).", *, required: bool = False, exists: bool = True
 ) -> Decorator:
     """``--weights FILE``: a detector checkpoint."""
-    return click.option("--weights", required=required, default=None, type=click.Path(exists=exists, dir_okay=False), help=help)
+    return path_option("--weights", help, exists=exists, required=required)
 
 
 def detector_kind_option(
@@ -155,7 +150,7 @@ def detector_kind_option(
 
 def realdata_option(help: str = "Real-data folder (default: $SEMMAP_REALDATA, then ../shared/realdata).") -> Decorator:
     """``--realdata DIR``: the real public data files (see :func:`toolkit.realdata.realdata_root`)."""
-    return click.option("--realdata", default=None, type=click.Path(exists=True, file_okay=False), help=help)
+    return path_option("--realdata", help, kind="dir", exists=True)
 
 
 def command_line() -> str:
