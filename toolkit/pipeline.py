@@ -88,7 +88,7 @@ def make_detector(
         kind = "model" if Path(path).exists() or truth is None else "truth"
     if kind == "truth":
         if truth is None:
-            where = f" ({truth_file} is missing; pass --truth)" if truth_file is not None else ""
+            where = f" ({truth_file} is missing)" if truth_file is not None else ""
             raise UsageError(f"--detector truth needs the ground truth of a simulated session{where}")
         from toolkit.sim.oracle import TruthDetector
 
