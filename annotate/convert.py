@@ -35,6 +35,7 @@ from annotate.lsformat import image_url_kind, local_files_path, parse_label_conf
 from annotate.push import task_frame_key
 from toolkit.errors import SemmapError, UsageError
 from toolkit.files import atomic_output
+from toolkit.plain import plain_fields
 
 __all__ = [
     "EXPORT_FILE",
@@ -90,9 +91,7 @@ class ConvertResult:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for JSON."""
-        d = dict(self.__dict__)
-        d["out"] = str(self.out)
-        return d
+        return plain_fields(self)
 
 
 @dataclass(frozen=True)

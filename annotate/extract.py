@@ -31,6 +31,7 @@ from annotate.manifest import IMAGES, FrameRecord, frame_key, read_manifest, wri
 from toolkit.config import PipelineConfig
 from toolkit.errors import DecodeError, SyncError, UsageError
 from toolkit.files import atomic_write_bytes
+from toolkit.plain import plain_fields
 from toolkit.session import decode as dec
 from toolkit.session.pose import CameraPoses, load_odometry
 from toolkit.session.reader import RawMessage, Session, open_session
@@ -209,23 +210,7 @@ class ExtractResult:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for JSON."""
-        return {
-            "out": str(self.out),
-            "session": self.session,
-            "topic": self.topic,
-            "frames_read": self.frames_read,
-            "new": len(self.new),
-            "already": self.already,
-            "blurred": self.blurred,
-            "duplicates": self.duplicates,
-            "no_pose": self.no_pose,
-            "undecodable": self.undecodable,
-            "restored": self.restored,
-            "reasons": dict(self.reasons),
-            "total_in_folder": self.total_in_folder,
-            "stopped_at_max": self.stopped_at_max,
-            "seconds": round(self.seconds, 2),
-        }
+        return plain_fields(self, new=len(self.new), seconds=round(self.seconds, 2))
 
 
 def extract_frames(

@@ -32,6 +32,7 @@ from toolkit.config import PipelineConfig
 from toolkit.errors import DecodeError, SemmapError, UsageError
 from toolkit.files import atomic_write_bytes
 from toolkit.mgp import Propagator, merge
+from toolkit.plain import plain_fields
 from toolkit.records import Detections
 from toolkit.session.reader import open_session
 
@@ -71,7 +72,7 @@ class ProposeResult:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for JSON."""
-        return dict(self.__dict__)
+        return plain_fields(self)
 
 
 def propagate_seed(

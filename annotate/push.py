@@ -33,6 +33,7 @@ from annotate.client import LabelStudioClient
 from annotate.lsformat import LabelConfig, local_files_path, local_files_url, parse_label_config, prediction_result
 from annotate.manifest import FrameRecord, read_manifest
 from toolkit.errors import SemmapError, UsageError
+from toolkit.plain import plain_fields
 
 __all__ = [
     "PushResult",
@@ -86,7 +87,7 @@ class PushResult:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for JSON."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        return plain_fields(self)
 
 
 def task_frame_key(task: dict[str, Any], data_key: str = "image") -> str | None:

@@ -20,15 +20,14 @@ import os
 import secrets
 import socket
 import subprocess
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
 import requests
+from loopback_http import Answer, LoopbackServer, Request
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_EXE = ROOT / ".venv-labelstudio" / "bin" / "label-studio"
@@ -153,47 +152,24 @@ class FaultProxy:
         self.target = target.rstrip("/")
         self.fault = fault
         self.calls: list[tuple[str, str]] = []
-        proxy = self
+        self._server = LoopbackServer(self._answer)
+        self.url = self._server.url
 
-        class Handler(BaseHTTPRequestHandler):
-            def _handle(self) -> None:
-                n = int(self.headers.get("Content-Length") or 0)
-                body = self.rfile.read(n) if n else b""
-                proxy.calls.append((self.command, self.path))
-                status = proxy.fault(self.command, self.path)
-                if status is not None:
-                    payload = b'{"detail": "injected by the test proxy"}'
-                    self.send_response(status)
-                    self.send_header("Content-Type", "application/json")
-                    self.send_header("Content-Length", str(len(payload)))
-                    self.end_headers()
-                    self.wfile.write(payload)
-                    return
-                headers = {k: v for k, v in self.headers.items() if k.lower() not in ("host", "content-length", "connection")}
-                r = requests.request(
-                    self.command, proxy.target + self.path, headers=headers, data=body, timeout=120, allow_redirects=False
-                )
-                self.send_response(r.status_code)
-                for k, v in r.headers.items():
-                    if k.lower() not in ("transfer-encoding", "connection", "content-encoding", "content-length"):
-                        self.send_header(k, v)
-                self.send_header("Content-Length", str(len(r.content)))
-                self.end_headers()
-                self.wfile.write(r.content)
-
-            do_GET = do_POST = do_PATCH = do_DELETE = do_PUT = _handle
-
-            def log_message(self, *args: object) -> None:
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
-        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+    def _answer(self, req: Request) -> Answer:
+        self.calls.append((req.method, req.path))
+        status = self.fault(req.method, req.path)
+        if status is not None:
+            return Answer(status, b'{"detail": "injected by the test proxy"}', [("Content-Type", "application/json")])
+        headers = {k: v for k, v in req.headers.items() if k.lower() not in ("host", "content-length", "connection")}
+        r = requests.request(
+            req.method, self.target + req.path, headers=headers, data=req.body, timeout=120, allow_redirects=False
+        )
+        drop = ("transfer-encoding", "connection", "content-encoding", "content-length")
+        return Answer(r.status_code, r.content, [(k, v) for k, v in r.headers.items() if k.lower() not in drop])
 
     def __enter__(self) -> FaultProxy:
-        self.thread.start()
+        self._server.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.server.shutdown()
-        self.server.server_close()
+        self._server.stop()

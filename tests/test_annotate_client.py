@@ -6,13 +6,12 @@ import base64
 import json
 import logging
 import socket
-import threading
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 import pytest
 from click.testing import CliRunner
+from loopback_http import Answer, LoopbackServer, Request
 
 from annotate.client import LabelStudioClient
 from annotate.errors import LabelStudioAuthError, LabelStudioError, LabelStudioUnreachableError
@@ -37,32 +36,18 @@ class Scripted:
     def __init__(self) -> None:
         self.script: dict[tuple[str, str], list[tuple[int, Any, dict[str, str]]]] = {}
         self.seen: list[dict[str, Any]] = []
-        owner = self
+        self.server = LoopbackServer(self._answer)
+        self.url = self.server.url
 
-        class Handler(BaseHTTPRequestHandler):
-            def _handle(self) -> None:
-                n = int(self.headers.get("Content-Length") or 0)
-                body = self.rfile.read(n) if n else b""
-                path = self.path.split("?", 1)[0]
-                owner.seen.append({"method": self.command, "path": path, "headers": dict(self.headers), "body": body})
-                queue = owner.script.get((self.command, path)) or [(404, {"detail": "Not found."}, {})]
-                status, payload, headers = queue.pop(0) if len(queue) > 1 else queue[0]
-                raw = payload.encode() if isinstance(payload, str) else json.dumps(payload).encode()
-                self.send_response(status)
-                self.send_header("Content-Type", headers.pop("Content-Type", "application/json"))
-                for k, v in headers.items():
-                    self.send_header(k, v)
-                self.send_header("Content-Length", str(len(raw)))
-                self.end_headers()
-                self.wfile.write(raw)
-
-            do_GET = do_POST = do_PATCH = do_DELETE = _handle
-
-            def log_message(self, *args: object) -> None:
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+    def _answer(self, req: Request) -> Answer:
+        path = req.path.split("?", 1)[0]
+        self.seen.append({"method": req.method, "path": path, "headers": req.headers, "body": req.body})
+        queue = self.script.get((req.method, path)) or [(404, {"detail": "Not found."}, {})]
+        status, payload, headers = queue.pop(0) if len(queue) > 1 else queue[0]
+        raw = payload.encode() if isinstance(payload, str) else json.dumps(payload).encode()
+        headers = dict(headers)
+        content_type = headers.pop("Content-Type", "application/json")
+        return Answer(status, raw, [("Content-Type", content_type), *headers.items()])
 
     def on(self, method: str, path: str, *answers: tuple[int, Any] | tuple[int, Any, dict[str, str]]) -> None:
         self.script[(method, path)] = [(a[0], a[1], dict(a[2]) if len(a) > 2 else {}) for a in answers]  # type: ignore[misc]
@@ -74,11 +59,8 @@ class Scripted:
 @pytest.fixture
 def stub() -> Iterator[Scripted]:
     s = Scripted()
-    t = threading.Thread(target=s.server.serve_forever, daemon=True)
-    t.start()
-    yield s
-    s.server.shutdown()
-    s.server.server_close()
+    with s.server:
+        yield s
 
 
 def client(stub: Scripted, key: str = LEGACY, retries: int = 2) -> tuple[LabelStudioClient, list[float]]:

@@ -8,6 +8,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from toolkit.plain import plain_fields
 from toolkit.provenance import environment, usable_cpus
 from toolkit.version import __version__
 
@@ -38,13 +39,7 @@ class Goal:
         return self.value >= self.target if self.higher_is_better else self.value <= self.target
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "value": self.value,
-            "target": self.target,
-            "unit": self.unit,
-            "higher_is_better": self.higher_is_better,
-            "met": self.met,
-        }
+        return plain_fields(self, drop=("name",), met=self.met)
 
 
 def thread_budget() -> dict[str, Any]:

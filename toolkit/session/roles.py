@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 from toolkit.config import SessionConfig
 from toolkit.errors import SyncError
+from toolkit.plain import plain_fields
 from toolkit.session.reader import Session, TopicInfo
 
 __all__ = ["IMAGE_TYPES", "Roles", "detect_roles"]
@@ -41,17 +42,7 @@ class Roles:
 
     def as_dict(self) -> dict[str, object]:
         """Plain dict for JSON."""
-        return {
-            "color": self.color,
-            "depth": self.depth,
-            "color_info": self.color_info,
-            "depth_info": self.depth_info,
-            "scan": self.scan,
-            "map": self.map,
-            "odom": self.odom,
-            "tf": list(self.tf),
-            "tf_static": list(self.tf_static),
-        }
+        return plain_fields(self, drop=("candidates",))
 
 
 def _score_color(name: str) -> int:

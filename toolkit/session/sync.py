@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from toolkit.config import PipelineConfig
 from toolkit.errors import DecodeError, SyncError, TFError
+from toolkit.plain import plain_fields
 from toolkit.records import CameraIntrinsics, Frame, OccupancyGrid
 from toolkit.session import decode as dec
 from toolkit.session.intrinsics import load_camera_yaml
@@ -53,13 +54,7 @@ class SyncStats:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for JSON."""
-        return {
-            "color_read": self.color_read,
-            "depth_read": self.depth_read,
-            "frames": self.frames,
-            "dropped": dict(self.dropped),
-            "notes": list(self.notes),
-        }
+        return plain_fields(self)
 
 
 def load_tf(session: Session, roles: Roles, max_extrapolation_ns: int) -> tuple[TFBuffer, int]:

@@ -31,6 +31,7 @@ import numpy as np
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_bytes, atomic_write_text
 from toolkit.geometry import transform_from_tq
+from toolkit.plain import plain_fields
 from toolkit.sim.render import Renderer
 from toolkit.sim.robot import free_space
 from toolkit.sim.session import OPTICAL, KinectRig
@@ -93,13 +94,7 @@ class DatasetResult:
     resumed: int
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            "root": str(self.root),
-            "images": self.images,
-            "objects": self.objects,
-            "worlds": self.worlds,
-            "resumed": self.resumed,
-        }
+        return plain_fields(self)
 
 
 def _plan(spec: DatasetSpec) -> list[tuple[int, str, int]]:

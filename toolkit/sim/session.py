@@ -34,6 +34,7 @@ import numpy as np
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_text
 from toolkit.geometry import invert_transform, quat_from_yaw, transform_from_tq
+from toolkit.plain import plain_fields
 from toolkit.records import CameraIntrinsics, StampedTransform
 from toolkit.session.register import register_depth
 from toolkit.session.writer import SESSION_FORMATS, SessionWriter
@@ -138,16 +139,7 @@ class SimulateResult:
     path_length_m: float
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            "session": str(self.session),
-            "truth": str(self.truth),
-            "format": self.format,
-            "frames": self.frames,
-            "messages": dict(self.messages),
-            "seconds": round(self.seconds, 3),
-            "world": self.world,
-            "path_length_m": round(self.path_length_m, 3),
-        }
+        return plain_fields(self, seconds=round(self.seconds, 3), path_length_m=round(self.path_length_m, 3))
 
 
 def truth_path(session: str | Path) -> Path:

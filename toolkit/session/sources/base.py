@@ -56,6 +56,16 @@ class RosbagsSource:
     notes: list[str]
     _reader: Any
 
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.notes = []
+        self._reader = self._open_reader(path)
+        self._reader.open()
+
+    def _open_reader(self, path: Path) -> Any:
+        """The (unopened) rosbags reader of ``path``."""
+        raise NotImplementedError
+
     def raw_messages(self, topics: Collection[str] | None) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
         conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
         if not conns:

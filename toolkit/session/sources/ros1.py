@@ -57,11 +57,11 @@ class Ros1Source(RosbagsSource):
     """A ROS1 bag v2.0 (uncompressed, bz2 or lz4 chunks) read with rosbags."""
 
     def __init__(self, path: Path) -> None:
-        self.path = path
-        self.notes: list[str] = []
-        self._reader = _TolerantRos1Reader(path)
-        self._reader.open()
+        super().__init__(path)
         self.notes.extend(getattr(self._reader, "repairs", []))
+
+    def _open_reader(self, path: Path) -> _TolerantRos1Reader:
+        return _TolerantRos1Reader(path)
 
     def topics(self) -> dict[str, SourceTopic]:
         out: dict[str, SourceTopic] = {}

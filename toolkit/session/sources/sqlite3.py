@@ -15,11 +15,8 @@ __all__ = ["Sqlite3Source"]
 class Sqlite3Source(RosbagsSource):
     """One ROS2 sqlite3 storage file, read directly (topic ids come from the file itself)."""
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.notes: list[str] = []
-        self._reader = Ros2Reader(path)
-        self._reader.open()
+    def _open_reader(self, path: Path) -> Ros2Reader:
+        return Ros2Reader(path)
 
     def topics(self) -> dict[str, SourceTopic]:
         out: dict[str, SourceTopic] = {}
