@@ -30,21 +30,17 @@ def parse_labels(value: str | None) -> tuple[str, ...] | None:
 def server_options(f: Callable[..., Any]) -> Callable[..., Any]:
     """``--url``, ``--project``, ``--api-key`` (or LABEL_STUDIO_API_KEY) and ``--retries``."""
     f = int_option("--retries", 4, "Retries of a transient failure (connection, timeout, HTTP 429/5xx), with back-off.", min=0)(f)
-    f = click.option(
-        "--api-key",
-        envvar="LABEL_STUDIO_API_KEY",
-        default=None,
-        show_envvar=True,
-        help="Personal access token or legacy token. Prefer the environment variable: a command-line value shows in 'ps'.",
-    )(f)
-    f = click.option("--project", required=True, help="Project title (exact).")(f)
-    f = click.option(
-        "--url",
-        envvar="LABEL_STUDIO_URL",
-        show_envvar=True,
-        required=True,
-        help="Label Studio server, e.g. http://127.0.0.1:8080.",
-    )(f)
+    for name, envvar, required, help_text in (
+        (
+            "--api-key",
+            "LABEL_STUDIO_API_KEY",
+            False,
+            "Personal access token or legacy token. Prefer the environment variable: a command-line value shows in 'ps'.",
+        ),
+        ("--project", None, True, "Project title (exact)."),
+        ("--url", "LABEL_STUDIO_URL", True, "Label Studio server, e.g. http://127.0.0.1:8080."),
+    ):
+        f = click.option(name, envvar=envvar, show_envvar=envvar is not None, required=required, default=None, help=help_text)(f)
     return f
 
 

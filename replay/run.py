@@ -176,7 +176,7 @@ def replay(
         atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
         files.append("evaluation.json")
     timings = {"read": read_s, **pipe.timings}
-    run = {
+    run: dict[str, Any] = {
         "semmap": __version__,
         "session": str(Path(session).resolve()),
         "detector": _detector_record(detector),

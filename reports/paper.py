@@ -71,42 +71,29 @@ class PaperPlan:
     bench_replay_limit: int | None  # None: no bench replay
 
 
-QUICK = PaperPlan(
-    sessions=(SessionPlan("apartment", "apartment", 1, 60, (320, 180)), SessionPlan("lab", "lab", 2, 60, (320, 180))),
-    dataset_images=60,
-    dataset_size=(320, 180),
-    dataset_per_world=10,
-    dataset_seed=1000,
-    repair_batch=4,
-    repair_min_s=0.2,
-    detect_batch=2,
-    detect_min_s=0.2,
-    mgp_min_s=0.3,
-    fusion_size=500,
-    fusion_frames=30,
-    bench_replay_limit=None,
+_FULL_SESSIONS = (
+    SessionPlan("apartment", "apartment", 1, 600, (960, 540)),
+    SessionPlan("lab", "lab", 2, 600, (960, 540)),
+    SessionPlan("random7", "random", 7, 600, (960, 540)),
+    SessionPlan("random11", "random", 11, 600, (960, 540)),
 )
-
-FULL = PaperPlan(
-    sessions=(
-        SessionPlan("apartment", "apartment", 1, 600, (960, 540)),
-        SessionPlan("lab", "lab", 2, 600, (960, 540)),
-        SessionPlan("random7", "random", 7, 600, (960, 540)),
-        SessionPlan("random11", "random", 11, 600, (960, 540)),
-    ),
-    dataset_images=600,
-    dataset_size=(640, 360),
-    dataset_per_world=40,
-    dataset_seed=1000,
-    repair_batch=16,
-    repair_min_s=1.0,
-    detect_batch=8,
-    detect_min_s=3.0,
-    mgp_min_s=2.0,
-    fusion_size=2000,
-    fusion_frames=300,
-    bench_replay_limit=300,
-)
+_QUICK_SESSIONS = (SessionPlan("apartment", "apartment", 1, 60, (320, 180)), SessionPlan("lab", "lab", 2, 60, (320, 180)))
+_SIZES: dict[str, tuple[Any, Any]] = {  # each knob: (quick, full)
+    "dataset_images": (60, 600),
+    "dataset_size": ((320, 180), (640, 360)),
+    "dataset_per_world": (10, 40),
+    "dataset_seed": (1000, 1000),
+    "repair_batch": (4, 16),
+    "repair_min_s": (0.2, 1.0),
+    "detect_batch": (2, 8),
+    "detect_min_s": (0.2, 3.0),
+    "mgp_min_s": (0.3, 2.0),
+    "fusion_size": (500, 2000),
+    "fusion_frames": (30, 300),
+    "bench_replay_limit": (None, 300),
+}
+QUICK = PaperPlan(sessions=_QUICK_SESSIONS, **{k: v[0] for k, v in _SIZES.items()})
+FULL = PaperPlan(sessions=_FULL_SESSIONS, **{k: v[1] for k, v in _SIZES.items()})
 
 ORACLE_DETECT_EVERY = 3
 

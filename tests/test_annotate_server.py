@@ -262,24 +262,9 @@ def test_extract_push_label_pull_train_end_to_end(
     np.testing.assert_allclose(s0.boxes, np.array([b for _, b in want], np.float32).reshape(-1, 4), atol=0.02)
 
     run_dir = tmp_path / "run"
-    r = CliRunner().invoke(
-        cli,
-        [
-            "train",
-            "--data",
-            str(ds),
-            "--out",
-            str(run_dir),
-            "--epochs",
-            "1",
-            "--batch",
-            "2",
-            "--workers",
-            "0",
-            "--warmup-iters",
-            "0",
-        ],
-    )
+    training = ["--epochs", "1", "--batch", "2", "--workers", "0", "--warmup-iters", "0"]
+    train_args = ["train", "--data", str(ds), "--out", str(run_dir), *training]
+    r = CliRunner().invoke(cli, train_args)
     assert r.exit_code == 0, r.output
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"])) and (run_dir / "best.pt").is_file()

@@ -24,6 +24,7 @@ from toolkit.session.sync import FrameIterator
 from toolkit.sim.dataset import DatasetSpec, simulate_dataset
 from toolkit.sim.render import Renderer
 from toolkit.sim.robot import MotionLimits, drive_route, free_space
+from toolkit.sim.scene import DOOR_WIDTH
 from toolkit.sim.session import KinectRig, SimSpec, simulate_session, truth_path
 from toolkit.sim.truth import amodal_box
 from toolkit.sim.world import CLASSES, WORLD_NAMES, make_world
@@ -90,6 +91,15 @@ def test_named_worlds_cover_all_classes_and_random_worlds_differ() -> None:
     assert labels == set(CLASSES)
     assert make_world("random", 1).objects != make_world("random", 2).objects
     assert make_world("lab", 5) == make_world("lab", 0)  # named worlds ignore the seed
+
+
+def test_every_named_world_has_a_floor_plan_and_every_plan_a_name() -> None:
+    from toolkit.sim.world import _floor_plans
+
+    assert set(_floor_plans()) == set(WORLD_NAMES)
+    flat = make_world("apartment")
+    # the apartment's kitchen door is the one widened by 0.3 m in the plan file
+    assert sorted(round(d.width - DOOR_WIDTH, 3) for d in flat.doorways) == [0.0, 0.0, 0.0, 0.3]
 
 
 def test_unknown_world_is_a_usage_error() -> None:
@@ -308,23 +318,8 @@ def test_existing_output_is_refused_and_left_alone(tmp_path: Path) -> None:
 
 def test_cli_session_with_preview_and_jpeg(tmp_path: Path) -> None:
     out = tmp_path / "cli.mcap"
-    r = CliRunner().invoke(
-        cli,
-        [
-            "simulate",
-            "session",
-            str(out),
-            "--format",
-            "mcap",
-            "--frames",
-            "6",
-            "--color-size",
-            "320x180",
-            "--jpeg",
-            "--preview",
-            "--json",
-        ],
-    )
+    options = ["--format", "mcap", "--frames", "6", "--color-size", "320x180", "--jpeg", "--preview", "--json"]
+    r = CliRunner().invoke(cli, ["simulate", "session", str(out), *options])
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output[r.output.index("{") :])
     assert summary["messages"]["/kinect2/qhd/image_color_rect/compressed"] == 6

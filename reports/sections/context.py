@@ -13,7 +13,7 @@ from reports.collect import Inputs, ReplayRun, Source
 from reports.document import Figure, Table, num
 from toolkit.files import atomic_output
 
-__all__ = ["BuildContext", "copy_png", "detector_name", "measures_table", "safe_name", "session_name"]
+__all__ = ["BENCH_MEASURES", "BuildContext", "copy_png", "detector_name", "measures_table", "safe_name", "session_name"]
 
 
 @dataclass
@@ -65,12 +65,30 @@ def detector_name(r: ReplayRun) -> str:
     return f"Light_L ({dev.get('runtime', '?')}, {dev.get('detector', '?')})"
 
 
-def measures_table(
-    ctx: BuildContext, caption: str, src: Source, rows: list[tuple[str, str, str]], optional: tuple[str, ...] = ()
-) -> Table:
-    """A two-column table of one source's figures: ``(label, JSON pointer, format)`` per row; the
-    pointers in ``optional`` print a dash when absent."""
+BENCH_MEASURES: tuple[tuple[str, str, str, str], ...] = (
+    ("mgp", "boxes per frame", "/boxes", "d"),
+    ("mgp", "ms per frame, semmap Propagator", "/propagator_ms_per_frame", ".3f"),
+    ("mgp", "ms per frame, literal per-box algorithm", "/literal_per_box_ms_per_frame", ".3f"),
+    ("mgp", "speed-up over the literal algorithm", "/speedup_vs_literal?", ".1f"),
+    ("mgp", "goal ms per frame", "/goal_ms?", ".1f"),
+    ("fusion", "frame updates/s with the visibility cast", "/updates_per_s_with_visibility", ".1f"),
+    ("fusion", "frame updates/s, update alone", "/updates_per_s", ".1f"),
+    ("fusion", "visibility cast ms", "/visibility_ms", ".3f"),
+    ("fusion", "update ms", "/update_ms", ".3f"),
+    ("fusion", "visible cells per frame", "/visible_cells_per_frame?", ".1f"),
+    ("fusion", "goal updates/s", "/goal_updates_per_s?", "d"),
+    ("read", "image payload MB/s, semmap decoding", "/images/mb_per_s?", ".1f"),
+    ("read", "MB/s, rosbags AnyReader loop (baseline)", "/baseline_anyreader/mb_per_s?", ".1f"),
+    ("read", "images vs baseline", "/images_vs_baseline?", ".3f"),
+    ("read", "synchronised frames/s", "/frames/frames_per_s?", ".1f"),
+)
+"""The rows of the two-column tables of benchmarks' own figures: ``(benchmark, label, JSON pointer,
+format)``, in the schema's notation (a pointer ending in ``?`` prints a dash when absent)."""
+
+
+def measures_table(ctx: BuildContext, caption: str, src: Source, bench: str) -> Table:
+    """The :data:`BENCH_MEASURES` table of benchmark ``bench`` for the envelope ``src``."""
     t = ctx.table(caption, ["measure", "value"])
-    for label, ptr, fmt in rows:
-        t.add(label, [num(src, ptr, fmt, optional=ptr in optional)])
+    for _, label, ptr, fmt in (row for row in BENCH_MEASURES if row[0] == bench):
+        t.add(label, [num(src, ptr.rstrip("?"), fmt, optional=ptr.endswith("?"))])
     return t

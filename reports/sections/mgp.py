@@ -121,15 +121,8 @@ def mgp_section(ctx: BuildContext) -> Section | None:
                     t.add(r.name, [text(d), num(r.run, ms + "/propagated", "d"), num(r.run, ms + "/dropped", "d"), num(r.run, ms + "/kept_after_nms", "d", optional=True)])  # fmt: skip
         s.blocks.append(t)
     for b in benches:
-        rows = [
-            ("boxes per frame", "/boxes", "d"),
-            ("ms per frame, semmap Propagator", "/propagator_ms_per_frame", ".3f"),
-            ("ms per frame, literal per-box algorithm", "/literal_per_box_ms_per_frame", ".3f"),
-            ("speed-up over the literal algorithm", "/speedup_vs_literal", ".1f"),
-            ("goal ms per frame", "/goal_ms", ".1f"),
-        ]
         title = f"MGP speed (semmap bench mgp): {b.data.get('frames', '?')}, {b.data.get('size', '?')}"
-        s.blocks.append(measures_table(ctx, title, b, rows, ("/speedup_vs_literal", "/goal_ms")))
+        s.blocks.append(measures_table(ctx, title, b, "mgp"))
     done: set[str] = set()
     for r in mgp_runs:
         if r.session_key in done or len(done) >= 4:

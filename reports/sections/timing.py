@@ -49,25 +49,11 @@ def timing_section(ctx: BuildContext) -> Section | None:
                    num(b, base + "/frame_recall", ".3f", optional=True)])  # fmt: skip
         s.blocks.append(t)
     for b in others["fusion"]:
-        rows = [
-            ("frame updates/s with the visibility cast", "/updates_per_s_with_visibility", ".1f"),
-            ("frame updates/s, update alone", "/updates_per_s", ".1f"),
-            ("visibility cast ms", "/visibility_ms", ".3f"),
-            ("update ms", "/update_ms", ".3f"),
-            ("visible cells per frame", "/visible_cells_per_frame", ".1f"),
-            ("goal updates/s", "/goal_updates_per_s", "d"),
-        ]
         title = f"Bayes fusion speed (semmap bench fusion): {b.data.get('grid', '?')}, {b.data.get('classes', '?')} classes"
-        s.blocks.append(measures_table(ctx, title, b, rows, ("/visible_cells_per_frame", "/goal_updates_per_s")))
+        s.blocks.append(measures_table(ctx, title, b, "fusion"))
     for b in others["read"]:
-        rows = [
-            ("image payload MB/s, semmap decoding", "/images/mb_per_s", ".1f"),
-            ("MB/s, rosbags AnyReader loop (baseline)", "/baseline_anyreader/mb_per_s", ".1f"),
-            ("images vs baseline", "/images_vs_baseline", ".3f"),
-            ("synchronised frames/s", "/frames/frames_per_s", ".1f"),
-        ]
         title = f"Session reading speed (semmap bench read): {Path(str(b.data.get('session', '?'))).name}"
-        s.blocks.append(measures_table(ctx, title, b, rows, tuple(r[1] for r in rows)))
+        s.blocks.append(measures_table(ctx, title, b, "read"))
     for b in others["simulate"]:
         t = ctx.table(f"Simulator speed (semmap bench simulate): {b.data.get('frames', '?')} frames, {b.data.get('color', '?')}",
                       ["format", "seconds", "frames/s", "vs ray casting alone", "bytes"])  # fmt: skip

@@ -16,7 +16,11 @@ deterministic for a given name and seed.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
+from functools import cache
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,37 +42,23 @@ __all__ = [
 ]
 
 
+@cache
+def _floor_plans() -> dict[str, Any]:
+    """The named worlds' plans, from ``toolkit/data/floor_plans.json`` (its ``_about`` gives the layout)."""
+    text = (Path(__file__).resolve().parent.parent / "data" / "floor_plans.json").read_text(encoding="utf-8")
+    return {k: v for k, v in json.loads(text).items() if not k.startswith("_")}
+
+
 def _named_layout(name: str) -> tuple[list[Room], list[Doorway]]:
-    if name == "apartment":
-        rooms = [
-            Room("living room", "living", 0.0, 0.0, 5.5, 4.5),
-            Room("hall", "corridor", 5.5, 0.0, 7.3, 4.5),
-            Room("bedroom", "bedroom", 7.3, 0.0, 11.5, 4.5),
-            Room("kitchen", "kitchen", 0.0, 4.5, 4.0, 7.8),
-            Room("study", "office", 5.5, 4.5, 9.5, 7.8),
-        ]
-        doors = [
-            Doorway(0, 5.5, 2.6, DOOR_WIDTH, (0, 1)),
-            Doorway(0, 7.3, 1.4, DOOR_WIDTH, (1, 2)),
-            Doorway(1, 4.5, 1.8, DOOR_WIDTH + 0.3, (0, 3)),
-            Doorway(1, 4.5, 6.4, DOOR_WIDTH, (1, 4)),
-        ]
-        return rooms, doors
-    if name == "lab":
-        rooms = [
-            Room("lab", "office", 0.0, 0.0, 8.0, 6.0),
-            Room("corridor", "corridor", 0.0, 6.0, 12.0, 7.8),
-            Room("office", "office", 8.0, 0.0, 12.0, 6.0),
-            Room("lounge", "living", 4.0, 7.8, 9.0, 11.5),
-        ]
-        doors = [
-            Doorway(1, 6.0, 2.0, DOOR_WIDTH, (0, 1)),
-            Doorway(1, 6.0, 10.0, DOOR_WIDTH, (2, 1)),
-            Doorway(0, 8.0, 3.0, DOOR_WIDTH, (0, 2)),
-            Doorway(1, 7.8, 6.5, DOOR_WIDTH + 0.4, (1, 3)),
-        ]
-        return rooms, doors
-    raise UsageError(f"unknown world {name!r}; choose one of {', '.join((*WORLD_NAMES, 'random'))}")
+    plan = _floor_plans().get(name)
+    if plan is None:
+        raise UsageError(f"unknown world {name!r}; choose one of {', '.join((*WORLD_NAMES, 'random'))}")
+    rooms = [Room(str(n), str(kind), float(x0), float(y0), float(x1), float(y1)) for n, kind, x0, y0, x1, y1 in plan["rooms"]]
+    doors = [
+        Doorway(int(axis), float(value), float(at), DOOR_WIDTH + float(widen), (int(a), int(b)))
+        for axis, value, at, widen, (a, b) in plan["doors"]
+    ]
+    return rooms, doors
 
 
 def _random_layout(rng: np.random.Generator) -> tuple[list[Room], list[Doorway]]:
