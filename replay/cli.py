@@ -56,12 +56,12 @@ def replay(session: str, config_path: str | None, mgp_direction: str | None, **r
       semmap replay sim.bag --detector truth
       semmap replay sim.bag --detect-every 3 --mgp both
     """
-    from replay.cli_run import run_replay
+    from replay.cli_run import ReplayRequest, run_replay
 
     cfg = load_config(config_path)
     if mgp_direction is not None:
         cfg = dataclasses.replace(cfg, mgp=dataclasses.replace(cfg.mgp, direction=mgp_direction))
-    run_replay(session, cfg, **rest)
+    run_replay(session, cfg, ReplayRequest(**rest))
 
 
 @click.command("query", context_settings=CONTEXT)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -14,37 +16,40 @@ from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
 from toolkit.sim.session import truth_path
 
-__all__ = ["run_replay"]
+__all__ = ["ReplayRequest", "run_replay"]
 
 
-def run_replay(
-    session: str,
-    cfg: PipelineConfig,
-    out_dir: str | None,
-    weights: str | None,
-    detector_kind: str,
-    truth_file: str | None,
-    device: str | None,
-    detect_every: int | None,
-    no_mgp: bool,
-    limit: int | None,
-    resume: bool = False,
-) -> None:
-    """See ``semmap replay --help``."""
+@dataclass(frozen=True)
+class ReplayRequest:
+    """What ``semmap replay`` was asked for, beside the session and the config (see its ``--help``)."""
+
+    out_dir: str | None = None
+    weights: str | None = None
+    detector_kind: str = "auto"
+    truth_file: str | None = None
+    device: str | None = None
+    detect_every: int | None = None
+    no_mgp: bool = False
+    limit: int | None = None
+    resume: bool = False
+
+
+def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
+    """Build the detector, replay ``session`` with a progress bar and print the summary."""
     from tqdm import tqdm
 
-    over = {k: v for k, v in {"device": device, "detect_every": detect_every}.items() if v is not None}
+    over: dict[str, Any] = {k: v for k, v in {"device": req.device, "detect_every": req.detect_every}.items() if v is not None}
     if over:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, **over))
     src = Path(session)
-    tf = Path(truth_file) if truth_file else truth_path(src)
+    tf = Path(req.truth_file) if req.truth_file else truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
-    det, _ = make_detector(detector_kind, cfg.detector, weights, truth, tf)
+    det, _ = make_detector(req.detector_kind, cfg.detector, req.weights, truth, tf)
     classes = tuple(det.classes)
     if truth is not None and list(truth["classes"]) != list(classes):
         raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")
-    out = Path(out_dir) if out_dir else Path("runs") / "replay" / src.name.replace(".", "_")
-    bar = tqdm(desc="replay", unit="frame", total=limit, dynamic_ncols=True, leave=False)
+    out = Path(req.out_dir) if req.out_dir else Path("runs") / "replay" / src.name.replace(".", "_")
+    bar = tqdm(desc="replay", unit="frame", total=req.limit, dynamic_ncols=True, leave=False)
 
     def progress(done: int, _total: int) -> None:
         bar.update(done - bar.n)
@@ -57,10 +62,10 @@ def run_replay(
             det,
             classes,
             truth=truth,
-            mgp=not no_mgp,
-            limit=limit,
+            mgp=not req.no_mgp,
+            limit=req.limit,
             progress=progress,
-            resume=resume,
+            resume=req.resume,
             truth_file=tf if truth is not None else None,
         )
     finally:

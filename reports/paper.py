@@ -35,7 +35,7 @@ from typing import Any
 from reports.build import ReportResult, build_report
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_text
-from toolkit.pipeline import make_detector
+from toolkit.pipeline import detector_kind, make_detector
 from toolkit.realdata import realdata_root
 
 __all__ = ["FULL", "QUICK", "PaperPlan", "PaperResult", "SessionPlan", "run_paper"]
@@ -158,22 +158,28 @@ class _Steps:
 
 
 def _resolve_detector(weights: str | None, detector: str) -> tuple[str, Path | None, str]:
+    """The kind the replays run with, the weights file to check and record (if any), and a note for
+    the report when that is the oracle."""
     from toolkit.detector import BUNDLED_WEIGHTS
 
-    w = Path(weights) if weights else (BUNDLED_WEIGHTS if BUNDLED_WEIGHTS.exists() else None)
-    if detector == "model" and w is None:
+    w = Path(weights) if weights else BUNDLED_WEIGHTS
+    if weights and not w.is_file():
+        raise UsageError(f"{w}: no such weights file")
+    if detector == "model" and not w.exists():
         raise UsageError(
             f"no detector weights: the bundled model ({BUNDLED_WEIGHTS}) is not in this checkout; pass --weights or --detector truth"
         )
+    kind = detector_kind(detector, w, have_truth=True)  # every paper session is simulated
+    wpath = w if w.exists() else None
     if detector == "truth":
         return (
-            "truth",
-            w,
+            kind,
+            wpath,
             "The replays use the simulator's ground-truth boxes as the detector (an oracle), as asked with --detector truth.",
         )
-    if w is None:
+    if kind == "truth":
         return (
-            "truth",
+            kind,
             None,
             (
                 f"The bundled detector weights ({BUNDLED_WEIGHTS.name}) are not in this checkout and no --weights was given: the replays "
@@ -181,7 +187,7 @@ def _resolve_detector(weights: str | None, detector: str) -> tuple[str, Path | N
                 "has gaps to fill), the detector benchmark times randomly initialised weights, and no mAP is measured."
             ),
         )
-    return "model", w, ""
+    return kind, wpath, ""
 
 
 def run_paper(

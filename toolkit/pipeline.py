@@ -51,7 +51,7 @@ from toolkit.records import Detections, Frame
 from toolkit.repair import repair_depth
 from toolkit.semantic_map import SemanticMap
 
-__all__ = ["STAGES", "FrameDetector", "FrameResult", "ReplayPipeline", "make_detector"]
+__all__ = ["STAGES", "FrameDetector", "FrameResult", "ReplayPipeline", "detector_kind", "make_detector"]
 
 STAGES = ("repair", "detect", "mgp", "localise", "fusion")
 """The timed stages of :attr:`ReplayPipeline.timings` (seconds, summed over frames)."""
@@ -64,6 +64,20 @@ class FrameDetector(Protocol):
     def classes(self) -> Sequence[str]: ...
 
     def detect(self, frame: Frame) -> Detections: ...
+
+
+def detector_kind(kind: str, weights: Path, *, have_truth: bool) -> str:
+    """``model`` or ``truth``: what the asked ``kind`` (``model``, ``truth`` or ``auto``) runs with.
+
+    ``auto`` is the model when its ``weights`` file exists, and the ground-truth oracle when it does
+    not and the session has ground truth (a fresh checkout without the bundled weights, a simulated
+    session); without either it stays ``model``, whose loading then says what is missing.
+    """
+    if kind not in ("model", "truth", "auto"):
+        raise UsageError(f"--detector {kind!r}: choose model, truth or auto")
+    if kind == "auto":
+        return "model" if weights.exists() or not have_truth else "truth"
+    return kind
 
 
 def make_detector(
@@ -81,11 +95,7 @@ def make_detector(
     exist, else the oracle)."""
     from toolkit.detector import BUNDLED_WEIGHTS
 
-    if kind not in ("model", "truth", "auto"):
-        raise UsageError(f"--detector {kind!r}: choose model, truth or auto")
-    if kind == "auto":
-        path = weights or cfg.weights or BUNDLED_WEIGHTS
-        kind = "model" if Path(path).exists() or truth is None else "truth"
+    kind = detector_kind(kind, Path(weights or cfg.weights or BUNDLED_WEIGHTS), have_truth=truth is not None)
     if kind == "truth":
         if truth is None:
             where = f" ({truth_file} is missing)" if truth_file is not None else ""

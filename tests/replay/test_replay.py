@@ -310,3 +310,22 @@ def test_eval_map_scores_a_run_folder_and_names_what_is_missing(sim: Path, tmp_p
     bad.write_text('{"classes": []}')
     wrong = CliRunner().invoke(cli, ["eval", "map", str(run_dir), str(bad)])
     assert wrong.exit_code == 2 and "not a semmap truth file" in wrong.output
+
+
+def test_the_detector_kind_rule_is_one_for_every_command(tmp_path: Path) -> None:
+    from reports.paper import _resolve_detector
+    from toolkit.errors import UsageError
+    from toolkit.pipeline import detector_kind
+
+    present, absent = tmp_path / "w.pt", tmp_path / "none.pt"
+    present.write_bytes(b"x")
+    assert detector_kind("auto", present, have_truth=True) == "model"
+    assert detector_kind("auto", absent, have_truth=True) == "truth"
+    assert detector_kind("auto", absent, have_truth=False) == "model"  # loading then names the missing file
+    assert detector_kind("truth", present, have_truth=False) == "truth"
+    with pytest.raises(UsageError, match="choose model, truth or auto"):
+        detector_kind("vgg", present, have_truth=True)
+    # the paper reproduction goes through the same rule, and refuses a weights file that is not there
+    assert _resolve_detector(str(present), "auto")[:2] == ("model", present)
+    with pytest.raises(UsageError, match=r"none\.pt: no such weights file"):
+        _resolve_detector(str(absent), "auto")

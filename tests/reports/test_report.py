@@ -35,7 +35,7 @@ def run(*args: str) -> Any:
 
 # ------------------------------------------------------------------------------------------------ fixtures
 def _realdata_env() -> None:
-    root = Path(os.environ.get("SEMMAP_REALDATA", Path(__file__).resolve().parents[2] / "shared" / "realdata"))
+    root = Path(os.environ.get("SEMMAP_REALDATA", Path(__file__).resolve().parents[3] / "shared" / "realdata"))
     if root.is_dir():
         os.environ["SEMMAP_REALDATA"] = str(root)
 

@@ -35,7 +35,7 @@ def _sessions(root: Path) -> list[Path]:
 def _root() -> Path:
     import os
 
-    return Path(os.environ.get("SEMMAP_REALDATA", Path(__file__).resolve().parents[2] / "shared" / "realdata"))
+    return Path(os.environ.get("SEMMAP_REALDATA", Path(__file__).resolve().parents[3] / "shared" / "realdata"))
 
 
 SESSIONS = [p.relative_to(_root() / "bags").as_posix() for p in _sessions(_root())] if (_root() / "bags").is_dir() else []

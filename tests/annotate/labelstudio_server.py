@@ -29,7 +29,7 @@ import pytest
 import requests
 from loopback_http import Answer, LoopbackServer, Request
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_EXE = ROOT / ".venv-labelstudio" / "bin" / "label-studio"
 START_TIMEOUT_S = 300.0
 

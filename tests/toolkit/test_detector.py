@@ -1,0 +1,140 @@
+"""The detector model: Light_L's size and outputs, checkpoints, ONNX Runtime, post-processing, BN folding."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from toolkit.cli.main import cli
+from toolkit.detector import build_model, load_checkpoint, model_stats, save_checkpoint
+from toolkit.errors import UsageError
+
+
+def test_light_l_has_the_papers_size_and_ssd300_maps() -> None:
+    model = build_model(6, "light_l")
+    st = model_stats(model)
+    assert 1.2e6 <= st["params_base"] <= 1.8e6
+    assert st["params_total"] < 4e6
+    with torch.no_grad():
+        feats = model.eval().backbone(torch.zeros(1, 3, 300, 300))
+    assert [f.shape[-1] for f in feats.values()] == [38, 19, 10, 5, 3, 1]
+    assert model.anchor_generator.num_anchors_per_location() == [4, 6, 6, 6, 4, 4]
+    vgg = model_stats(build_model(6, "vgg16"))
+    assert vgg["params_total"] > 8 * st["params_total"]
+    assert vgg["gflops"] > 20 * st["gflops"]
+
+
+def test_inference_returns_boxes_in_input_pixels() -> None:
+    model = build_model(3, "light_l", score_thresh=0.0).eval()
+    with torch.inference_mode():
+        out = model([torch.rand(3, 180, 320)])[0]
+    assert out["boxes"].shape[1] == 4
+    assert (out["boxes"][:, 2] <= 320 + 1e-3).all() and (out["boxes"][:, 3] <= 180 + 1e-3).all()
+    assert set(out["labels"].tolist()) <= {1, 2, 3}
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path: Path) -> None:
+    model = build_model(6, "light_l")
+    meta = {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"}
+    save_checkpoint(tmp_path / "m.pt", model, meta)
+    back, m2, _ = load_checkpoint(tmp_path / "m.pt")
+    assert m2["classes"] == list("abcdef") and m2["semmap"]
+    for (k, a), (_, b) in zip(model.state_dict().items(), back.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    torch.load(tmp_path / "m.pt", weights_only=True)  # loadable without unpickling code
+    save_checkpoint(tmp_path / "bad.pt", model, {**meta, "classes": list("abc")})
+    with pytest.raises(UsageError, match="weights do not match a light_l model with 3 classes"):
+        load_checkpoint(tmp_path / "bad.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(UsageError, match=r"junk\.pt: not a loadable checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
+    from toolkit.detector import Detector
+
+    torch.manual_seed(0)
+    model = build_model(6, "light_l")
+    with torch.no_grad():  # spread the class scores so that no two candidates tie within float noise
+        for m in model.head.classification_head.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.mul_(20.0)
+    save_checkpoint(tmp_path / "m.pt", model, {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"})
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (270, 480, 3), dtype=np.uint8), rng.integers(0, 256, (424, 512, 3), dtype=np.uint8)]
+    a = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch").raw(images)
+    b = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").raw(images)
+    for (ba, la, sa), (bb, lb, sb) in zip(a, b, strict=True):
+        assert len(ba) > 10  # random weights still give candidates above 0.01
+        assert torch.equal(la, lb)
+        assert (ba - bb).abs().max() < 1e-3
+        assert (sa - sb).abs().max() < 1e-4
+    # Filtering candidates at the score threshold before NMS keeps exactly the boxes above it (the
+    # model with unscaled random weights has unsaturated scores).
+    save_checkpoint(
+        tmp_path / "u.pt", build_model(6, "light_l"), {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"}
+    )
+    a = Detector(tmp_path / "u.pt", "cpu", 0.0, "torch").raw(images)
+    thr = min(float(sa.median()) for _, _, sa in a)
+    assert thr < 0.99
+    fast = Detector(tmp_path / "u.pt", "cpu", thr, "torch")(images)
+    for (ba, la, sa), d in zip(a, fast, strict=True):
+        keep = sa >= thr
+        assert 0 < len(d) == int(keep.sum())
+        assert np.allclose(d.boxes_xyxy, ba[keep].numpy(), atol=1e-4) and np.array_equal(d.labels, la[keep].numpy() - 1)
+    few = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch", nms_iou=0.3, max_detections=5).raw(images)
+    assert all(len(bx) == 5 for bx, _, _ in few)
+    r = CliRunner().invoke(cli, ["export", "--weights", str(tmp_path / "m.pt"), "--out", str(tmp_path / "x.onnx")])
+    assert r.exit_code == 0, r.output
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "x.onnx")).metadata_props}
+    assert json.loads(meta["semmap"])["classes"] == list("abcdef")
+
+
+@pytest.mark.parametrize(("score", "topk"), [(0.01, 200), (0.2, 3)])
+def test_postprocess_agrees_with_torchvision_ssd(score: float, topk: int) -> None:
+    """Our post-processing decodes only the candidates above the threshold; torchvision's SSD decodes
+    every anchor. Same boxes, labels and scores."""
+    from toolkit.detector import default_boxes, postprocess
+
+    torch.manual_seed(1)
+    model = build_model(4, "light_l").eval()
+    model.score_thresh, model.nms_thresh, model.topk_candidates, model.detections_per_img = score, 0.45, topk, 50
+    logits = torch.randn(2, 8732, 5) * 3
+    regs = torch.randn(2, 8732, 4)
+    anchors = default_boxes(model, 300)
+    ref = model.postprocess_detections({"cls_logits": logits, "bbox_regression": regs}, [anchors, anchors], [(300, 300)] * 2)
+    ours = postprocess(logits, regs, anchors, [(300, 300)] * 2, 300, score, 0.45, topk, 50)
+
+    def rows(scores: torch.Tensor, labels: torch.Tensor, boxes: torch.Tensor) -> np.ndarray:
+        a = torch.cat([scores[:, None], labels[:, None].float(), boxes], 1).numpy().round(3)
+        return a[np.lexsort(a.T[::-1])]  # order-free: equal scores may come in either order
+
+    for r, (b, lab, sc) in zip(ref, ours, strict=True):
+        assert len(b) == len(r["boxes"]) > 5
+        assert np.allclose(rows(r["scores"], r["labels"], r["boxes"]), rows(sc, lab, b), atol=2e-3)
+
+
+def test_batchnorm_folding_keeps_the_outputs() -> None:
+    from toolkit.detector import SSDCore, fuse_batchnorm
+
+    model = build_model(6, "light_l")
+    with torch.no_grad():  # non-trivial running statistics
+        model.train()
+        for _ in range(3):
+            model.backbone(torch.rand(4, 3, 300, 300))
+    core = SSDCore(model).eval()
+    x = torch.rand(2, 3, 300, 300)
+    with torch.no_grad():
+        ref = core(x)
+        fused = fuse_batchnorm(SSDCore(model).eval())
+        got = fused(x)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    for a, b in zip(ref, got, strict=True):
+        assert (a - b).abs().max() < 1e-3
