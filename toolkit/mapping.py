@@ -15,7 +15,8 @@
    depth (:func:`toolkit.localise.footprint_cells`); without it, the paper's one cell per box
    (the centroid of its valid points, eq. 5).
 3. **Bayes update** (:class:`toolkit.fusion.SemanticFusion`): the footprint cells get a hit of the
-   box's class, every other seen cell a miss of each class. A box that could not be placed shields
+   box's class, every other seen cell a miss of each class (only on frames whose boxes are a whole
+   detection set: the detector ran, or MGP carried boxes in). A box that could not be placed shields
    its viewing sector from misses of its class (it says the object is in there somewhere).
 4. **Instances.** Each placed box is associated with the object instance of its class that owns
    at least ``mapping.association_overlap`` of its footprint cells, or starts a new one. An instance
@@ -54,8 +55,10 @@ from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
 __all__ = ["FrameObservations", "MapBuilder", "Observation", "object_depths"]
 
 # Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
-# sums of squares (metres), parent (union-find: instances that turned out to be one object).
-_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT = range(9)
+# sums of squares (metres), parent (union-find: instances that turned out to be one object), and the
+# frames the detector ran on with the instance's cells in view (looked at).
+_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED = range(10)
+_COLUMNS = 10
 
 
 @dataclass(frozen=True)
@@ -161,7 +164,7 @@ class MapBuilder:
         m = self.cfg.mapping
         self.depths = object_depths(list(m.object_depth_m), self.classes, m.default_depth_m)
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
-        self._inst = np.zeros((0, 9), np.float64)
+        self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
         self.timings = {"localise": 0.0, "fusion": 0.0}  # seconds: placing boxes and visibility; the Bayes update
 
@@ -171,9 +174,21 @@ class MapBuilder:
         return self.fusion.grid
 
     # ------------------------------------------------------------------------------------------ frame
-    def observe(self, frame: Frame, detections: Detections, depth_m: NDArray[np.float32] | None = None) -> FrameObservations:
+    def observe(
+        self,
+        frame: Frame,
+        detections: Detections,
+        depth_m: NDArray[np.float32] | None = None,
+        *,
+        detector_ran: bool = True,
+        complete: bool = True,
+    ) -> FrameObservations:
         """Add one frame. ``depth_m``: its depth after repair (``frame.depth_m``, the raw depth, when not
-        given; the raw depth decides whether a box's depth was measured or invented).
+        given; the raw depth decides whether a box's depth was measured or invented). ``detector_ran``:
+        whether the detector looked at this frame (with ``detector.detect_every`` > 1 it skips some);
+        only those frames count towards an object's detection rate. ``complete``: ``detections`` are
+        all this frame has to say (the detector ran, or MGP carried boxes in); when false the boxes
+        add hits but the seen cells get no misses, since nothing looked for objects there.
 
         Raises:
             UsageError: the frame has no pose or no grid.
@@ -191,6 +206,7 @@ class MapBuilder:
         if fc.view_heights_m:
             visible = seen_in_depth(visible, grid, frame.T_map_cam, frame.K, depth, tuple(fc.view_heights_m), fc.view_tolerance_m)
         hits: list[tuple[int, NDArray[np.int64], bool, float]] = []
+        detected: list[int] = []
         shielded: list[tuple[int, NDArray[np.int64]]] = []
         obs: list[Observation] = []
         hh, ww = depth.shape
@@ -228,9 +244,13 @@ class MapBuilder:
             if behind.size:
                 hits.append((k, behind, bool(pr), mc.behind_weight))
             inst = self._associate(k, cells, frame.index, xy, bool(pr))
+            if not pr:
+                detected.append(inst)
             obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, int(cells.size), inst))
+        if detector_ran:
+            self._count_looked(visible, detected)
         t1 = time.perf_counter()
-        self.fusion.update_cells(hits, visible, shielded)
+        self.fusion.update_cells(hits, visible if complete else None, shielded)
         self.timings["localise"] += t1 - t0
         self.timings["fusion"] += time.perf_counter() - t1
         return FrameObservations(frame.index, frame.stamp_ns, tuple(obs), int(visible[0].size))
@@ -327,9 +347,22 @@ class MapBuilder:
         owner[free] = inst + 1
         return inst
 
+    def _count_looked(self, visible: tuple[NDArray[np.int64], NDArray[np.int64]], detected: list[int]) -> None:
+        """One more look for every instance with a cell in ``visible`` or a fresh detection this frame."""
+        if self._n_inst == 0:
+            return
+        grid = self.fusion.grid
+        assert grid is not None
+        flat = visible[0] * grid.width + visible[1]
+        owners = self._owner.reshape(len(self.classes), -1)[:, flat].ravel()
+        ids: NDArray[np.int64] = np.concatenate([owners[owners > 0].astype(np.int64) - 1, np.asarray(detected, np.int64)])
+        if ids.size:
+            roots: NDArray[np.int64] = np.unique(self._find(ids))
+            self._inst[roots, _LOOKED] += 1
+
     def _new_instance(self, label: int) -> int:
         if self._n_inst == len(self._inst):
-            grown = np.zeros((max(16, 2 * len(self._inst)), 9), np.float64)
+            grown = np.zeros((max(16, 2 * len(self._inst)), _COLUMNS), np.float64)
             grown[: self._n_inst] = self._inst[: self._n_inst]
             self._inst = grown
         i = self._n_inst
@@ -343,7 +376,7 @@ class MapBuilder:
     def _union(self, keep: int, other: int) -> None:
         """Fold instance ``other``'s counts into ``keep`` (frames observed by both count twice)."""
         a, b = self._inst[keep], self._inst[other]
-        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY):
+        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED):
             a[col] += b[col]
             b[col] = 0.0
         b[_PARENT] = keep
@@ -357,16 +390,22 @@ class MapBuilder:
         roots = np.unique(self._find(ids))
         t = self._inst[roots]
         n = float(t[:, _FRAMES].sum())
+        detected, looked, held = int(t[:, _DETECTED].sum()), int(t[:, _LOOKED].sum()), tuple(int(r) for r in roots)
         if n <= 0:
-            return ObjectSupport(0, int(t[:, _DETECTED].sum()), 0.0, tuple(int(r) for r in roots))
+            return ObjectSupport(0, detected, 0.0, held, looked)
         mx, my = t[:, _SX].sum() / n, t[:, _SY].sum() / n
         var = t[:, _SXX].sum() / n - mx**2 + t[:, _SYY].sum() / n - my**2
-        return ObjectSupport(int(n), int(t[:, _DETECTED].sum()), math.sqrt(max(var, 0.0)), tuple(int(r) for r in roots))
+        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked)
 
     def _emit(self, label: int, region: NDArray[np.bool_]) -> ObjectSupport | None:
         s = self.support(label, region)
         m = self.cfg.mapping
-        if s.frames >= m.min_frames and s.viewpoint_spread_m >= m.min_viewpoint_spread_m and s.detected >= m.min_detected:
+        if (
+            s.frames >= m.min_frames
+            and s.viewpoint_spread_m >= m.min_viewpoint_spread_m
+            and s.detected >= m.min_detected
+            and s.detection_rate >= m.min_detection_rate
+        ):
             return s
         return None
 
@@ -407,5 +446,5 @@ class MapBuilder:
         self._owner = np.asarray(st["owner"]).copy()
         inst = np.asarray(st["instances"], np.float64)
         self._n_inst = len(inst)
-        self._inst = np.zeros((max(16, len(inst)), 9), np.float64)
-        self._inst[: len(inst)] = inst
+        self._inst = np.zeros((max(16, len(inst)), _COLUMNS), np.float64)
+        self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = inst  # states written before _LOOKED have 9 columns

@@ -214,6 +214,7 @@ class ReplayPipeline:
         e = self._pending[0]
         boxes = e.forward
         bwd = self.backward
+        tracker = self.forward or bwd
         if bwd is not None and len(self._pending) > 1:
             t = time.perf_counter()
             size = (e.frame.color.shape[1], e.frame.color.shape[0])
@@ -227,7 +228,8 @@ class ReplayPipeline:
                 back = merge(later[j - 1].fresh, bwd.move(smalls[j], smalls[j - 1], back, size), iou, wins)
             boxes = merge(boxes, bwd.move(smalls[0], e.small, back, size), iou, wins)
             self._times["mgp"] += time.perf_counter() - t
-        obs = self.builder.observe(e.frame, boxes, e.depth)
+        ran = e.frame.index % self.cfg.detector.detect_every == 0
+        obs = self.builder.observe(e.frame, boxes, e.depth, detector_ran=ran, complete=ran or tracker is not None)
         self._pending.popleft()
         self._last_fwd = e.fwd_state
         self._next_index = e.frame.index + 1

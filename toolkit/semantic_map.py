@@ -34,12 +34,20 @@ class ObjectSupport:
         detected: fresh (not MGP-propagated) detections among them.
         viewpoint_spread_m: rms distance of the observing camera positions from their mean, metres.
         instances: the object instances (ids) it holds.
+        looked: frames the detector ran on with the object in view (its cells seen in the depth
+            image, or detected).
     """
 
     frames: int
     detected: int
     viewpoint_spread_m: float
     instances: tuple[int, ...]
+    looked: int = 0
+
+    @property
+    def detection_rate(self) -> float:
+        """Fresh detections per frame the detector looked at the object (1.0 when it never looked)."""
+        return self.detected / self.looked if self.looked > 0 else 1.0
 
 
 @dataclass(frozen=True)
@@ -116,6 +124,7 @@ class SemanticMap:
                                 "frames": o.support.frames,
                                 "detections": o.support.detected,
                                 "viewpoint_spread_m": round(o.support.viewpoint_spread_m, 3),
+                                "looked_at": o.support.looked,
                             }
                             if o.support is not None
                             else {}
@@ -142,7 +151,11 @@ class SemanticMap:
                 support = None
                 if "frames" in o:
                     support = ObjectSupport(
-                        int(o["frames"]), int(o.get("detections", 0)), float(o.get("viewpoint_spread_m", 0.0)), ()
+                        int(o["frames"]),
+                        int(o.get("detections", 0)),
+                        float(o.get("viewpoint_spread_m", 0.0)),
+                        (),
+                        int(o.get("looked_at", 0)),
                     )
                 objects.append(
                     MapObject(

@@ -208,6 +208,45 @@ def test_a_box_only_propagated_or_seen_in_few_frames_is_not_an_object() -> None:
     assert carried.support(0, carried.fusion.labelled()[0]).detected == 2
 
 
+def _seen_then_missed(cfg: PipelineConfig, missed: int, *, detector_ran: bool = True, complete: bool = True) -> MapBuilder:
+    """A sofa detected in 12 frames, then ``missed`` frames with it in view and no box."""
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+    b = MapBuilder(CLASSES, cfg)
+    for i in range(12):
+        b.observe(*_frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid))
+    for i in range(12, 12 + missed):
+        frame, _ = _frame(i, (1.0, 1.6, 0.0), grid)
+        b.observe(frame, Detections.empty(CLASSES), detector_ran=detector_ran, complete=complete)
+    return b
+
+
+def test_an_object_the_detector_rarely_finds_when_it_looks_is_not_emitted() -> None:
+    # Few misses: the Bayes update keeps the cells, and the detection rate is 12 / 15.
+    kept = _seen_then_missed(_cfg(min_detection_rate=0.5), 3).finish()
+    assert [o.label for o in kept.objects] == ["sofa"]
+    support = kept.objects[0].support
+    assert support is not None and support.looked == 15 and support.detected == 12
+    # Many looks without a detection: 12 / 60 is under a rate of 0.25 ...
+    rare = _seen_then_missed(_cfg(min_detection_rate=0.25, min_frames=1), 48, complete=False)
+    assert rare.finish().objects == ()
+    # ... while the same frames with the rule off keep it (no misses reached its cells: incomplete frames)
+    lax = _seen_then_missed(_cfg(min_detection_rate=0.0, min_frames=1), 48, complete=False)
+    assert [o.label for o in lax.finish().objects] == ["sofa"]
+    assert lax.finish().objects[0].support.looked == 60  # type: ignore[union-attr]
+    # Frames the detector did not run on are not looks.
+    skipped = _seen_then_missed(_cfg(min_detection_rate=0.25), 48, detector_ran=False, complete=False)
+    assert [o.label for o in skipped.finish().objects] == ["sofa"]
+    assert skipped.finish().objects[0].support.looked == 12  # type: ignore[union-attr]
+
+
+def test_frames_without_a_whole_detection_set_give_no_misses() -> None:
+    looked = _seen_then_missed(_cfg(), 40)
+    idle = _seen_then_missed(_cfg(), 40, detector_ran=False, complete=False)
+    lo_looked, lo_idle = looked.fusion.logodds[0], idle.fusion.logodds[0]
+    assert lo_idle.max() > 0 and (lo_looked < lo_idle - 1e-6).any()  # misses lowered the looked-at cells
+    assert np.array_equal(lo_idle, _seen_then_missed(_cfg(), 0).fusion.logodds[0])  # and nothing else did
+
+
 def test_state_restores_to_the_identical_map() -> None:
     grid = _grid(0.4, (-0.5, -2.5), size=160)
     full = MapBuilder(CLASSES, _cfg())

@@ -259,6 +259,11 @@ class MappingConfig:
     min_detected: int = param(
         3, "... and at least this many of them are fresh detections (not MGP-propagated)", min=0, max=100000
     )
+    min_detection_rate: float = share(
+        0.0,
+        "... and it was detected in at least this share of the frames the detector ran on with the object in view "
+        "(a false object is detected now and then, a true one most times it is seen; 0 = off)",
+    )
     one_object_per_instance: bool = param(
         True, "a region that holds an instance of a larger region of its class, with few cells, is a fragment of it and goes"
     )
