@@ -10,7 +10,9 @@ some frame at least 150 pixels and either 30 % of the object or 3,000 pixels in 
 - ``footprint`` (strict): same class and footprint IoU (map rectangle vs the true, possibly rotated,
   footprint rectangle) of at least ``min_iou`` (0.25), largest IoU first.
 
-Position error is the distance from a map object's position to the true centre; footprint IoU is
+A map object that either rule would match to a true object the camera did not see (too little of it
+in view, or beyond the range) is ignored: neither a match nor an error, as VOC treats "difficult"
+objects. Position error is the distance from a map object's position to the true centre; footprint IoU is
 reported for the pairs the centre rule matched. :func:`evaluate_run` scores a run folder from its
 files alone (``semantic_map.json``, ``detections.jsonl``, ``run.json``).
 """
@@ -135,13 +137,14 @@ def evaluate_map(
         o["id"] for f in truth["frames"] for o in f["objects"] if detectable(o) and o.get("distance_m", 0.0) <= max_range_m
     }
     gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
+    unseen = [o for o in truth["world"]["objects"] if o["label"] and o["id"] not in seen_ids]
     classes = list(truth["classes"])
     per: dict[str, Any] = {}
     strict: dict[str, Any] = {}
     iou_per: dict[str, float | None] = {}
     errors: list[float] = []
     ious_matched: list[float] = []
-    totals = {"map": 0, "true": 0, "centre": 0, "footprint": 0}
+    totals = {"map": 0, "true": 0, "centre": 0, "footprint": 0, "ignored": 0, "ignored_strict": 0}
     for c in classes:
         g = [o for o in gts if o["label"] == c]
         m: list[MapObject] = [o for o in smap.objects if o.label == c]
@@ -151,28 +154,62 @@ def evaluate_map(
             (_rect_distance(mo.world_rect, tuple(go["centre"][:2])), i, j) for i, mo in enumerate(m) for j, go in enumerate(g)
         ]
         matched = _greedy(near, lambda d: d <= radius_m)
+        # A map object on a true object of its class that the camera never saw well enough to count
+        # is not an error either: it is left out of both sides (VOC's "difficult" objects).
+        u = [o for o in unseen if o["label"] == c]
+        u_polys = [footprint_polygon(o) for o in u]
+        free = [i for i in range(len(m)) if i not in {a for a, _ in matched}]
+        ignored = _greedy(
+            [(_rect_distance(m[i].world_rect, tuple(uo["centre"][:2])), i, j) for i in free for j, uo in enumerate(u)],
+            lambda d: d <= radius_m,
+        )
         for i, j in matched:
             cx, cy = m[i].centre_m
             errors.append(math.hypot(cx - g[j]["centre"][0], cy - g[j]["centre"][1]))
             ious_matched.append(float(iou[i, j]))
         by_iou = _greedy([(-float(iou[i, j]), i, j) for i in range(len(m)) for j in range(len(g))], lambda k: -k >= min_iou)
-        per[c] = {"true_objects": len(g), "map_objects": len(m), "matched": len(matched), **_prf(len(matched), len(m), len(g))}
+        free_s = [i for i in range(len(m)) if i not in {a for a, _ in by_iou}]
+        ignored_s = _greedy(
+            [(-polygon_iou(_rect_polygon(m[i].world_rect), up), i, j) for i in free_s for j, up in enumerate(u_polys)],
+            lambda k: -k >= min_iou,
+        )
+        n_ign, n_ign_s = len(ignored), len(ignored_s)
+        per[c] = {
+            "true_objects": len(g),
+            "map_objects": len(m),
+            "ignored": n_ign,
+            "matched": len(matched),
+            **_prf(len(matched), len(m) - n_ign, len(g)),
+        }
         iou_per[c] = float(np.mean([iou[i, j] for i, j in matched])) if matched else None
-        strict[c] = {"true_objects": len(g), "map_objects": len(m), "matched": len(by_iou), **_prf(len(by_iou), len(m), len(g))}
+        strict[c] = {
+            "true_objects": len(g),
+            "map_objects": len(m),
+            "ignored": n_ign_s,
+            "matched": len(by_iou),
+            **_prf(len(by_iou), len(m) - n_ign_s, len(g)),
+        }
         totals["map"] += len(m)
         totals["true"] += len(g)
         totals["centre"] += len(matched)
         totals["footprint"] += len(by_iou)
-    present = [c for c in classes if per[c]["true_objects"] or per[c]["map_objects"]]
+        totals["ignored"] += n_ign
+        totals["ignored_strict"] += n_ign_s
+    present = [c for c in classes if per[c]["true_objects"] or per[c]["map_objects"] > per[c]["ignored"]]
+    present_s = [c for c in classes if strict[c]["true_objects"] or strict[c]["map_objects"] > strict[c]["ignored"]]
     result: dict[str, Any] = {
-        "rule": f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw",
+        "rule": (
+            f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw "
+            "(a map object on one it did not see is ignored)"
+        ),
         "per_class": per,
         "mean_f1": float(np.mean([per[c]["f1"] for c in present])) if present else 0.0,
         "overall": {
             "true_objects": totals["true"],
             "map_objects": totals["map"],
+            "ignored": totals["ignored"],
             "matched": totals["centre"],
-            **_prf(totals["centre"], totals["map"], totals["true"]),
+            **_prf(totals["centre"], totals["map"] - totals["ignored"], totals["true"]),
         },
         "mean_position_error_m": float(np.mean(errors)) if errors else None,
         "mean_footprint_iou": float(np.mean(ious_matched)) if ious_matched else None,
@@ -180,8 +217,12 @@ def evaluate_map(
         "strict": {
             "rule": f"same class and footprint IoU >= {min_iou}, greedy one-to-one by IoU",
             "per_class": strict,
-            "mean_f1": float(np.mean([strict[c]["f1"] for c in present])) if present else 0.0,
-            "overall": {"matched": totals["footprint"], **_prf(totals["footprint"], totals["map"], totals["true"])},
+            "mean_f1": float(np.mean([strict[c]["f1"] for c in present_s])) if present_s else 0.0,
+            "overall": {
+                "matched": totals["footprint"],
+                "ignored": totals["ignored_strict"],
+                **_prf(totals["footprint"], totals["map"] - totals["ignored_strict"], totals["true"]),
+            },
         },
     }
     if frame_eval:

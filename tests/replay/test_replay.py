@@ -86,7 +86,13 @@ def test_evaluation_matching_rule() -> None:
         return MapObject(i, label, 0, 0, 1, 1, rect, 0.9, 1, 1, 0)
 
     smap = SemanticMap(
-        (obj(1, "sofa", (1.2, 0.8, 1.6, 1.2)), obj(2, "chair", (4.0, 1.0, 4.2, 1.2)), obj(3, "sofa", (7.0, 7.0, 7.5, 7.5))),
+        (
+            obj(1, "sofa", (1.2, 0.8, 1.6, 1.2)),
+            obj(2, "chair", (4.0, 1.0, 4.2, 1.2)),
+            obj(3, "sofa", (7.0, 7.0, 7.5, 7.5)),
+            obj(4, "chair", (8.8, 8.8, 9.2, 9.2)),  # on the chair the camera never saw: ignored, not an error
+            obj(5, "sofa", (8.8, 8.8, 9.2, 9.2)),  # there too, but of another class: an error
+        ),
         0.05,
         (0, 0, 0),
         10,
@@ -95,19 +101,25 @@ def test_evaluation_matching_rule() -> None:
     ev = evaluate_map(smap, truth)
     assert ev["per_class"]["sofa"] == {
         "true_objects": 1,
-        "map_objects": 2,
+        "map_objects": 3,
+        "ignored": 0,
         "matched": 1,
-        "precision": 0.5,
+        "precision": pytest.approx(1 / 3),
         "recall": 1.0,
-        "f1": pytest.approx(2 / 3),
+        "f1": pytest.approx(0.5),
     }
-    assert ev["per_class"]["chair"]["matched"] == 0  # 1.0 m away: beyond 0.5 m
+    chair = ev["per_class"]["chair"]
+    assert chair["matched"] == 0  # 1.0 m away: beyond 0.5 m
+    assert chair["map_objects"] == 2 and chair["ignored"] == 1 and chair["precision"] == 0.0  # 0 of 1 counted
+    # the strict rule ignores it too: its rectangle covers the unseen chair's footprint (IoU >= 0.25)
+    assert ev["strict"]["per_class"]["chair"]["ignored"] == 1 and ev["strict"]["overall"]["ignored"] == 1
     assert ev["mean_position_error_m"] == pytest.approx(0.4)
     # The sofa's map rectangle covers 0.12 m2 of its 0.8 m2 footprint: IoU 0.12 / 0.84, below the
     # strict rule's 0.25, so the strict rule matches nothing.
     assert ev["mean_footprint_iou"] == pytest.approx(0.12 / 0.84)
     assert ev["strict"]["per_class"]["sofa"]["matched"] == 0 and ev["strict"]["overall"]["f1"] == 0.0
-    assert ev["overall"]["matched"] == 1 and ev["overall"]["precision"] == pytest.approx(1 / 3)
+    assert ev["overall"]["matched"] == 1 and ev["overall"]["ignored"] == 1
+    assert ev["overall"]["precision"] == pytest.approx(1 / 4)  # 5 map objects, 1 ignored
 
 
 def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
