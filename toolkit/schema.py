@@ -93,6 +93,7 @@ DOCUMENTS: dict[str, tuple[str, ...]] = {
         "/mean_footprint_iou",
         "/per_class",
         *(f"/per_class/*/{k}" for k in _PRF),
+        "/per_class/*/ignored?",
         "/footprint_iou_per_class",
         "/footprint_iou_per_class/*",
         "/strict/mean_f1",

@@ -42,26 +42,27 @@ def map_section(ctx: BuildContext) -> Section | None:
         if ev is not None:
             t = ctx.table(
                 f"Map evaluation of {r.name} against the truth",
-                ["class", "true objects seen", "map objects", "matched", "precision", "recall", "F1", "matched, strict",
+                ["class", "true objects seen", "map objects", "ignored", "matched", "precision", "recall", "F1", "matched, strict",
                  "F1, strict", "footprint IoU"],
                 note=f"Rule: {ev.data.get('rule', 'see evaluation.json')}. Strict rule: "
                 f"{ev.data.get('strict', {}).get('rule', 'not in this evaluation.json')}. Footprint IoU: the map rectangle "
-                "against the true footprint, over the pairs the first rule matched. Classes with neither true nor map "
-                "objects are left out.",
+                "against the true footprint, over the pairs the first rule matched. Ignored: map objects on a true object "
+                "of their class the camera did not see well enough to count (neither a match nor an error). Classes with "
+                "neither true nor map objects are left out.",
             )  # fmt: skip
             for c, v in ev.get("/per_class").items():
                 if v.get("true_objects") or v.get("map_objects"):
                     b, sb = pointer("per_class", c), pointer("strict", "per_class", c)
-                    t.add(c, [num(ev, b + "/true_objects", "d"), num(ev, b + "/map_objects", "d"), num(ev, b + "/matched", "d"),
+                    t.add(c, [num(ev, b + "/true_objects", "d"), num(ev, b + "/map_objects", "d"), num(ev, b + "/ignored", "d", optional=True), num(ev, b + "/matched", "d"),
                               num(ev, b + "/precision", ".3f"), num(ev, b + "/recall", ".3f"), num(ev, b + "/f1", ".3f"),
                               num(ev, sb + "/matched", "d", optional=True), num(ev, sb + "/f1", ".3f", optional=True),
                               num(ev, pointer("footprint_iou_per_class", c), ".3f", optional=True)])  # fmt: skip
-            t.add("mean F1 (classes present)", [Cell(NA)] * 5 + [num(ev, "/mean_f1", ".3f"), Cell(NA),
+            t.add("mean F1 (classes present)", [Cell(NA)] * 6 + [num(ev, "/mean_f1", ".3f"), Cell(NA),
                                                                   num(ev, "/strict/mean_f1", ".3f", optional=True),
                                                                   num(ev, "/mean_footprint_iou", ".3f", optional=True)])  # fmt: skip
             t.add(
                 "mean position error m",
-                [Cell(NA)] * 5 + [num(ev, "/mean_position_error_m", ".3f", optional=True)] + [Cell(NA)] * 3,
+                [Cell(NA)] * 6 + [num(ev, "/mean_position_error_m", ".3f", optional=True)] + [Cell(NA)] * 3,
             )
             s.blocks.append(t)
         else:

@@ -139,6 +139,13 @@ def test_paper_tables_equal_their_sources(paper: dict[str, Any]) -> None:
         cells = [c.strip() for c in row.split("|")[1:-1]]
         assert cells[5:10] == [f"{a['recall']:.3f}", f"{b['recall']:.3f}", f"{b['recall'] - a['recall']:+.3f}",
                                f"{a['precision']:.3f}", f"{b['precision']:.3f}"]  # fmt: skip
+    # the map evaluation shows, per class, the map objects it ignored (on true objects the camera did not see)
+    ev = json.loads((out / "work" / "replay" / "apartment_mgp" / "evaluation.json").read_text())
+    assert any(line.startswith("| class | true objects seen | map objects | ignored | matched |") for line in md.splitlines())
+    for c, v in ev["per_class"].items():
+        if v["true_objects"] or v["map_objects"]:
+            start = f"| {c} | {v['true_objects']} | {v['map_objects']} | {v['ignored']} | {v['matched']} |"
+            assert any(line.startswith(start) for line in md.splitlines()), start
     bd = json.loads((out / "work" / "bench_detect.json").read_text())["models"]
     row = next(line for line in md.splitlines() if line.startswith("| Light_L · semmap torch · CPU |"))
     assert (
