@@ -132,7 +132,7 @@ def replay(
             np.savez(f, **arrays)
 
     with open_session(session) as s, partial.open("a") as jl:
-        it = FrameIterator(s, cfg, require_pose=True, limit=limit)
+        it = FrameIterator(s, cfg, require_pose=True, limit=limit, repair=True)
         total = limit or 0
         t_read = time.perf_counter()
         for frame in it:
@@ -175,7 +175,9 @@ def replay(
         )
         atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
         files.append("evaluation.json")
-    timings = {"read": read_s, **pipe.timings}
+    # Depth repaired while it was read (before registration) counts as repair, not reading.
+    timings = {**pipe.timings, "read": read_s - it.repair_s}
+    timings["repair"] += it.repair_s
     run: dict[str, Any] = {
         "semmap": __version__,
         "session": str(Path(session).resolve()),

@@ -11,13 +11,14 @@ Example (a notebook user's loop)::
     cfg = PipelineConfig()
     pipe = ReplayPipeline(cfg, Detector.from_config(cfg.detector))
     with open_session("run.bag") as s:
-        for frame in FrameIterator(s, cfg, require_pose=True):
+        for frame in FrameIterator(s, cfg, require_pose=True, repair=True):
             if frame.T_map_cam is not None and frame.grid is not None:
                 for r in pipe.step(frame):
                     print(r.index, len(r.boxes), [o.skipped for o in r.observations.observations])
     print(pipe.finish().description())
 
-Per frame :meth:`ReplayPipeline.step` repairs the depth, runs the detector every
+Per frame :meth:`ReplayPipeline.step` repairs the depth (unless the iterator repaired it before
+registering it, ``repair=True``), runs the detector every
 ``detector.detect_every`` frames, carries boxes forward with MGP, and hands the frame with its boxes
 to :class:`toolkit.mapping.MapBuilder`. With backward MGP (``mgp.direction`` ``backward`` or
 ``both``) the boxes of the next ``mgp.backward_frames`` frames are carried back to each frame first,
@@ -184,7 +185,10 @@ class ReplayPipeline:
             raise UsageError(f"frame {frame.index} (stamp {frame.stamp_ns}): the pipeline needs a pose and an occupancy grid")
         cfg = self.cfg
         t = time.perf_counter()
-        depth = repair_depth(frame.depth_m, cfg.repair).depth if cfg.repair.enabled else frame.depth_m
+        if frame.depth_repaired_m is not None:
+            depth = frame.depth_repaired_m
+        else:
+            depth = repair_depth(frame.depth_m, cfg.repair).depth if cfg.repair.enabled else frame.depth_m
         t1 = time.perf_counter()
         fresh = self.detector.detect(frame) if frame.index % cfg.detector.detect_every == 0 else Detections.empty(self.classes)
         t2 = time.perf_counter()

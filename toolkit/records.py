@@ -183,6 +183,9 @@ class Frame:
         grid: latest occupancy grid at or before ``stamp_ns``, or ``None``.
         index: position of this frame in the synchronised stream (0-based).
         depth_stamp_ns: time of the depth image paired with the color image.
+        depth_repaired_m: ``depth_m`` repaired before registration (on the depth sensor's own image,
+            as the paper repairs it), registered like ``depth_m``; ``None`` when the frame was not
+            repaired while it was read (the pipeline then repairs ``depth_m``).
     """
 
     stamp_ns: int
@@ -193,6 +196,7 @@ class Frame:
     grid: OccupancyGrid | None = None
     index: int = 0
     depth_stamp_ns: int = 0
+    depth_repaired_m: NDArray[np.float32] | None = None
 
 
 @dataclass(frozen=True)

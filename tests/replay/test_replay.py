@@ -283,7 +283,7 @@ def test_the_pipeline_frame_by_frame_builds_the_map_replay_builds(sim: Path, tmp
     pipe = ReplayPipeline(cfg, TruthDetector(truth))
     reached = []
     with open_session(sim) as s:
-        for frame in FrameIterator(s, cfg, require_pose=True, limit=150):
+        for frame in FrameIterator(s, cfg, require_pose=True, limit=150, repair=True):
             if frame.T_map_cam is not None and frame.grid is not None:
                 reached += [r.index for r in pipe.step(frame)]
                 assert pipe.pending <= cfg.mgp.backward_frames

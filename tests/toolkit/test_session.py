@@ -12,7 +12,7 @@ from toolkit.records import CameraIntrinsics
 from toolkit.session import FrameIterator, SessionWriter, inspect_session, open_session
 from toolkit.session.inspect import pair_stamps
 from toolkit.session.intrinsics import load_camera_yaml, write_camera_yaml
-from toolkit.session.register import register_depth
+from toolkit.session.register import register_depth, register_depth_pair
 from toolkit.session.sample import WALL_X_M, camera_pose_in_map
 
 FORMATS = ["ros1", "ros2-sqlite3", "ros2-mcap", "mcap"]
@@ -134,6 +134,74 @@ def test_registration_keeps_the_nearest_point() -> None:
     # u' = (x - 1) / z * 2 + 1.5 with x = (u - 1.5) / 2 * z: both points land on u' = 0.
     assert out[1, 0] == pytest.approx(1.0)
     assert np.count_nonzero(out) == 1
+
+
+def _zbuffer_numpy(depth, dc, tc, T, size):
+    """The registration written plainly in numpy, float32 like the kernel: the reference it must equal."""
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u]
+    x = ((u - dc.cx) / dc.fx).astype(np.float32) * z
+    y = ((v - dc.cy) / dc.fy).astype(np.float32) * z
+    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+    with np.errstate(invalid="ignore"):  # the inf pixel: inf * 0
+        p = [R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i] for i in range(3)]
+    keep = p[2] > 1e-6
+    xc, yc, zc = (q[keep] for q in p)
+    uc = np.rint(xc / zc * np.float32(tc.fx) + np.float32(tc.cx)).astype(np.int64)
+    vc = np.rint(yc / zc * np.float32(tc.fy) + np.float32(tc.cy)).astype(np.int64)
+    ok = (uc >= 0) & (uc < size[0]) & (vc >= 0) & (vc < size[1])
+    flat = np.full(size[0] * size[1], np.inf, np.float32)
+    np.minimum.at(flat, vc[ok] * size[0] + uc[ok], zc[ok])
+    flat[np.isinf(flat)] = 0
+    return flat.reshape(size[1], size[0])
+
+
+def test_registration_equals_the_plain_numpy_z_buffer_and_registers_a_repaired_copy_alongside() -> None:
+    import cv2
+
+    rng = np.random.default_rng(3)
+    dc = CameraIntrinsics(128, 106, np.array([[91.0, 0, 64.2], [0, 91.5, 53.1], [0, 0, 1]]))
+    cc = CameraIntrinsics(96, 80, np.array([[80.0, 0, 47.6], [0, 80.0, 40.3], [0, 0, 1]]))
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0]
+    T[:3, 3] = [-0.052, 0.004, 0.01]
+    yy, xx = np.mgrid[0:106, 0:128]
+    depth = (1.2 + 0.01 * xx + 0.005 * yy + rng.normal(0, 0.02, (106, 128))).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.25] = 0
+    depth[5, 5], depth[6, 6] = np.nan, np.inf  # never valid
+    ours = register_depth(depth, dc, cc, T)
+    ref = _zbuffer_numpy(depth, dc, cc, T, (96, 80))
+    assert ours.shape == (80, 96) and np.count_nonzero(ours) > 3000
+    assert np.array_equal(ours, ref)
+    repaired = np.where(depth > 0, depth, np.float32(2.5))
+    raw, rep = register_depth_pair(depth, repaired, dc, cc, T)
+    assert np.array_equal(raw, ours)
+    assert np.array_equal(rep, register_depth(repaired, dc, cc, T))
+    assert np.count_nonzero(rep) > np.count_nonzero(raw)
+    with pytest.raises(ValueError, match="differ in shape"):
+        register_depth_pair(depth, repaired[:10], dc, cc, T)
+
+
+def test_the_iterator_repairs_unregistered_depth_before_registering_it(make_session: Callable[..., Path]) -> None:
+    from toolkit.repair import repair_depth
+
+    path = make_session("ros1", frames=3)
+    with open_session(path) as s:
+        plain = list(FrameIterator(s))
+        it = FrameIterator(s, repair=True)
+        fixed = list(it)
+        later = list(FrameIterator(s, config_from_dict({"repair": {"at": "registered"}}), repair=True))
+    assert all(f.depth_repaired_m is None for f in plain + later)
+    for a, b in zip(plain, fixed, strict=True):
+        assert np.array_equal(a.depth_m, b.depth_m)  # the raw registered depth is unchanged
+        rep = b.depth_repaired_m
+        assert rep is not None and rep.shape == b.depth_m.shape
+        assert np.count_nonzero(rep) >= np.count_nonzero(b.depth_m)
+        valid = b.depth_m > 0
+        assert np.array_equal(rep[valid], b.depth_m[valid])
+    assert it.repair_s > 0
+    # The registered copy of the repaired sensor image, not a repair of the registered image.
+    assert not np.array_equal(fixed[1].depth_repaired_m, repair_depth(fixed[1].depth_m).depth)
 
 
 def test_bad_files_are_refused_with_the_cause(tmp_path: Path, make_session: Callable[..., Path]) -> None:

@@ -87,6 +87,12 @@ class RepairConfig:
     """Bilateral-style fill of invalid depth pixels (the paper's repair)."""
 
     enabled: bool = param(True, "repair depth before localisation")
+    at: str = param(
+        "sensor",
+        "sensor: repair the depth camera's own image before it is registered to the color camera (the paper; "
+        "depth that comes registered, and range_ref=guide, are repaired as they come); registered: after registration",
+        choices=("sensor", "registered"),
+    )
     backend: str = param(
         "numba", "implementation: numba (CPU, compiled) or torch (CPU or CUDA, batched)", choices=("numba", "torch")
     )

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from toolkit.records import CameraIntrinsics
 
-__all__ = ["needs_registration", "register_depth"]
+__all__ = ["needs_registration", "register_depth", "register_depth_pair"]
 
 
 def needs_registration(
@@ -44,11 +44,38 @@ def register_depth(
         color_cam: intrinsics of the target image.
         T_color_depth: ``(4, 4)`` depth optical frame -> color optical frame.
     """
+    return _register(depth_m, None, depth_cam, color_cam, T_color_depth)[0]
+
+
+def register_depth_pair(
+    depth_m: NDArray[np.float32],
+    repaired_m: NDArray[np.float32],
+    depth_cam: CameraIntrinsics,
+    color_cam: CameraIntrinsics,
+    T_color_depth: NDArray[np.float64],
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """:func:`register_depth` of the sensor's depth and of its repaired copy (same shape, its valid
+    pixels unchanged) in one pass: the depth repaired before registration, as the paper repairs it,
+    beside the raw depth that localisation's checks read."""
+    if repaired_m.shape != depth_m.shape:
+        raise ValueError(f"repaired depth {repaired_m.shape} and depth {depth_m.shape} differ in shape")
+    raw, rep = _register(depth_m, repaired_m, depth_cam, color_cam, T_color_depth)
+    assert rep is not None
+    return raw, rep
+
+
+def _register(
+    depth_m: NDArray[np.float32],
+    repaired_m: NDArray[np.float32] | None,
+    depth_cam: CameraIntrinsics,
+    color_cam: CameraIntrinsics,
+    T_color_depth: NDArray[np.float64],
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
     h_d, w_d = depth_m.shape
     if (depth_cam.width, depth_cam.height) != (w_d, h_d):
         depth_cam = depth_cam.scaled(w_d, h_d)
     if not needs_registration(depth_cam, color_cam, T_color_depth):
-        return depth_m.astype(np.float32, copy=True)
+        return depth_m.astype(np.float32, copy=True), None if repaired_m is None else repaired_m.astype(np.float32, copy=True)
     # Target grid: as dense as the depth camera at most, so that no upsampling gaps appear.
     density = min(1.0, depth_cam.fx / color_cam.fx, depth_cam.fy / color_cam.fy)
     if density > 0.8:
@@ -57,25 +84,23 @@ def register_depth(
     grid_h = max(1, round(color_cam.height * density))
     target = color_cam if density == 1.0 else color_cam.scaled(grid_w, grid_h)
 
-    v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u]
-    x = ((u - depth_cam.cx) / depth_cam.fx).astype(np.float32) * z
-    y = ((v - depth_cam.cy) / depth_cam.fy).astype(np.float32) * z
-    R = T_color_depth[:3, :3].astype(np.float32)
-    t = T_color_depth[:3, 3].astype(np.float32)
-    xc = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
-    yc = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
-    zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
-    front = zc > 1e-6
-    xc, yc, zc = xc[front], yc[front], zc[front]
-    uc = np.rint(xc / zc * target.fx + target.cx).astype(np.int64)
-    vc = np.rint(yc / zc * target.fy + target.cy).astype(np.int64)
-    inside = (uc >= 0) & (uc < grid_w) & (vc >= 0) & (vc < grid_h)
-    # z-buffer: the nearest point wins where several land on one pixel.
-    flat = np.full(grid_h * grid_w, np.inf, dtype=np.float32)
-    np.minimum.at(flat, vc[inside] * grid_w + uc[inside], zc[inside])
-    flat[np.isinf(flat)] = 0.0
-    out: NDArray[np.float32] = flat.reshape(grid_h, grid_w)
-    if (grid_w, grid_h) != (color_cam.width, color_cam.height):
-        out = np.asarray(cv2.resize(out, (color_cam.width, color_cam.height), interpolation=cv2.INTER_NEAREST), dtype=np.float32)
-    return out
+    from toolkit._register_kernel import project
+
+    R = np.ascontiguousarray(T_color_depth[:3, :3], dtype=np.float32)
+    t = np.ascontiguousarray(T_color_depth[:3, 3], dtype=np.float32)
+    grids = [np.full((grid_h, grid_w), np.inf, dtype=np.float32) for _ in range(1 if repaired_m is None else 2)]
+    f32 = np.float32
+    project(
+        np.ascontiguousarray(depth_m, dtype=np.float32),
+        np.zeros((0, 0), np.float32) if repaired_m is None else np.ascontiguousarray(repaired_m, dtype=np.float32),
+        float(depth_cam.fx), float(depth_cam.fy), float(depth_cam.cx), float(depth_cam.cy),
+        R, t, f32(target.fx), f32(target.fy), f32(target.cx), f32(target.cy),
+        grids[0], grids[-1] if repaired_m is not None else np.zeros((0, 0), np.float32),
+    )  # fmt: skip
+    out: list[NDArray[np.float32]] = []
+    for g in grids:
+        g[np.isinf(g)] = 0.0
+        if (grid_w, grid_h) != (color_cam.width, color_cam.height):
+            g = np.asarray(cv2.resize(g, (color_cam.width, color_cam.height), interpolation=cv2.INTER_NEAREST), dtype=np.float32)
+        out.append(g)
+    return out[0], out[1] if repaired_m is not None else None

@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import time
 from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -33,7 +34,8 @@ from toolkit.session import decode as dec
 from toolkit.session.intrinsics import load_camera_yaml
 from toolkit.session.pose import CameraPoses
 from toolkit.session.reader import RawMessage, Session
-from toolkit.session.register import needs_registration, register_depth
+from toolkit.repair import repair_depth
+from toolkit.session.register import needs_registration, register_depth, register_depth_pair
 from toolkit.session.roles import Roles, detect_roles
 from toolkit.session.tf import TFBuffer
 
@@ -86,18 +88,31 @@ class FrameIterator:
         require_pose: drop frames without ``T_map_cam`` (counted as ``no pose``) instead of yielding
             them with ``T_map_cam=None``.
         limit: stop after this many frames.
+        repair: repair depth that needs registering before it is registered, when the config's
+            ``repair`` section says so (``enabled``, ``at = sensor``, a range reference other than
+            ``guide``): the frame then carries :attr:`~toolkit.records.Frame.depth_repaired_m`
+            beside the raw ``depth_m``. The seconds it took are in :attr:`repair_s`.
 
     Raises:
         SyncError: (when iteration starts) the session has no color or depth topic, or no intrinsics.
     """
 
     def __init__(
-        self, session: Session, config: PipelineConfig | None = None, *, require_pose: bool = True, limit: int | None = None
+        self,
+        session: Session,
+        config: PipelineConfig | None = None,
+        *,
+        require_pose: bool = True,
+        limit: int | None = None,
+        repair: bool = False,
     ) -> None:
         self.session = session
         self.config = config or PipelineConfig()
         self.require_pose = require_pose
         self.limit = limit
+        rc = self.config.repair
+        self.repair_sensor = repair and rc.enabled and rc.at == "sensor" and rc.range_ref != "guide"
+        self.repair_s = 0.0
         self.stats = SyncStats()
         self.roles = detect_roles(session.topics, self.config.session)
         self.tf: TFBuffer | None = None
@@ -210,8 +225,16 @@ class FrameIterator:
                         )
                     depth_cam = cam
             assert depth_cam is not None
+            repaired = None
             if needs_registration(depth_cam.scaled(depth.shape[1], depth.shape[0]), cam, T_color_depth):
-                depth = register_depth(depth, depth_cam, cam, T_color_depth if T_color_depth is not None else np.eye(4))
+                T = T_color_depth if T_color_depth is not None else np.eye(4)
+                if self.repair_sensor:
+                    t0 = time.perf_counter()
+                    fixed = repair_depth(depth, self.config.repair).depth
+                    self.repair_s += time.perf_counter() - t0
+                    depth, repaired = register_depth_pair(depth, fixed, depth_cam, cam, T)
+                else:
+                    depth = register_depth(depth, depth_cam, cam, T)
             pose = self._pose(c_frame, c_stamp)
             if pose is None and self.require_pose:
                 self.stats.dropped["no pose (TF)"] += 1
@@ -225,6 +248,7 @@ class FrameIterator:
                 grid=grid,
                 index=self.stats.frames,
                 depth_stamp_ns=d_stamp,
+                depth_repaired_m=repaired,
             )
 
         def resolve(final: bool) -> Iterator[Frame]:

@@ -1,0 +1,68 @@
+"""The numba kernel of :func:`toolkit.session.register.register_depth` (imported lazily, like the repair kernel).
+
+One pass over the depth pixels: back-project, move into the color optical frame, project, keep the
+nearest depth per target pixel. The arithmetic is the same float32 arithmetic as the numpy
+reference (:func:`toolkit.session.register.register_depth_numpy`), in the same order; it runs
+without the GIL, so a reader thread registering depth does not stop the other stages.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+nb.config.THREADING_LAYER = "omp"
+
+__all__ = ["project"]
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _rint(x):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """``int(np.rint(x))`` for a finite float32 (round half to even), without a libm call."""
+    xf = np.float64(x)
+    r = np.floor(xf + 0.5)
+    if r - xf == 0.5 and np.fmod(r, 2.0) != 0.0:
+        r -= 1.0
+    if not abs(r) < 1e9:  # inf or huge: out of any image
+        return -1
+    return int(r)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_filled):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """Z-buffer ``depth`` (depth camera ``fx, fy, cx, cy``) into ``out`` (target camera ``tfx..tcy``)
+    through ``R, t`` (float32, depth -> color); ``out`` holds +inf where nothing lands.
+
+    When ``filled`` has the shape of ``depth`` (its repaired copy) it goes into ``out_filled`` in the
+    same pass, its valid pixels included; pass ``(0, 0)`` arrays to skip it."""
+    h, w = depth.shape
+    gh, gw = out.shape
+    both = filled.shape[0] == h and filled.shape[1] == w
+    xn = np.empty(w, np.float32)
+    for u in range(w):
+        xn[u] = np.float32((u - cx) / fx)
+    for v in range(h):
+        yn = np.float32((v - cy) / fy)
+        for u in range(w):
+            raw = depth[v, u]
+            z = filled[v, u] if both else raw
+            if not z > 0:
+                continue
+            x = xn[u] * z
+            y = yn * z
+            xc = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+            yc = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+            zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+            if not zc > np.float32(1e-6):
+                continue
+            iu = _rint(xc / zc * tfx + tcx)
+            iv = _rint(yc / zc * tfy + tcy)
+            if iu < 0 or iu >= gw or iv < 0 or iv >= gh:
+                continue
+            if both:
+                if zc < out_filled[iv, iu]:
+                    out_filled[iv, iu] = zc
+                if not raw > 0:
+                    continue
+            if zc < out[iv, iu]:
+                out[iv, iu] = zc
