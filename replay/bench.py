@@ -22,6 +22,7 @@ from toolkit.bench import Goal, envelope
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
+from toolkit.pipelined import thread_budget
 from toolkit.provenance import path_checksum
 from toolkit.sim.session import truth_path
 
@@ -63,7 +64,7 @@ def bench_replay(
     src = Path(session)
     tf = truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
-    det, name = make_detector(detector_kind, cfg.detector, weights, truth, tf)
+    det, name = make_detector(detector_kind, cfg.detector, weights, truth, tf, thread_budget(cfg.compute).detector)
     classes = tuple(det.classes)
     if detector_kind != "truth":
         det([np.zeros((480, 640, 3), np.uint8)])  # type: ignore[operator]  # warm-up, untimed

@@ -14,6 +14,7 @@ from replay.run import replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
+from toolkit.pipelined import thread_budget
 from toolkit.sim.session import truth_path
 
 __all__ = ["ReplayRequest", "run_replay"]
@@ -44,7 +45,7 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
     src = Path(session)
     tf = Path(req.truth_file) if req.truth_file else truth_path(src)
     truth = json.loads(tf.read_text()) if tf.exists() else None
-    det, _ = make_detector(req.detector_kind, cfg.detector, req.weights, truth, tf)
+    det, _ = make_detector(req.detector_kind, cfg.detector, req.weights, truth, tf, thread_budget(cfg.compute).detector)
     classes = tuple(det.classes)
     if truth is not None and list(truth["classes"]) != list(classes):
         raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")

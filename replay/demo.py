@@ -77,9 +77,10 @@ def run_demo(
     from replay.run import replay
     from toolkit.detector import BUNDLED_WEIGHTS
     from toolkit.pipeline import make_detector
+    from toolkit.pipelined import thread_budget
 
     truth = json.loads(truth_path(session_path).read_text())
-    det, _ = make_detector("auto", cfg.detector, BUNDLED_WEIGHTS, truth)
+    det, _ = make_detector("auto", cfg.detector, BUNDLED_WEIGHTS, truth, threads=thread_budget(cfg.compute).detector)
     classes = tuple(det.classes)
     kind = (
         "bundled Light_L model" if BUNDLED_WEIGHTS.exists() else "ground-truth oracle (no bundled weights in this checkout yet)"

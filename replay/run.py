@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,9 @@ from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text
 from toolkit.pipeline import FrameDetector, ReplayPipeline
+from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, thread_budget
 from toolkit.provenance import git_commit, path_checksum, peak_rss_mb
+from toolkit.records import Frame
 from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
 from toolkit.session.sync import FrameIterator
@@ -125,36 +127,46 @@ def replay(
             "key": np.array(key),
             "used": np.int64(used - pipe.pending),
             "span": np.array(span, np.int64),
-            "read_s": np.float64(read_s),
+            "read_s": np.float64(read_s + reading.seconds),
             "jsonl_offset": np.int64(partial.stat().st_size),
         }
         with atomic_output(state_path) as tmp, tmp.open("wb") as f:
             np.savez(f, **arrays)
 
+    budget = thread_budget(cfg.compute)
+    apply_thread_budget(budget, torch_detector=getattr(detector, "runtime", None) == "torch")
+    reading = _Reading()  # counted where the session is read (a thread when pipelined)
+
+    def usable(source: FrameIterator) -> Iterator[Frame]:
+        frames_in = iter(source)
+        while True:
+            t = time.perf_counter()
+            frame = next(frames_in, None)
+            if frame is None:
+                return
+            reading.frames += 1
+            if frame.index < start_index:
+                continue
+            reading.seconds += time.perf_counter() - t
+            if frame.T_map_cam is not None and frame.grid is not None:
+                yield frame
+
     with open_session(session) as s, partial.open("a") as jl:
         it = FrameIterator(s, cfg, require_pose=True, limit=limit, repair=True)
         total = limit or 0
-        t_read = time.perf_counter()
-        for frame in it:
-            frames += 1
-            if frame.index < start_index:
-                t_read = time.perf_counter()
-                continue
-            read_s += time.perf_counter() - t_read
-            if frame.T_map_cam is None or frame.grid is None:
-                t_read = time.perf_counter()
-                continue
+        for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
             used += 1
             span = [span[0] or frame.stamp_ns, frame.stamp_ns]
-            for res in pipe.step(frame):
+            for res in results:
                 jl.write(json.dumps(frame_record(res, classes)) + "\n")
                 if checkpoint_every and pipe.emitted % checkpoint_every == 0:
                     checkpoint(jl)
             if progress is not None:
-                progress(frames, total)
-            t_read = time.perf_counter()
+                progress(reading.frames, total)
         for res in pipe.drain():
             jl.write(json.dumps(frame_record(res, classes)) + "\n")
+        frames = reading.frames
+        read_s += reading.seconds
         stats = it.stats
     if used == 0:
         raise SyncError(
@@ -198,6 +210,7 @@ def replay(
         "mgp_stats": pipe.mgp_stats(),
         "objects": len(smap.objects),
         "instances": pipe.builder.instances,
+        "threads": _threads_record(budget, detector),
         "device": {
             "detector": str(getattr(detector, "device", "?")),
             "runtime": getattr(detector, "runtime", None),
@@ -211,6 +224,27 @@ def replay(
     state_path.unlink(missing_ok=True)
     files += ["run.json", "detections.jsonl"]
     return ReplayResult(out, smap, frames, used, seconds, run["timings_ms_per_frame"], evaluation, files)
+
+
+@dataclass
+class _Reading:
+    """Frames read and seconds spent reading the usable ones."""
+
+    frames: int = 0
+    seconds: float = 0.0
+
+
+def _threads_record(budget: ThreadBudget, detector: Any) -> dict[str, Any]:
+    """The thread budget the run asked for and what each library had while it ran."""
+    import cv2
+    import numba
+    import torch
+
+    rec: dict[str, Any] = {"budget": budget.as_dict(), "torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()}
+    rec["numba"] = numba.get_num_threads()
+    if getattr(detector, "runtime", None) == "onnxruntime":
+        rec["onnxruntime"] = getattr(detector, "threads", 0) or "default"
+    return rec
 
 
 def _detector_record(detector: Any) -> dict[str, Any]:

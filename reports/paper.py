@@ -36,6 +36,7 @@ from reports.build import ReportResult, build_report
 from toolkit.errors import UsageError
 from toolkit.files import atomic_write_text
 from toolkit.pipeline import detector_kind, make_detector
+from toolkit.pipelined import thread_budget
 from toolkit.realdata import realdata_root
 
 __all__ = ["FULL", "QUICK", "PaperPlan", "PaperResult", "SessionPlan", "run_paper"]
@@ -308,7 +309,7 @@ def run_paper(
                     det, _ = make_detector("truth", cfg.detector, None, truth)
                 else:
                     if model is None:
-                        model, _ = make_detector("model", cfg.detector, wpath)
+                        model, _ = make_detector("model", cfg.detector, wpath, threads=thread_budget(cfg.compute).detector)
                     det = model
                 classes = tuple(det.classes)
                 resume = (rdir / "state.npz").exists()

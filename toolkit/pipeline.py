@@ -26,7 +26,8 @@ so a frame reaches the map that many steps later: ``step`` returns the frames th
 (none, one, or after :meth:`ReplayPipeline.drain` the rest).
 
 Any object with ``classes`` and ``detect(frame) -> Detections`` is a detector
-(:class:`FrameDetector`): the Light_L model (:class:`toolkit.detector.Detector`) and the simulator's
+(:class:`FrameDetector`; one that also has ``detect_many(frames)`` is given several frames at a time
+when :meth:`ReplayPipeline.prepare` gets several): the Light_L model (:class:`toolkit.detector.Detector`) and the simulator's
 ground-truth oracle (:class:`toolkit.sim.oracle.TruthDetector`) both are.
 """
 
@@ -52,7 +53,7 @@ from toolkit.records import Detections, Frame
 from toolkit.repair import repair_depth
 from toolkit.semantic_map import SemanticMap
 
-__all__ = ["STAGES", "FrameDetector", "FrameResult", "ReplayPipeline", "detector_kind", "make_detector"]
+__all__ = ["STAGES", "FrameDetector", "FrameResult", "Prepared", "ReplayPipeline", "detector_kind", "make_detector"]
 
 STAGES = ("repair", "detect", "mgp", "localise", "fusion")
 """The timed stages of :attr:`ReplayPipeline.timings` (seconds, summed over frames)."""
@@ -87,13 +88,15 @@ def make_detector(
     weights: str | Path | None = None,
     truth: Mapping[str, Any] | None = None,
     truth_file: str | os.PathLike[str] | None = None,
+    threads: int = 0,
 ) -> tuple[FrameDetector, str]:
     """The detector a command asked for, and a name for it in reports.
 
     ``kind`` is ``model`` (the Light_L checkpoint ``weights``, else ``cfg.weights``, else the bundled
     model), ``truth`` (the simulated session's ground-truth oracle; needs ``truth``, which
     ``truth_file`` names in the error when it is missing) or ``auto`` (the model when its weights
-    exist, else the oracle)."""
+    exist, else the oracle). ``threads``: ONNX Runtime's intra-op threads (0 = its default; torch's
+    pool is process-wide, see :func:`toolkit.pipelined.apply_thread_budget`)."""
     from toolkit.detector import BUNDLED_WEIGHTS
 
     kind = detector_kind(kind, Path(weights or cfg.weights or BUNDLED_WEIGHTS), have_truth=truth is not None)
@@ -106,7 +109,7 @@ def make_detector(
         return TruthDetector(dict(truth)), "ground-truth oracle"
     from toolkit.detector import Detector
 
-    model = Detector.from_config(cfg, weights)
+    model = Detector.from_config(cfg, weights, threads)
     return model, f"Light_L ({cfg.runtime} on {model.device})"
 
 
@@ -127,6 +130,18 @@ class FrameResult:
     fresh: Detections
     boxes: Detections
     observations: FrameObservations
+
+
+@dataclass
+class Prepared:
+    """One frame after :meth:`ReplayPipeline.prepare`: its repaired depth, the detector's boxes (empty
+    on frames it skips), MGP's tracking image, and the seconds each of that took."""
+
+    frame: Frame
+    depth: NDArray[np.float32]
+    fresh: Detections
+    small: np.ndarray | None
+    seconds: dict[str, float]
 
 
 @dataclass
@@ -178,32 +193,71 @@ class ReplayPipeline:
     def step(self, frame: Frame) -> list[FrameResult]:
         """Take one frame (with a pose and a grid); return the frames that reached the map.
 
+        The same as ``advance(prepare([frame])[0])``: :meth:`prepare` is the per-frame work that
+        depends on nothing before it (repair, detection, MGP's tracking image), :meth:`advance` the
+        rest in stream order; the pipelined replay (:mod:`toolkit.pipelined`) runs them in different
+        threads.
+
         Raises:
             UsageError: the frame has no pose or no grid.
         """
-        if frame.T_map_cam is None or frame.grid is None:
-            raise UsageError(f"frame {frame.index} (stamp {frame.stamp_ns}): the pipeline needs a pose and an occupancy grid")
+        return self.advance(self.prepare([frame])[0])
+
+    def needs_detection(self, frame: Frame) -> bool:
+        """Whether the detector runs on this frame (every ``detector.detect_every``-th)."""
+        return frame.index % self.cfg.detector.detect_every == 0
+
+    def prepare(self, frames: Sequence[Frame]) -> list[Prepared]:
+        """Repair, detect (one detector call for all of ``frames`` that need it, when the detector
+        takes several) and make MGP's tracking image; touches no pipeline state, so any thread may
+        call it, in any grouping, ahead of :meth:`advance`.
+
+        Raises:
+            UsageError: a frame has no pose or no grid.
+        """
         cfg = self.cfg
-        t = time.perf_counter()
-        if frame.depth_repaired_m is not None:
-            depth = frame.depth_repaired_m
-        else:
-            depth = repair_depth(frame.depth_m, cfg.repair).depth if cfg.repair.enabled else frame.depth_m
-        t1 = time.perf_counter()
-        fresh = self.detector.detect(frame) if frame.index % cfg.detector.detect_every == 0 else Detections.empty(self.classes)
-        t2 = time.perf_counter()
+        out = []
+        for frame in frames:
+            if frame.T_map_cam is None or frame.grid is None:
+                raise UsageError(f"frame {frame.index} (stamp {frame.stamp_ns}): the pipeline needs a pose and an occupancy grid")
+            t = time.perf_counter()
+            if frame.depth_repaired_m is not None:
+                depth = frame.depth_repaired_m
+            else:
+                depth = repair_depth(frame.depth_m, cfg.repair).depth if cfg.repair.enabled else frame.depth_m
+            out.append(Prepared(frame, depth, Detections.empty(self.classes), None, {"repair": time.perf_counter() - t}))
+        todo = [p for p in out if self.needs_detection(p.frame)]
+        if todo:
+            t = time.perf_counter()
+            many = getattr(self.detector, "detect_many", None)
+            if many is not None and len(todo) > 1:
+                found = list(many([p.frame for p in todo]))
+            else:
+                found = [self.detector.detect(p.frame) for p in todo]
+            share = (time.perf_counter() - t) / len(todo)
+            for p, d in zip(todo, found, strict=True):
+                p.fresh = d
+                p.seconds["detect"] = share
         tracker = self.forward or self.backward
-        small = tracker.tracking_image(frame.color) if tracker is not None else None
+        if tracker is not None:
+            for p in out:
+                t = time.perf_counter()
+                p.small = tracker.tracking_image(p.frame.color)
+                p.seconds["mgp"] = time.perf_counter() - t
+        return out
+
+    def advance(self, prep: Prepared) -> list[FrameResult]:
+        """Take one :meth:`prepare`-d frame, the next in stream order; return the frames that reached the map."""
+        t = time.perf_counter()
         fwd_state = None
-        forward = fresh
+        forward = prep.fresh
         if self.forward is not None:
-            forward = self.forward.step(frame.color, fresh, small)
+            forward = self.forward.step(prep.frame.color, prep.fresh, prep.small)
             fwd_state = self.forward.state()
-        t3 = time.perf_counter()
-        self._times["repair"] += t1 - t
-        self._times["detect"] += t2 - t1
-        self._times["mgp"] += t3 - t2
-        self._pending.append(_Pending(frame, depth, fresh, forward, small, fwd_state))
+        self._times["mgp"] += time.perf_counter() - t
+        for k, v in prep.seconds.items():
+            self._times[k] += v
+        self._pending.append(_Pending(prep.frame, prep.depth, prep.fresh, forward, prep.small, fwd_state))
         out = []
         while len(self._pending) > self.lookahead:
             out.append(self._emit())
@@ -232,7 +286,7 @@ class ReplayPipeline:
                 back = merge(later[j - 1].fresh, bwd.move(smalls[j], smalls[j - 1], back, size), iou, wins)
             boxes = merge(boxes, bwd.move(smalls[0], e.small, back, size), iou, wins)
             self._times["mgp"] += time.perf_counter() - t
-        ran = e.frame.index % self.cfg.detector.detect_every == 0
+        ran = self.needs_detection(e.frame)
         obs = self.builder.observe(e.frame, boxes, e.depth, detector_ran=ran, complete=ran or tracker is not None)
         self._pending.popleft()
         self._last_fwd = e.fwd_state

@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from replay.run import TruthDetector, evaluate_map, replay
-from toolkit.config import PipelineConfig
+from toolkit.config import PipelineConfig, config_from_dict
+from toolkit.errors import SyncError
 from toolkit.semantic_map import MapObject, SemanticMap
 from toolkit.sim.session import KinectRig, SimSpec, simulate_session, truth_path
 
@@ -341,3 +344,74 @@ def test_the_detector_kind_rule_is_one_for_every_command(tmp_path: Path) -> None
     assert _resolve_detector(str(present), "auto")[:2] == ("model", present)
     with pytest.raises(UsageError, match=r"none\.pt: no such weights file"):
         _resolve_detector(str(absent), "auto")
+
+
+def test_repairing_the_sensor_depth_before_registration_gives_a_map_no_worse(sim: Path, tmp_path: Path) -> None:
+    """The paper repairs the depth camera's own image; registering first (the old order) repaired the
+    enlarged image instead. Same session, same oracle: the map is as right either way."""
+    truth = json.loads(truth_path(sim).read_text())
+    scores = {}
+    for at in ("sensor", "registered"):
+        cfg = config_from_dict({"repair": {"at": at}})
+        res = replay(sim, tmp_path / at, cfg, TruthDetector(truth), truth=truth)
+        run = json.loads((tmp_path / at / "run.json").read_text())
+        assert run["config"]["repair"]["at"] == at
+        assert res.evaluation is not None
+        scores[at] = res.evaluation
+    s, r = scores["sensor"], scores["registered"]
+    assert s["overall"]["matched"] > 0
+    assert s["mean_f1"] >= r["mean_f1"]
+    assert s["strict"]["mean_f1"] >= r["strict"]["mean_f1"]
+    assert s["mean_position_error_m"] <= r["mean_position_error_m"] + 0.03
+
+
+class _BatchingOracle(TruthDetector):
+    """The oracle with the model's batch entry point (records how many frames each call got); its
+    first frame takes a second, long enough for the reading thread to fill its queue."""
+
+    def __init__(self, truth: dict) -> None:
+        super().__init__(truth)
+        self.calls: list[int] = []
+        self.first = True
+
+    def detect(self, frame: Any) -> Any:
+        if self.first:
+            self.first = False
+            time.sleep(1.0)
+        return super().detect(frame)
+
+    def detect_many(self, frames: list) -> list:
+        self.calls.append(len(frames))
+        return [self.detect(f) for f in frames]
+
+
+@pytest.mark.parametrize(("workers", "batch", "every"), [(1, 1, 2), (2, 1, 2), (2, 3, 1)])
+def test_the_pipelined_replay_builds_the_sequential_loops_map(
+    sim: Path, tmp_path: Path, workers: int, batch: int, every: int
+) -> None:
+    truth = json.loads(truth_path(sim).read_text())
+    base = {"mgp": {"direction": "both"}, "detector": {"detect_every": every}}
+    seq_cfg = config_from_dict({**base, "compute": {"workers": 0}})
+    par_cfg = config_from_dict({**base, "compute": {"workers": workers, "detect_batch": batch, "queue_frames": 3}})
+    seq = replay(sim, tmp_path / "seq", seq_cfg, TruthDetector(truth), limit=120)
+    det = _BatchingOracle(truth)
+    par = replay(sim, tmp_path / "par", par_cfg, det, limit=120)
+    assert len(seq.semantic_map.objects) > 0 and par.semantic_map == seq.semantic_map
+    assert (tmp_path / "par" / "detections.jsonl").read_bytes() == (tmp_path / "seq" / "detections.jsonl").read_bytes()
+    assert (tmp_path / "par" / "layers.npz").read_bytes() == (tmp_path / "seq" / "layers.npz").read_bytes()
+    run = json.loads((tmp_path / "par" / "run.json").read_text())
+    assert run["threads"]["budget"]["workers"] == workers and run["frames_used"] == seq.used
+    assert run["config_hash"] == json.loads((tmp_path / "seq" / "run.json").read_text())["config_hash"]
+    if workers == 2 and batch > 1:
+        assert det.calls and max(det.calls) == 3  # the frames that waited while the first was detected
+    else:
+        assert not det.calls
+
+
+def test_an_error_while_reading_in_the_reading_thread_reaches_the_caller(sim: Path, tmp_path: Path) -> None:
+    """The pipelined replay fails as the sequential one does: the reader's error, in the caller's thread."""
+    truth = json.loads(truth_path(sim).read_text())
+    for workers in (0, 2):
+        cfg = config_from_dict({"compute": {"workers": workers}, "session": {"color_topic": "/no/such/topic"}})
+        with pytest.raises(SyncError, match="/no/such/topic|no color"):
+            replay(sim, tmp_path / f"w{workers}", cfg, TruthDetector(truth), limit=10)

@@ -14,6 +14,7 @@ Example:
 from toolkit.config.load import config_from_dict, config_hash, config_to_dict, dump_config_yaml, load_config, write_config_file
 from toolkit.config.sections import (
     CameraConfig,
+    ComputeConfig,
     DetectorConfig,
     FusionConfig,
     GeometricLikelihoods,
@@ -30,6 +31,7 @@ from toolkit.config.sections import (
 
 __all__ = [
     "CameraConfig",
+    "ComputeConfig",
     "DetectorConfig",
     "FusionConfig",
     "GeometricLikelihoods",

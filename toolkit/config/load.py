@@ -151,8 +151,11 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def config_hash(cfg: PipelineConfig) -> str:
-    """Stable short hash of the effective config (sha256 of its canonical JSON, 16 hex digits)."""
-    blob = json.dumps(config_to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
+    """Stable short hash of the effective config (sha256 of its canonical JSON, 16 hex digits), without
+    its ``compute`` section: how the machine is used does not change the result."""
+    d = config_to_dict(cfg)
+    d.pop("compute", None)
+    blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 

@@ -307,6 +307,29 @@ class PostprocessConfig:
 
 
 @dataclass(frozen=True)
+class ComputeConfig:
+    """How a replay uses the machine: which stages overlap, and how many threads each library may use.
+
+    None of it changes the map (with ``detect_batch`` > 1 and the torch runtime a score can differ in
+    its last bit), so it is left out of the config hash: a run may be resumed with other values."""
+
+    workers: int = param(
+        2,
+        "threads beside the main one: 0 = every stage one after another; 1 = reading (decoding, repair, "
+        "registration) overlaps the rest; 2 = reading, detection and mapping (MGP, map) each in a thread of its own",
+        min=0,
+        max=2,
+    )
+    queue_frames: int = param(4, "frames each queue between two threads holds", min=1, max=64)
+    detect_batch: int = param(1, "frames detected in one network call when that many are waiting (workers = 2)", min=1, max=64)
+    detector_threads: int = param(
+        0, "threads of the detector's runtime (torch or ONNX Runtime intra-op); 0 = auto", min=0, max=1024
+    )
+    repair_threads: int = param(0, "numba threads of the depth repair; 0 = auto", min=0, max=1024)
+    opencv_threads: int = param(0, "OpenCV's threads (MGP's optical flow, resizing); 0 = auto", min=0, max=1024)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Everything a replay run needs, one section per stage."""
 
@@ -319,3 +342,6 @@ class PipelineConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig, metadata={"help": "Bayes fusion"})
     mapping: MappingConfig = field(default_factory=MappingConfig, metadata={"help": "object extent and instances"})
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig, metadata={"help": "map post-processing"})
+    compute: ComputeConfig = field(
+        default_factory=ComputeConfig, metadata={"help": "threads and pipelining (not in the config hash)"}
+    )

@@ -154,6 +154,7 @@ class Detector:
         runtime: str = "torch",
         nms_iou: float = 0.45,
         max_detections: int = 200,
+        threads: int = 0,
     ) -> None:
         dev = resolve_device(device, "detector device")
         path = Path(weights) if weights else BUNDLED_WEIGHTS
@@ -169,6 +170,7 @@ class Detector:
         self.nms_iou, self.max_detections = nms_iou, max_detections
         self.anchors = default_boxes(model, self.size).numpy()
         self.runtime = runtime
+        self.threads = 0
         self.device = torch.device(dev)
         if runtime == "torch":
             core = fuse_batchnorm(SSDCore(model).eval())
@@ -183,14 +185,17 @@ class Detector:
             opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
             # ORT threads spin-wait after a run and then starve the torch ops of the post-processing.
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            opts.intra_op_num_threads = threads
+            self.threads = threads
             self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
         else:
             raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
 
     @classmethod
-    def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None) -> Detector:
-        """The detector a pipeline config describes; ``weights`` overrides ``cfg.weights``."""
-        return cls(weights or cfg.weights, cfg.device, cfg.score_threshold, cfg.runtime, cfg.nms_iou, cfg.max_detections)
+    def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None, threads: int = 0) -> Detector:
+        """The detector a pipeline config describes; ``weights`` overrides ``cfg.weights``; ``threads``:
+        ONNX Runtime's intra-op threads (0 = its default)."""
+        return cls(weights or cfg.weights, cfg.device, cfg.score_threshold, cfg.runtime, cfg.nms_iou, cfg.max_detections, threads)
 
     @torch.inference_mode()
     def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
@@ -210,6 +215,10 @@ class Detector:
     def detect(self, frame: Frame) -> Detections:
         """The boxes of one frame's color image (the :class:`toolkit.pipeline.FrameDetector` protocol)."""
         return self([frame.color])[0]
+
+    def detect_many(self, frames: list[Frame]) -> list[Detections]:
+        """The boxes of several frames in one network call (a batch; images of any sizes)."""
+        return self([f.color for f in frames])
 
     def __call__(self, images: list[np.ndarray]) -> list[Detections]:
         """Detections at or above the score threshold (labels index :attr:`classes`)."""

@@ -101,6 +101,8 @@ def _register(
     for g in grids:
         g[np.isinf(g)] = 0.0
         if (grid_w, grid_h) != (color_cam.width, color_cam.height):
-            g = np.asarray(cv2.resize(g, (color_cam.width, color_cam.height), interpolation=cv2.INTER_NEAREST), dtype=np.float32)
-        out.append(g)
+            size = (color_cam.width, color_cam.height)
+            out.append(np.asarray(cv2.resize(g, size, interpolation=cv2.INTER_NEAREST), dtype=np.float32))
+        else:
+            out.append(g)
     return out[0], out[1] if repaired_m is not None else None

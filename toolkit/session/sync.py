@@ -30,11 +30,11 @@ from toolkit.config import PipelineConfig
 from toolkit.errors import DecodeError, SyncError, TFError
 from toolkit.plain import plain_fields
 from toolkit.records import CameraIntrinsics, Frame, OccupancyGrid
+from toolkit.repair import repair_depth
 from toolkit.session import decode as dec
 from toolkit.session.intrinsics import load_camera_yaml
 from toolkit.session.pose import CameraPoses
 from toolkit.session.reader import RawMessage, Session
-from toolkit.repair import repair_depth
 from toolkit.session.register import needs_registration, register_depth, register_depth_pair
 from toolkit.session.roles import Roles, detect_roles
 from toolkit.session.tf import TFBuffer
