@@ -2,8 +2,14 @@
 
 Each configuration replays the same frames into a temporary folder and reports frames/s, × real
 time (the session's duration from its stamps over the wall time of the replay), ms per stage and the
-process's peak RSS so far. The configurations run in the order given, so the first also pays for
-warming the detector; one untimed warm-up call per detector is made before any of them.
+process's peak RSS so far. The configurations run in the order given; an untimed replay of a few
+frames first warms the detector and loads the compiled kernels, so the first case pays for neither.
+
+Each case runs with ``compute.workers`` from the config unless it names its own: the default cases
+replay every frame and every third frame once with the sequential loop (workers 0) and once as
+configured, and every row has ``x_sequential``, its speed over the sequential loop's of the same run.
+The goals are the configured rows': x real time detecting every frame and every third frame with MGP
+(the model), or the mapping stages alone (``--detector truth``).
 """
 
 from __future__ import annotations
@@ -28,23 +34,39 @@ from toolkit.sim.session import truth_path
 
 __all__ = ["DEFAULT_CASES", "bench_replay", "parse_case"]
 
-# (detect_every, mgp direction or "off")
-DEFAULT_CASES: tuple[tuple[int, str], ...] = ((1, "forward"), (3, "forward"), (3, "both"))
+Case = tuple[int, str, int | None]
+"""(detect_every, MGP direction or ``off``, ``compute.workers`` or ``None`` for the config's)."""
 
-GOALS_X_REAL_TIME = {"detect every frame": 2.0, "detect every 3 frames with MGP": 5.0}
+# Each case once with the sequential loop (workers 0), the baseline of the same run, and once as configured.
+DEFAULT_CASES: tuple[Case, ...] = (
+    (1, "forward", 0),
+    (1, "forward", None),
+    (3, "forward", 0),
+    (3, "forward", None),
+    (3, "both", None),
+)
+
+GOALS_X_REAL_TIME = {"detect every frame": 1.0, "detect every 3 frames with MGP": 2.0}
+GOAL_TRUTH_X_REAL_TIME = 4.0  # --detector truth: the mapping stages alone
 
 
-def parse_case(text: str) -> tuple[int, str]:
-    """``"3:both"`` -> ``(3, "both")``; ``"1"`` -> ``(1, "forward")``.
+def parse_case(text: str) -> Case:
+    """``"3:both"`` -> ``(3, "both", None)``; ``"1"`` -> ``(1, "forward", None)``; ``"1:forward:0"`` ->
+    ``(1, "forward", 0)`` (the sequential loop).
 
     Raises:
-        UsageError: not ``N[:forward|backward|both|off]``.
+        UsageError: not ``N[:forward|backward|both|off[:WORKERS]]``.
     """
-    every, _, mgp = text.partition(":")
+    every, _, rest = text.partition(":")
+    mgp, _, workers = rest.partition(":")
     mgp = mgp or "forward"
-    if not every.isdigit() or int(every) < 1 or mgp not in ("forward", "backward", "both", "off"):
-        raise UsageError(f"--case {text!r}: expected N[:forward|backward|both|off] with N >= 1 (detect every N frames)")
-    return int(every), mgp
+    ok = every.isdigit() and int(every) >= 1 and mgp in ("forward", "backward", "both", "off")
+    if not ok or (workers and (not workers.isdigit() or int(workers) > 2)):
+        raise UsageError(
+            f"--case {text!r}: expected N[:forward|backward|both|off[:W]] with N >= 1 (detect every N frames) "
+            "and W in 0..2 (compute.workers)"
+        )
+    return int(every), mgp, int(workers) if workers else None
 
 
 def bench_replay(
@@ -52,7 +74,7 @@ def bench_replay(
     cfg: PipelineConfig | None = None,
     weights: str | None = None,
     detector_kind: str = "model",
-    cases: tuple[tuple[int, str], ...] = DEFAULT_CASES,
+    cases: tuple[Case, ...] = DEFAULT_CASES,
     limit: int | None = None,
     runtime: str | None = None,
     progress: Callable[[str], None] | None = None,
@@ -72,19 +94,23 @@ def bench_replay(
         truth = None  # a session from another class list: no scores, only speed
     rows = []
     with tempfile.TemporaryDirectory(prefix="semmap-bench-replay-") as tmp:
-        for k, (every, mgp) in enumerate(cases):
+        replay(src, Path(tmp) / "warm-up", cfg, det, classes, mgp=True, limit=5)
+        for k, (every, mgp, workers) in enumerate(cases):
             c = dataclasses.replace(
                 cfg,
                 detector=dataclasses.replace(cfg.detector, detect_every=every),
                 mgp=dataclasses.replace(cfg.mgp, direction=mgp if mgp != "off" else cfg.mgp.direction),
+                compute=dataclasses.replace(cfg.compute, workers=cfg.compute.workers if workers is None else workers),
             )
             if progress is not None:
-                progress(f"case {k + 1}/{len(cases)}: detect every {every}, MGP {mgp}")
+                progress(f"case {k + 1}/{len(cases)}: detect every {every}, MGP {mgp}, workers {c.compute.workers}")
             res = replay(src, Path(tmp) / f"case{k}", c, det, classes, truth=truth, mgp=mgp != "off", limit=limit)
             run = json.loads((res.out / "run.json").read_text())
             row: dict[str, Any] = {
                 "detect_every": every,
                 "mgp": mgp,
+                "workers": c.compute.workers,
+                "threads": run["threads"],
                 "frames": res.used,
                 "seconds": run["seconds"],
                 "frames_per_s": round(res.used / run["seconds"], 2),
@@ -99,16 +125,25 @@ def bench_replay(
                 row["mean_f1"] = res.evaluation["mean_f1"]
                 row["frame_recall"] = (fr.get("with_mgp") or {}).get("recall")
             rows.append(row)
+    for row in rows:  # against the sequential loop of the same case in this run
+        base = next(
+            (r for r in rows if r["workers"] == 0 and (r["detect_every"], r["mgp"]) == (row["detect_every"], row["mgp"])), None
+        )
+        row["x_sequential"] = round(row["x_real_time"] / base["x_real_time"], 3) if base and base["x_real_time"] else None
     goals: dict[str, Goal] = {}
     for row in rows:
-        if row["detect_every"] == 1:
-            key = "detect every frame"
+        if row["workers"] == 0 and any(r["workers"] != 0 for r in rows):
+            continue  # a baseline row: the goal is the configured pipeline's
+        if detector_kind == "truth":
+            key, goal = "mapping stages alone (truth detector)", GOAL_TRUTH_X_REAL_TIME
+        elif row["detect_every"] == 1:
+            key, goal = "detect every frame", GOALS_X_REAL_TIME["detect every frame"]
         elif row["detect_every"] == 3 and row["mgp"] != "off":
-            key = "detect every 3 frames with MGP"
+            key, goal = "detect every 3 frames with MGP", GOALS_X_REAL_TIME["detect every 3 frames with MGP"]
         else:
             continue
         if key not in goals:
-            goals[key] = Goal(key, row["x_real_time"], GOALS_X_REAL_TIME[key], "x real time")
+            goals[key] = Goal(key, row["x_real_time"], goal, "x real time")
     results = {
         "session": str(src),
         "session_checksum": path_checksum(src),

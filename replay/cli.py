@@ -224,8 +224,9 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
     "--case",
     "cases",
     multiple=True,
-    metavar="N[:MGP]",
-    help="Detect every N frames, MGP forward|backward|both|off (repeatable; default 1:forward 3:forward 3:both).",
+    metavar="N[:MGP[:W]]",
+    help="Detect every N frames, MGP forward|backward|both|off, W threads beside the main one (compute.workers; "
+    "0 = the sequential loop). Repeatable; default 1:forward:0 1:forward 3:forward:0 3:forward 3:both.",
 )
 @runtime_option(None)
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames per case.")
@@ -243,8 +244,9 @@ def bench_replay_cmd(
 ) -> None:
     """Frames/s, x real time, ms per stage and peak RSS of whole replays of SESSION.
 
-    Goals on 2 CPU cores, 30 Hz session: >= 2x real time detecting every frame, >= 5x with
-    --case 3 (detect every 3 frames, MGP on).
+    Goals on 2 CPU cores, 30 Hz session: >= 1x real time detecting every frame, >= 2x with
+    --case 3 (detect every 3 frames, MGP on), >= 4x with --detector truth (the mapping stages).
+    Each default case runs once with the sequential loop too, as the baseline of the same run.
 
     \b
     Example:

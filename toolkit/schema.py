@@ -75,6 +75,7 @@ DOCUMENTS: dict[str, tuple[str, ...]] = {
         "/device/detector",
         "/device/runtime",
         "/device/repair",
+        "/threads?",
         "/timings_ms_per_frame/read",
         "/timings_ms_per_frame/repair",
         "/timings_ms_per_frame/detect",
@@ -181,6 +182,8 @@ DOCUMENTS: dict[str, tuple[str, ...]] = {
         "/cases/*/peak_rss_mb",
         "/cases/*/objects",
         "/cases/*/frame_recall?",
+        "/cases/*/workers?",
+        "/cases/*/x_sequential?",
     ),
     "bench/read": (
         *_ENVELOPE,

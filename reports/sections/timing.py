@@ -38,12 +38,14 @@ def timing_section(ctx: BuildContext) -> Section | None:
     for b in others["replay"]:
         t = ctx.table(
             f"semmap bench replay: {Path(str(b.data.get('session', '?'))).name}, detector {b.data.get('detector', '?')}",
-            ["case", "frames", "frames/s", "× real time", "detect ms", "mgp ms", "peak RSS MB", "objects", "frame recall"],
+            ["case", "frames", "frames/s", "× real time", "× sequential", "detect ms", "mgp ms", "peak RSS MB", "objects", "frame recall"],
         )
         for k, c in enumerate(b.get("/cases")):
             base = pointer("cases", k)
-            t.add(f"detect every {c.get('detect_every')}, MGP {c.get('mgp')}",
+            workers = f", workers {c['workers']}" if c.get("workers") is not None else ""
+            t.add(f"detect every {c.get('detect_every')}, MGP {c.get('mgp')}{workers}",
                   [num(b, base + "/frames", "d"), num(b, base + "/frames_per_s", ".2f"), num(b, base + "/x_real_time", ".3f", optional=True),
+                   num(b, base + "/x_sequential", ".2f", optional=True),
                    num(b, base + "/ms_per_frame/detect", ".2f", optional=True), num(b, base + "/ms_per_frame/mgp", ".2f", optional=True),
                    num(b, base + "/peak_rss_mb", ".0f", optional=True), num(b, base + "/objects", "d", optional=True),
                    num(b, base + "/frame_recall", ".3f", optional=True)])  # fmt: skip

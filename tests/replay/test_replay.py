@@ -255,22 +255,34 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
     from replay.bench import bench_replay, parse_case
     from toolkit.errors import UsageError
 
-    res = bench_replay(sim, detector_kind="truth", cases=((1, "forward"), (3, "both"), (3, "off")), limit=30)
+    cases = ((1, "forward", 0), (1, "forward", 2), (3, "both", None), (3, "off", None))
+    res = bench_replay(sim, detector_kind="truth", cases=cases, limit=30)
     rows = res["cases"]
-    assert [(r["detect_every"], r["mgp"]) for r in rows] == [(1, "forward"), (3, "both"), (3, "off")]
+    assert [(r["detect_every"], r["mgp"], r["workers"]) for r in rows] == [
+        (1, "forward", 0),
+        (1, "forward", 2),
+        (3, "both", 2),
+        (3, "off", 2),
+    ]
+    assert rows[0]["x_sequential"] == 1.0 and rows[2]["x_sequential"] is None
+    assert rows[1]["x_sequential"] == pytest.approx(rows[1]["x_real_time"] / rows[0]["x_real_time"], rel=0.01)
+    assert rows[1]["threads"]["budget"]["workers"] == 2 and rows[0]["threads"]["budget"]["workers"] == 0
     for r in rows:
         assert r["frames"] == 30
         assert r["session_seconds"] == pytest.approx(30 / 30.0, rel=0.02)  # 30 frames of a 30 Hz session
         assert r["x_real_time"] == pytest.approx(r["session_seconds"] / r["seconds"], rel=0.01)
         assert set(r["ms_per_frame"]) >= {"read", "repair", "detect", "mgp", "localise", "fusion"}
-    assert rows[2]["ms_per_frame"]["mgp"] < rows[1]["ms_per_frame"]["mgp"] / 10
+    assert rows[3]["ms_per_frame"]["mgp"] < rows[2]["ms_per_frame"]["mgp"] / 10
     g = res["goals"]
-    assert g["detect every frame"]["value"] == rows[0]["x_real_time"]
-    assert g["detect every 3 frames with MGP"]["met"] == (rows[1]["x_real_time"] >= 5.0)
+    assert list(g) == ["mapping stages alone (truth detector)"]  # the pipelined rows' goal, the baseline's none
+    assert g["mapping stages alone (truth detector)"]["value"] == rows[1]["x_real_time"]
+    assert g["mapping stages alone (truth detector)"]["met"] == (rows[1]["x_real_time"] >= 4.0)
     assert res["session_checksum"].startswith("sha256:") and res["environment"]["cpu_count"] >= 1
-    assert parse_case("3:both") == (3, "both") and parse_case("2") == (2, "forward")
-    with pytest.raises(UsageError, match="--case 'x'"):
-        parse_case("x")
+    assert parse_case("3:both") == (3, "both", None) and parse_case("2") == (2, "forward", None)
+    assert parse_case("1:forward:0") == (1, "forward", 0)
+    for bad in ("x", "1:forward:3", "1:forward:w"):
+        with pytest.raises(UsageError, match=f"--case '{bad}'"):
+            parse_case(bad)
 
 
 def test_the_pipeline_frame_by_frame_builds_the_map_replay_builds(sim: Path, tmp_path: Path) -> None:
@@ -413,5 +425,5 @@ def test_an_error_while_reading_in_the_reading_thread_reaches_the_caller(sim: Pa
     truth = json.loads(truth_path(sim).read_text())
     for workers in (0, 2):
         cfg = config_from_dict({"compute": {"workers": workers}, "session": {"color_topic": "/no/such/topic"}})
-        with pytest.raises(SyncError, match="/no/such/topic|no color"):
+        with pytest.raises(SyncError, match=r"/no/such/topic|no color"):
             replay(sim, tmp_path / f"w{workers}", cfg, TruthDetector(truth), limit=10)
