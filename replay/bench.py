@@ -15,7 +15,9 @@ The goals are the configured rows': x real time detecting every frame and every 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -78,8 +80,11 @@ def bench_replay(
     limit: int | None = None,
     runtime: str | None = None,
     progress: Callable[[str], None] | None = None,
+    rounds: int = 1,
 ) -> dict[str, Any]:
-    """Replay ``session`` once per case and return the figures (see the module doc)."""
+    """Replay ``session`` once per case (``rounds`` times, the cases interleaved: round 1 runs every
+    case, then round 2...; a row holds the round with the median x real time and ``x_real_time_rounds``)
+    and return the figures (see the module doc)."""
     cfg = cfg or PipelineConfig()
     if runtime is not None:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, runtime=runtime))
@@ -92,10 +97,10 @@ def bench_replay(
         det([np.zeros((480, 640, 3), np.uint8)])  # type: ignore[operator]  # warm-up, untimed
     if truth is not None and list(truth["classes"]) != list(classes):
         truth = None  # a session from another class list: no scores, only speed
-    rows = []
+    runs: list[list[dict[str, Any]]] = [[] for _ in cases]
     with tempfile.TemporaryDirectory(prefix="semmap-bench-replay-") as tmp:
         replay(src, Path(tmp) / "warm-up", cfg, det, classes, mgp=True, limit=5)
-        for k, (every, mgp, workers) in enumerate(cases):
+        for rnd, (k, (every, mgp, workers)) in itertools.product(range(rounds), enumerate(cases)):
             c = dataclasses.replace(
                 cfg,
                 detector=dataclasses.replace(cfg.detector, detect_every=every),
@@ -103,8 +108,9 @@ def bench_replay(
                 compute=dataclasses.replace(cfg.compute, workers=cfg.compute.workers if workers is None else workers),
             )
             if progress is not None:
-                progress(f"case {k + 1}/{len(cases)}: detect every {every}, MGP {mgp}, workers {c.compute.workers}")
-            res = replay(src, Path(tmp) / f"case{k}", c, det, classes, truth=truth, mgp=mgp != "off", limit=limit)
+                where = f"round {rnd + 1}/{rounds}, " if rounds > 1 else ""
+                progress(f"{where}case {k + 1}/{len(cases)}: detect every {every}, MGP {mgp}, workers {c.compute.workers}")
+            res = replay(src, Path(tmp) / f"case{k}-{rnd}", c, det, classes, truth=truth, mgp=mgp != "off", limit=limit)
             run = json.loads((res.out / "run.json").read_text())
             row: dict[str, Any] = {
                 "detect_every": every,
@@ -124,7 +130,14 @@ def bench_replay(
                 fr = res.evaluation.get("frames") or {}
                 row["mean_f1"] = res.evaluation["mean_f1"]
                 row["frame_recall"] = (fr.get("with_mgp") or {}).get("recall")
-            rows.append(row)
+            runs[k].append(row)
+            shutil.rmtree(res.out, ignore_errors=True)
+    rows = []
+    for done in runs:
+        by_speed = sorted(done, key=lambda r: r["x_real_time"] or 0.0)
+        row = dict(by_speed[(len(by_speed) - 1) // 2])  # the median round (the lower middle one of an even count)
+        row["x_real_time_rounds"] = [r["x_real_time"] for r in done]
+        rows.append(row)
     for row in rows:  # against the sequential loop of the same case in this run
         base = next(
             (r for r in rows if r["workers"] == 0 and (r["detect_every"], r["mgp"]) == (row["detect_every"], row["mgp"])), None

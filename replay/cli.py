@@ -230,6 +230,13 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
 )
 @runtime_option(None)
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames per case.")
+@click.option(
+    "--rounds",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Run every case this many times, the cases interleaved; each row is its median round (for a shared machine).",
+)
 @json_out_options
 def bench_replay_cmd(
     session: str,
@@ -239,6 +246,7 @@ def bench_replay_cmd(
     cases: tuple[str, ...],
     runtime: str | None,
     limit: int | None,
+    rounds: int,
     as_json: bool,
     out: str | None,
 ) -> None:
@@ -265,5 +273,6 @@ def bench_replay_cmd(
         limit,
         runtime,
         progress=lambda m: click.echo(m, err=True),
+        rounds=rounds,
     )
     write_json_or_echo(res, out, as_json)

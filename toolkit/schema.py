@@ -184,6 +184,7 @@ DOCUMENTS: dict[str, tuple[str, ...]] = {
         "/cases/*/frame_recall?",
         "/cases/*/workers?",
         "/cases/*/x_sequential?",
+        "/cases/*/x_real_time_rounds?",
     ),
     "bench/read": (
         *_ENVELOPE,

@@ -256,8 +256,10 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
     from toolkit.errors import UsageError
 
     cases = ((1, "forward", 0), (1, "forward", 2), (3, "both", None), (3, "off", None))
-    res = bench_replay(sim, detector_kind="truth", cases=cases, limit=30)
+    res = bench_replay(sim, detector_kind="truth", cases=cases, limit=30, rounds=2)
     rows = res["cases"]
+    for r in rows:  # two rounds each; the row is the slower of the two (the lower median)
+        assert len(r["x_real_time_rounds"]) == 2 and r["x_real_time"] == min(r["x_real_time_rounds"])
     assert [(r["detect_every"], r["mgp"], r["workers"]) for r in rows] == [
         (1, "forward", 0),
         (1, "forward", 2),
