@@ -42,7 +42,14 @@ from toolkit.config import load_config
 @click.option("--no-mgp", is_flag=True, help="Do not propagate boxes between frames.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run in --out from its state.npz.")
-def replay(session: str, config_path: str | None, mgp_direction: str | None, **rest: Any) -> None:
+@click.option(
+    "--workers",
+    type=click.IntRange(0, 2),
+    default=None,
+    help="Override compute.workers: threads beside the main one (0 = one stage after another; 2 = reading, "
+    "detection and mapping overlap). The map is the same.",
+)
+def replay(session: str, config_path: str | None, mgp_direction: str | None, workers: int | None, **rest: Any) -> None:
     """Replay a session through repair, detection, MGP, localisation and Bayes fusion into a semantic map.
 
     Writes semantic_map.png / semantic_map_raw.png, semantic_map.txt (id label x y w h in cells) and
@@ -61,6 +68,8 @@ def replay(session: str, config_path: str | None, mgp_direction: str | None, **r
     cfg = load_config(config_path)
     if mgp_direction is not None:
         cfg = dataclasses.replace(cfg, mgp=dataclasses.replace(cfg.mgp, direction=mgp_direction))
+    if workers is not None:
+        cfg = dataclasses.replace(cfg, compute=dataclasses.replace(cfg.compute, workers=workers))
     run_replay(session, cfg, ReplayRequest(**rest))
 
 
