@@ -76,7 +76,7 @@ def bench_replay(
     cfg: PipelineConfig | None = None,
     weights: str | None = None,
     detector_kind: str = "model",
-    cases: tuple[Case, ...] = DEFAULT_CASES,
+    cases: tuple[Case | tuple[int, str], ...] = DEFAULT_CASES,
     limit: int | None = None,
     runtime: str | None = None,
     progress: Callable[[str], None] | None = None,
@@ -97,10 +97,11 @@ def bench_replay(
         det([np.zeros((480, 640, 3), np.uint8)])  # type: ignore[operator]  # warm-up, untimed
     if truth is not None and list(truth["classes"]) != list(classes):
         truth = None  # a session from another class list: no scores, only speed
-    runs: list[list[dict[str, Any]]] = [[] for _ in cases]
+    full: list[Case] = [(c[0], c[1], c[2] if len(c) > 2 else None) for c in cases]
+    runs: list[list[dict[str, Any]]] = [[] for _ in full]
     with tempfile.TemporaryDirectory(prefix="semmap-bench-replay-") as tmp:
         replay(src, Path(tmp) / "warm-up", cfg, det, classes, mgp=True, limit=5)
-        for rnd, (k, (every, mgp, workers)) in itertools.product(range(rounds), enumerate(cases)):
+        for rnd, (k, (every, mgp, workers)) in itertools.product(range(rounds), enumerate(full)):
             c = dataclasses.replace(
                 cfg,
                 detector=dataclasses.replace(cfg.detector, detect_every=every),
@@ -109,7 +110,7 @@ def bench_replay(
             )
             if progress is not None:
                 where = f"round {rnd + 1}/{rounds}, " if rounds > 1 else ""
-                progress(f"{where}case {k + 1}/{len(cases)}: detect every {every}, MGP {mgp}, workers {c.compute.workers}")
+                progress(f"{where}case {k + 1}/{len(full)}: detect every {every}, MGP {mgp}, workers {c.compute.workers}")
             res = replay(src, Path(tmp) / f"case{k}-{rnd}", c, det, classes, truth=truth, mgp=mgp != "off", limit=limit)
             run = json.loads((res.out / "run.json").read_text())
             row: dict[str, Any] = {

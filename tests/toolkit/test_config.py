@@ -31,7 +31,7 @@ def test_unknown_key_names_key_file_and_allowed_keys(tmp_path: Path) -> None:
     p = tmp_path / "bad.yaml"
     p.write_text("repair:\n  windw_px: 9\n")
     with pytest.raises(
-        ConfigError, match=r"bad\.yaml: repair: unknown key 'windw_px'; allowed keys: enabled, backend, .*window_px"
+        ConfigError, match=r"bad\.yaml: repair: unknown key 'windw_px'; allowed keys: enabled, at, backend, .*window_px"
     ):
         load_config(p)
 
