@@ -38,7 +38,18 @@ def timing_section(ctx: BuildContext) -> Section | None:
     for b in others["replay"]:
         t = ctx.table(
             f"semmap bench replay: {Path(str(b.data.get('session', '?'))).name}, detector {b.data.get('detector', '?')}",
-            ["case", "frames", "frames/s", "× real time", "× sequential", "detect ms", "mgp ms", "peak RSS MB", "objects", "frame recall"],
+            [
+                "case",
+                "frames",
+                "frames/s",
+                "× real time",
+                "× sequential",
+                "detect ms",
+                "mgp ms",
+                "peak RSS MB",
+                "objects",
+                "frame recall",
+            ],
         )
         for k, c in enumerate(b.get("/cases")):
             base = pointer("cases", k)
