@@ -16,18 +16,6 @@ nb.config.THREADING_LAYER = "omp"
 __all__ = ["project"]
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
-def _rint(x):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
-    """``int(np.rint(x))`` for a finite float32 (round half to even), without a libm call."""
-    xf = np.float64(x)
-    r = np.floor(xf + 0.5)
-    if r - xf == 0.5 and np.fmod(r, 2.0) != 0.0:
-        r -= 1.0
-    if not abs(r) < 1e9:  # inf or huge: out of any image
-        return -1
-    return int(r)
-
-
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_filled):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """Z-buffer ``depth`` (depth camera ``fx, fy, cx, cy``) into ``out`` (target camera ``tfx..tcy``)
@@ -55,10 +43,12 @@ def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_fi
             zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
             if not zc > np.float32(1e-6):
                 continue
-            iu = _rint(xc / zc * tfx + tcx)
-            iv = _rint(yc / zc * tfy + tcy)
-            if iu < 0 or iu >= gw or iv < 0 or iv >= gh:
+            fu = np.rint(xc / zc * tfx + tcx)  # an LLVM intrinsic on float32: round half to even, as numpy's
+            fv = np.rint(yc / zc * tfy + tcy)
+            if not (fu >= 0 and fu < gw and fv >= 0 and fv < gh):  # NaN fails too
                 continue
+            iu = int(fu)
+            iv = int(fv)
             if both:
                 if zc < out_filled[iv, iu]:
                     out_filled[iv, iu] = zc
