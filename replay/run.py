@@ -24,6 +24,7 @@ import numpy as np
 
 from replay.evaluate import evaluate_map, frame_eval_from
 from replay.outputs import frame_record, write_outputs
+from toolkit.bench.envelope import thread_budget as library_threads
 from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text
@@ -236,12 +237,7 @@ class _Reading:
 
 def _threads_record(budget: ThreadBudget, detector: Any) -> dict[str, Any]:
     """The thread budget the run asked for and what each library had while it ran."""
-    import cv2
-    import numba
-    import torch
-
-    rec: dict[str, Any] = {"budget": budget.as_dict(), "torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()}
-    rec["numba"] = numba.get_num_threads()
+    rec: dict[str, Any] = {"budget": budget.as_dict(), **library_threads()}
     if getattr(detector, "runtime", None) == "onnxruntime":
         rec["onnxruntime"] = getattr(detector, "threads", 0) or "default"
     return rec

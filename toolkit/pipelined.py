@@ -22,7 +22,6 @@ replay to a seventh of its stand-alone speed.
 
 from __future__ import annotations
 
-import os
 import queue
 import threading
 from collections.abc import Callable, Iterable, Iterator
@@ -31,17 +30,10 @@ from typing import Any
 
 from toolkit.config import ComputeConfig
 from toolkit.pipeline import FrameResult, Prepared, ReplayPipeline
+from toolkit.provenance import usable_cpus
 from toolkit.records import Frame
 
-__all__ = ["ThreadBudget", "apply_thread_budget", "run_frames", "thread_budget", "usable_cpus"]
-
-
-def usable_cpus() -> int:
-    """CPUs this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - macOS, Windows
-        return max(1, os.cpu_count() or 1)
+__all__ = ["ThreadBudget", "apply_thread_budget", "run_frames", "thread_budget"]
 
 
 @dataclass(frozen=True)
