@@ -34,7 +34,7 @@ from toolkit.pipelined import thread_budget
 from toolkit.provenance import path_checksum
 from toolkit.sim.session import truth_path
 
-__all__ = ["DEFAULT_CASES", "bench_replay", "parse_case"]
+__all__ = ["DEFAULT_CASES", "SCALING_GRIDS", "SCALING_SIZES", "bench_replay", "bench_replay_scaling", "parse_case"]
 
 Case = tuple[int, str, int | None]
 """(detect_every, MGP direction or ``off``, ``compute.workers`` or ``None`` for the config's)."""
@@ -50,6 +50,12 @@ DEFAULT_CASES: tuple[Case, ...] = (
 
 GOALS_X_REAL_TIME = {"detect every frame": 1.0, "detect every 3 frames with MGP": 2.0}
 GOAL_TRUTH_X_REAL_TIME = 4.0  # --detector truth: the mapping stages alone
+
+SCALING_SIZES: tuple[tuple[int, int], ...] = ((640, 480), (960, 540), (1920, 1080))
+"""Color resolutions of ``--scaling`` (each with the smallest grid)."""
+SCALING_GRIDS: tuple[int, ...] = (400, 2000, 4000)
+"""Occupancy-grid canvases of ``--scaling``, cells a side (each at 960x540): gmapping publishes 4000 x 4000."""
+GOAL_GRID_GROWTH = 1.1  # ms per frame on the biggest canvas over the smallest: the cost must not grow with the area
 
 
 def parse_case(text: str) -> Case:
@@ -166,3 +172,99 @@ def bench_replay(
         "cases": rows,
     }
     return envelope("replay", results, list(goals.values()))
+
+
+def _pgm_size(path: Path) -> tuple[int, int]:
+    """(width, height) from a binary PGM's header."""
+    parts = path.read_bytes()[:64].split()
+    return int(parts[1]), int(parts[2])
+
+
+def bench_replay_scaling(
+    cfg: PipelineConfig | None = None,
+    weights: str | None = None,
+    detector_kind: str = "model",
+    frames: int = 60,
+    sizes: tuple[tuple[int, int], ...] = SCALING_SIZES,
+    grids: tuple[int, ...] = SCALING_GRIDS,
+    grid_size: tuple[int, int] = (960, 540),
+    cache: str | Path | None = None,
+    runtime: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """ms per frame of a replay against color resolution and occupancy-grid size, on simulated
+    sessions of ``frames`` frames (apartment, seed 0, JPEG color, detecting every frame): every size
+    of ``sizes`` with the smallest grid, every grid of ``grids`` (a canvas of unknown cells around
+    the explored map, :attr:`~toolkit.sim.session.SimSpec.map_min_cells`) at ``grid_size``. The sessions
+    are written into ``cache`` (kept, and reused when their spec matches) or a temporary folder.
+    The goal: ms per frame on the biggest canvas at most 1.1x the smallest's.
+    """
+    from toolkit.sim.session import KinectRig, SimSpec, simulate_session
+
+    cfg = cfg or PipelineConfig()
+    if runtime is not None:
+        cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, runtime=runtime))
+    small = min(grids)
+    settings = [(w, h, small) for w, h in sizes]
+    settings += [(*grid_size, g) for g in grids if (*grid_size, g) not in settings]
+    det: Any = None
+    name = "ground-truth oracle"
+    if detector_kind != "truth":  # the oracle is made per session, from its truth file
+        det, name = make_detector(detector_kind, cfg.detector, weights, None, None, thread_budget(cfg.compute).detector)
+        det([np.zeros((480, 640, 3), np.uint8)])  # warm-up, untimed
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="semmap-bench-scaling-") as tmp:
+        where = Path(cache) if cache is not None else Path(tmp)
+        where.mkdir(parents=True, exist_ok=True)
+        for k, (w, h, cells) in enumerate(settings):
+            spec = SimSpec(
+                frames=frames, color_encoding="jpeg", rig=dataclasses.replace(KinectRig(), color_size=(w, h)), map_min_cells=cells
+            )
+            sess = where / f"scaling_{w}x{h}_grid{cells}_{frames}.bag"
+            stamp = sess.with_name(sess.name + ".spec.json")
+            key = json.dumps({"frames": frames, "size": [w, h], "grid": cells, "semmap_sim": 1})
+            if not (sess.exists() and stamp.exists() and stamp.read_text() == key):
+                if progress is not None:
+                    progress(f"simulating {sess.name} ({frames} frames)")
+                simulate_session(sess, "ros1", spec, overwrite=True)
+                stamp.write_text(key)
+            d = det
+            if detector_kind == "truth":
+                d, _ = make_detector("truth", cfg.detector, None, json.loads(truth_path(sess).read_text()), truth_path(sess))
+            classes = tuple(d.classes)
+            if progress is not None:
+                progress(f"case {k + 1}/{len(settings)}: color {w}x{h}, grid {cells}x{cells} cells")
+            replay(sess, where / "warm-up", cfg, d, classes, mgp=True, limit=3)
+            shutil.rmtree(where / "warm-up", ignore_errors=True)
+            res = replay(sess, Path(tmp) / f"case{k}", cfg, d, classes, mgp=True)
+            run = json.loads((res.out / "run.json").read_text())
+            mw, mh = _pgm_size(res.out / "map.pgm")
+            rows.append(
+                {
+                    "color_size": [w, h],
+                    "grid_cells": cells,
+                    "map_cells": [mw, mh],
+                    "frames": res.used,
+                    "ms_per_frame": round(1000 * run["seconds"] / max(res.used, 1), 2),
+                    "frames_per_s": round(res.used / run["seconds"], 2),
+                    "x_real_time": run["x_real_time"],
+                    "stage_ms_per_frame": run["timings_ms_per_frame"],
+                    "peak_rss_mb": run["peak_rss_mb"],
+                    "workers": cfg.compute.workers,
+                    "threads": run["threads"],
+                }
+            )
+            shutil.rmtree(res.out, ignore_errors=True)
+    at = {r["grid_cells"]: r["ms_per_frame"] for r in rows if tuple(r["color_size"]) == tuple(grid_size)}
+    growth = round(at[max(grids)] / at[small], 3) if max(grids) in at and small in at and at[small] else None
+    results = {
+        "detector": name,
+        "weights": str(weights) if weights else None,
+        "frames": frames,
+        "cases": rows,
+        "grid_growth": growth,
+    }
+    goals = [
+        Goal(f"ms per frame, {max(grids)}^2-cell grid over {small}^2", growth, GOAL_GRID_GROWTH, "x", higher_is_better=False)
+    ]
+    return envelope("replay_scaling", results, goals)

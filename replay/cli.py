@@ -225,10 +225,25 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
 
 
 @click.command("replay", context_settings=CONTEXT)
-@click.argument("session", type=click.Path(exists=True))
+@click.argument("session", type=click.Path(exists=True), required=False)
 @config_option
 @weights_option("Detector checkpoint (default: config, then the bundled model).")
 @detector_kind_option(help="'truth' times the mapping stages alone with the ground-truth oracle.")
+@click.option(
+    "--scaling",
+    is_flag=True,
+    help="Instead of SESSION: ms per frame against color resolution (640x480, 960x540, 1920x1080) and grid size "
+    "(400^2, 2000^2, 4000^2 cells) on simulated sessions.",
+)
+@click.option(
+    "--scaling-frames", type=click.IntRange(min=5), default=60, show_default=True, help="Frames of each --scaling session."
+)
+@click.option(
+    "--cache",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Keep the --scaling sessions in this folder and reuse them (default: a temporary folder).",
+)
 @click.option(
     "--case",
     "cases",
@@ -248,10 +263,13 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
 )
 @json_out_options
 def bench_replay_cmd(
-    session: str,
+    session: str | None,
     config_path: str | None,
     weights: str | None,
     detector_kind: str,
+    scaling: bool,
+    scaling_frames: int,
+    cache: str | None,
     cases: tuple[str, ...],
     runtime: str | None,
     limit: int | None,
@@ -264,14 +282,33 @@ def bench_replay_cmd(
     Goals on 2 CPU cores, 30 Hz session: >= 1x real time detecting every frame, >= 2x with
     --case 3 (detect every 3 frames, MGP on), >= 4x with --detector truth (the mapping stages).
     Each default case runs once with the sequential loop too, as the baseline of the same run.
+    With --scaling (no SESSION): ms per frame against color resolution and occupancy-grid size; the
+    per-frame cost must not grow with the grid's area (goal: 4000^2 cells at most 1.1x 400^2).
 
     \b
-    Example:
+    Examples:
       semmap bench replay demo_out/sim_apartment_tour_1000.bag --limit 300 --out bench_replay.json
+      semmap bench replay --scaling --cache bench_sessions/ --out bench_scaling.json
     """
-    from replay.bench import DEFAULT_CASES, bench_replay, parse_case
+    from replay.bench import DEFAULT_CASES, bench_replay, bench_replay_scaling, parse_case
     from toolkit.cli.options import write_json_or_echo
 
+    if scaling:
+        if session is not None or cases or limit is not None or rounds != 1:
+            raise click.UsageError("--scaling simulates its own sessions: give no SESSION, --case, --limit or --rounds")
+        res = bench_replay_scaling(
+            load_config(config_path),
+            weights,
+            detector_kind,
+            scaling_frames,
+            cache=cache,
+            runtime=runtime,
+            progress=lambda m: click.echo(m, err=True),
+        )
+        write_json_or_echo(res, out, as_json)
+        return
+    if session is None:
+        raise click.UsageError("Missing argument 'SESSION' (or give --scaling).")
     parsed = tuple(parse_case(c) for c in cases) or DEFAULT_CASES
     res = bench_replay(
         session,

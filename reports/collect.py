@@ -39,7 +39,7 @@ __all__ = [
     "resolve_pointer",
 ]
 
-BENCH_KINDS = ("repair", "detect", "mgp", "fusion", "replay", "read", "simulate")
+BENCH_KINDS = ("repair", "detect", "mgp", "fusion", "replay", "replay_scaling", "read", "simulate")
 
 
 class ReportInputError(SemmapError):

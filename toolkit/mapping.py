@@ -52,7 +52,7 @@ from toolkit.map_rules import without_confusions, without_fragments
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
 
-__all__ = ["FrameObservations", "MapBuilder", "Observation", "object_depths"]
+__all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "object_depths"]
 
 # Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
 # sums of squares (metres), parent (union-find: instances that turned out to be one object), and the
@@ -154,6 +154,35 @@ def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
     return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
 
 
+def known_window(grid: OccupancyGrid, margin_m: float, previous: OccupancyGrid | None = None) -> OccupancyGrid:
+    """The part of ``grid`` the map is built on: the bounding box of its known cells grown by
+    ``margin_m``, in whole metres (1 m blocks of the grid's cells), joined with ``previous`` (the
+    window the map was built on so far) where that lies in the same frame, so that the window never
+    shrinks. A SLAM node may publish a canvas far larger than what the robot saw (gmapping: 4000 x 4000
+    cells); per-class layers over all of it would cost memory and time in proportion to its area.
+    The whole grid when ``margin_m`` is negative or no cell is known yet.
+    """
+    if margin_m < 0:
+        return grid
+    known = grid.data >= 0
+    rows = np.flatnonzero(known.any(1))
+    if rows.size == 0:
+        return grid
+    cols = np.flatnonzero(known.any(0))
+    m = math.ceil(margin_m / grid.resolution_m - 1e-9)
+    r0, r1, c0, c1 = int(rows[0]) - m, int(rows[-1]) + 1 + m, int(cols[0]) - m, int(cols[-1]) + 1 + m
+    if previous is not None and previous.resolution_m == grid.resolution_m and previous.origin_xy_yaw[2] == grid.origin_xy_yaw[2]:
+        corners = np.array([[0, 0], [previous.width - 1, previous.height - 1]], np.float64)
+        (pc0, pr0), (pc1, pr1) = grid.world_to_cell(previous.cell_to_world(corners))
+        r0, c0, r1, c1 = min(r0, int(pr0)), min(c0, int(pc0)), max(r1, int(pr1) + 1), max(c1, int(pc1) + 1)
+    block = max(1, round(1.0 / grid.resolution_m))
+    r0, c0 = max(0, (r0 // block) * block), max(0, (c0 // block) * block)
+    r1, c1 = min(grid.height, -(-r1 // block) * block), min(grid.width, -(-c1 // block) * block)
+    if (r0, c0, r1, c1) == (0, 0, grid.height, grid.width):
+        return grid
+    return grid.crop(r0, c0, r1, c1)
+
+
 class MapBuilder:
     """The semantic map of one replay, built frame by frame (see the module doc)."""
 
@@ -166,6 +195,7 @@ class MapBuilder:
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
+        self._source: OccupancyGrid | None = None  # the last grid a frame brought (the map's is its known window)
         self.timings = {"localise": 0.0, "fusion": 0.0}  # seconds: placing boxes and visibility; the Bayes update
 
     @property
@@ -294,11 +324,15 @@ class MapBuilder:
         return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind
 
     # ------------------------------------------------------------------------------------------ grid
-    def _adopt(self, grid: OccupancyGrid) -> None:
-        """Follow the SLAM map: the fusion layers and the instance owners move into a new grid."""
-        old = self.fusion.grid
-        if old is not None and (grid is old or _same_grid(grid, old)):
+    def _adopt(self, source: OccupancyGrid) -> None:
+        """Follow the SLAM map: the fusion layers and the instance owners move into the new grid's
+        window of known cells (:func:`known_window`)."""
+        last = self._source
+        if last is not None and (source is last or _same_grid(source, last)):
             return
+        self._source = source
+        old = self.fusion.grid
+        grid = known_window(source, self.cfg.mapping.grid_margin_m, old)
         self.fusion.set_grid(grid)
         if old is None:
             self._owner = np.zeros((len(self.classes), grid.height, grid.width), np.int32)

@@ -169,6 +169,20 @@ class OccupancyGrid:
         cr = np.asarray(cells_cr).reshape(-1, 2)
         return (cr[:, 0] >= 0) & (cr[:, 0] < self.width) & (cr[:, 1] >= 0) & (cr[:, 1] < self.height)
 
+    def crop(self, r0: int, c0: int, r1: int, c1: int) -> OccupancyGrid:
+        """Rows ``r0:r1`` and columns ``c0:c1`` as a grid of their own (a view of ``data``, the origin
+        moved to the window's corner along the grid's yaw; stamp and frame kept).
+
+        Raises:
+            ValueError: the window is empty or leaves the grid.
+        """
+        if not (0 <= r0 < r1 <= self.height and 0 <= c0 < c1 <= self.width):
+            raise ValueError(f"crop rows {r0}:{r1}, columns {c0}:{c1} of a {self.height}x{self.width} grid")
+        x, y = self.cell_to_world(np.array([[c0 - 0.5, r0 - 0.5]], np.float64))[0]
+        return OccupancyGrid(
+            self.data[r0:r1, c0:c1], self.resolution_m, (float(x), float(y), self.origin_xy_yaw[2]), self.frame_id, self.stamp_ns
+        )
+
 
 @dataclass(frozen=True)
 class Frame:

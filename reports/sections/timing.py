@@ -12,7 +12,7 @@ from reports.sections.context import BuildContext, measures_table
 
 def timing_section(ctx: BuildContext) -> Section | None:
     runs = ctx.inputs.replays
-    others = {k: ctx.inputs.benches.get(k, []) for k in ("replay", "fusion", "read", "simulate")}
+    others = {k: ctx.inputs.benches.get(k, []) for k in ("replay", "replay_scaling", "fusion", "read", "simulate")}
     every = [b for bs in ctx.inputs.benches.values() for b in bs]
     if not (runs or every):
         return None
@@ -60,6 +60,22 @@ def timing_section(ctx: BuildContext) -> Section | None:
                    num(b, base + "/ms_per_frame/detect", ".2f", optional=True), num(b, base + "/ms_per_frame/mgp", ".2f", optional=True),
                    num(b, base + "/peak_rss_mb", ".0f", optional=True), num(b, base + "/objects", "d", optional=True),
                    num(b, base + "/frame_recall", ".3f", optional=True)])  # fmt: skip
+        s.blocks.append(t)
+    for b in others["replay_scaling"]:
+        t = ctx.table(
+            f"semmap bench replay --scaling: {b.data.get('frames', '?')} simulated frames per case, detector {b.data.get('detector', '?')}",
+            ["color", "grid canvas, cells a side", "map width, cells", "map height, cells", "ms per frame", "× real time", "read ms", "repair ms", "detect ms", "localise ms", "peak RSS MB"],
+            note="The map is built on the grid's known cells (mapping.grid_margin_m), so its layers stay the size of the explored part "
+            "however large the canvas a SLAM node publishes. Peak RSS: the process's so far (the cases run in one process).",
+        )  # fmt: skip
+        for k, c in enumerate(b.get("/cases")):
+            base = pointer("cases", k)
+            w, h = c.get("color_size", ["?", "?"])
+            t.add(f"{w}x{h}", [num(b, base + "/grid_cells", "d"), num(b, base + "/map_cells/0", "d"), num(b, base + "/map_cells/1", "d"),
+                               num(b, base + "/ms_per_frame", ".1f"),
+                               num(b, base + "/x_real_time", ".3f"),
+                               *[num(b, base + f"/stage_ms_per_frame/{st}", ".1f") for st in ("read", "repair", "detect", "localise")],
+                               num(b, base + "/peak_rss_mb", ".0f")])  # fmt: skip
         s.blocks.append(t)
     for b in others["fusion"]:
         title = f"Bayes fusion speed (semmap bench fusion): {b.data.get('grid', '?')}, {b.data.get('classes', '?')} classes"

@@ -287,6 +287,41 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
             parse_case(bad)
 
 
+def test_bench_replay_scaling_reports_each_size_and_keeps_the_map_on_the_known_cells(tmp_path: Path) -> None:
+    """``bench replay --scaling`` on tiny sessions: a row per color size and grid canvas, the sessions
+    cached and reused, and the map of a big canvas built on its known cells only."""
+    from replay.bench import bench_replay_scaling
+
+    kw = {"detector_kind": "truth", "frames": 5, "sizes": ((160, 120), (320, 180)), "grids": (100, 1500), "grid_size": (160, 120)}
+    res = bench_replay_scaling(**kw, cache=tmp_path)  # type: ignore[arg-type]
+    rows = res["cases"]
+    assert [(tuple(r["color_size"]), r["grid_cells"]) for r in rows] == [((160, 120), 100), ((320, 180), 100), ((160, 120), 1500)]
+    assert all(r["frames"] == 5 and r["ms_per_frame"] > 0 and set(r["stage_ms_per_frame"]) >= {"read", "localise"} for r in rows)
+    # The sim's own map is cropped to what the robot explored; the canvas adds unknown cells the map leaves out
+    # (the known cells plus mapping.grid_margin_m, 2 m = 40 cells a side, in whole metres).
+    assert max(rows[2]["map_cells"]) <= max(rows[0]["map_cells"]) + 2 * 40 + 2 * 20
+    g = res["goals"]["ms per frame, 1500^2-cell grid over 100^2"]
+    assert g["value"] == res["grid_growth"] == pytest.approx(rows[2]["ms_per_frame"] / rows[0]["ms_per_frame"], rel=0.01)
+    assert g["met"] == (g["value"] <= 1.1)
+    stamps = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.bag")}
+    assert len(stamps) == 3
+    again = bench_replay_scaling(**{**kw, "sizes": ((160, 120),)}, cache=tmp_path)  # type: ignore[arg-type]
+    assert len(again["cases"]) == 2 and all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # reused, not rewritten
+    # The report reads it: one row per case.
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+
+    (tmp_path / "scaling.json").write_text(json.dumps(res))
+    r = CliRunner().invoke(
+        cli, ["report", "build", str(tmp_path / "scaling.json"), "--out", str(tmp_path / "rep")], catch_exceptions=False
+    )
+    assert r.exit_code == 0, r.output
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "semmap bench replay --scaling" in md
+    assert f"| 160x120 | 1500 | {rows[2]['map_cells'][0]} | {rows[2]['map_cells'][1]} |" in md
+
+
 def test_the_pipeline_frame_by_frame_builds_the_map_replay_builds(sim: Path, tmp_path: Path) -> None:
     """A notebook user's loop over ReplayPipeline gives the map of ``semmap replay``, with backward MGP
     holding frames back until their look-ahead is there."""

@@ -14,7 +14,7 @@ from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cells
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
-from toolkit.mapping import MapBuilder, object_depths
+from toolkit.mapping import MapBuilder, known_window, object_depths
 from toolkit.records import Detections, Frame, OccupancyGrid
 
 CLASSES = ("sofa", "chair")
@@ -262,6 +262,57 @@ def test_state_restores_to_the_identical_map() -> None:
         again.observe(*_frame(i, (1.0, 1.0 + 0.06 * i, 0.0), grid))
     assert np.array_equal(full.fusion.logodds, again.fusion.logodds)
     assert full.finish() == again.finish()
+
+
+def _padded(grid: OccupancyGrid, pad: int) -> OccupancyGrid:
+    """``grid`` in the middle of a canvas of unknown cells ``pad`` cells wider on every side, as a
+    SLAM node publishing a fixed 4000 x 4000 canvas does: the same world cells, another origin."""
+    data = np.pad(grid.data, pad, constant_values=-1)
+    x, y = grid.cell_to_world(np.array([[-pad - 0.5, -pad - 0.5]]))[0]
+    return OccupancyGrid(data, grid.resolution_m, (float(x), float(y), grid.origin_xy_yaw[2]), grid.frame_id, grid.stamp_ns)
+
+
+def test_crop_keeps_every_cell_where_it_is_in_the_world() -> None:
+    g = _grid(0.6, (-0.5, -2.5), size=100)
+    sub = g.crop(20, 30, 60, 90)
+    assert (sub.height, sub.width) == (40, 60)
+    cells = np.array([[0, 0], [59, 39], [7, 11]])
+    assert np.allclose(sub.cell_to_world(cells), g.cell_to_world(cells + np.array([30, 20])))
+    assert np.array_equal(g.world_to_cell(sub.cell_to_world(cells)), cells + np.array([30, 20]))
+    with pytest.raises(ValueError, match="crop rows"):
+        g.crop(0, 0, 101, 10)
+
+
+def test_the_known_window_grows_by_the_margin_in_whole_metres_and_never_shrinks() -> None:
+    canvas = _padded(_grid(0.0, (0.0, 0.0), size=60), 400)  # 860 cells, 60 of them known
+    win = known_window(canvas, 2.0)
+    # 60 known cells from 400 on; 2 m = 40 cells on each side, then whole metres (20 cells): 360..500.
+    assert (win.height, win.width) == (140, 140)
+    assert np.allclose(win.cell_to_world(np.array([[40, 40]])), canvas.cell_to_world(np.array([[400, 400]])))
+    assert (win.data[40:100, 40:100] == 0).all() and (win.data[:40] == -1).all()
+    # A later map that knows less (a SLAM reset) keeps the window the map was built on so far.
+    smaller = OccupancyGrid(np.full_like(canvas.data, -1), canvas.resolution_m, canvas.origin_xy_yaw)
+    smaller.data[430:440, 430:440] = 0
+    assert known_window(smaller, 2.0, win).data.shape == (140, 140)
+    assert known_window(smaller, 2.0).data.shape == (100, 100)  # without it: 10 cells + 2 x 40, to whole metres (380..480)
+    assert known_window(canvas, -1.0) is canvas  # negative margin: the whole grid
+    assert known_window(OccupancyGrid(np.full((50, 50), -1, np.int8), 0.05), 2.0).data.shape == (50, 50)  # nothing known
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6])
+def test_a_big_canvas_of_unknown_cells_gives_the_same_map_on_small_layers(yaw: float) -> None:
+    small = _grid(yaw, (-1.0, -1.0) if yaw == 0 else (-0.5, -2.5), size=160)
+    maps = []
+    for grid in (small, _padded(small, 1000)):
+        b = MapBuilder(CLASSES, _cfg())
+        for i in range(12):
+            b.observe(*_frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid))
+        assert b.grid is not None and b.grid.height <= 160 + 2 * 40 + 20 and b.fusion.logodds.shape[1] == b.grid.height
+        maps.append(b.finish())
+    a, c = maps
+    assert [o.label for o in a.objects] == [o.label for o in c.objects] == ["sofa"]
+    assert np.allclose(a.objects[0].world_rect, c.objects[0].world_rect, atol=1e-6)
+    assert a.objects[0].cells == c.objects[0].cells
 
 
 def test_a_frame_without_pose_is_refused() -> None:

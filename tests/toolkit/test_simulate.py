@@ -242,6 +242,26 @@ def test_occupancy_grid_marks_walls_occupied_and_grows(long_session: Path) -> No
     assert (g.data[cells[:, 1], cells[:, 0]] == 0).mean() > 0.95
 
 
+def test_a_padded_map_keeps_the_explored_cells_where_they_are() -> None:
+    """``SimSpec.map_min_cells`` (``--map-cells``): a big canvas of unknown cells around the same map."""
+    from toolkit.sim.mapping import GridMapper
+
+    world = make_world("apartment", 0)
+    mapper = GridMapper(world.bounds, 0.05)
+    angles = np.linspace(-2.0, 2.0, 200)
+    pose = np.eye(4)
+    pose[:2, 3] = world.bounds[0] + 1.0, world.bounds[1] + 1.0
+    mapper.integrate(pose, angles, np.full(200, 2.0), 10.0)
+    plain, big = mapper.grid(0), mapper.grid(0, min_cells=1000)
+    assert plain is not None and big is not None
+    assert (big.height, big.width) == (1000, 1000) and plain.width < 1000
+    known = np.argwhere(plain.data >= 0)[:50]  # (row, col)
+    where = plain.cell_to_world(known[:, ::-1])
+    c, r = big.world_to_cell(where).T
+    assert np.array_equal(big.data[r, c], plain.data[known[:, 0], known[:, 1]])
+    assert (big.data >= 0).sum() == (plain.data >= 0).sum()
+
+
 def test_depth_has_kinect_defects_and_is_accurate_where_valid(long_session: Path) -> None:
     truth = _truth(long_session)
     world = make_world(truth["world"]["name"])

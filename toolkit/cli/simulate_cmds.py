@@ -53,6 +53,13 @@ def _size(value: str) -> tuple[int, int]:
 )
 @click.option("--seed", default=0, show_default=True, type=int, help="Random world, sensor noise and odometry errors.")
 @click.option("--color-size", default="960x540", show_default=True, help="Color image WIDTHxHEIGHT.")
+@click.option(
+    "--map-cells",
+    default=0,
+    show_default=True,
+    type=click.IntRange(min=0, max=20000),
+    help="Pad every /map to at least N x N cells with unknown ones (a big SLAM canvas; 0 = the explored part).",
+)
 @click.option("--jpeg", is_flag=True, help="Publish color as a JPEG CompressedImage instead of raw bgr8.")
 @click.option("--rgb8", is_flag=True, help="Raw color in rgb8 instead of bgr8.")
 @click.option("--registered-depth", is_flag=True, help="Also publish depth registered to the color camera.")
@@ -67,6 +74,7 @@ def simulate_session_cmd(
     rate_hz: float,
     seed: int,
     color_size: str,
+    map_cells: int,
     jpeg: bool,
     rgb8: bool,
     registered_depth: bool,
@@ -103,6 +111,7 @@ def simulate_session_cmd(
         rig=dataclasses.replace(KinectRig(), color_size=_size(color_size)),
         color_encoding="jpeg" if jpeg else "rgb8" if rgb8 else "bgr8",
         registered_depth=registered_depth,
+        map_min_cells=map_cells,
     )
     bar = Progress("simulate", "frame")
     try:

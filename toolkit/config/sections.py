@@ -286,6 +286,13 @@ class MappingConfig:
     )
     confusion_overlap: float = share(0.3, "... inside: at least this share of the weaker object's rectangle")
     stacked_classes: list[str] = param(["tv"], "classes that stand on others (a tv on a desk) and are never compared so")
+    grid_margin_m: float = param(
+        2.0,
+        "the map is built on the occupancy grid's known cells (their bounding box, grown by this margin, whole metres, "
+        "never shrinking) rather than the whole canvas a SLAM node publishes; -1 = the whole grid",
+        min=-1.0,
+        max=1000.0,
+    )
 
 
 @dataclass(frozen=True)

@@ -75,8 +75,9 @@ class GridMapper:
         ok = (c >= 0) & (c < self.w) & (r >= 0) & (r < self.h)
         return np.unique(r[ok] * self.w + c[ok])
 
-    def grid(self, stamp_ns: int, frame_id: str = "map") -> OccupancyGrid | None:
-        """The map so far (``None`` before the first scan)."""
+    def grid(self, stamp_ns: int, frame_id: str = "map", min_cells: int = 0) -> OccupancyGrid | None:
+        """The map so far (``None`` before the first scan), padded with unknown cells to at least
+        ``min_cells`` x ``min_cells`` around the explored part (a big SLAM canvas, for scaling benchmarks)."""
         seen = self.seen.reshape(self.h, self.w)
         rows, cols = np.nonzero(seen.any(1))[0], np.nonzero(seen.any(0))[0]
         if rows.size == 0:
@@ -93,10 +94,14 @@ class GridMapper:
         sn = seen[r0:r1, c0:c1]
         data[sn & (lo < -0.3)] = 0
         data[sn & (lo > 0.6)] = 100
+        pad_r, pad_c = max(0, min_cells - data.shape[0]), max(0, min_cells - data.shape[1])
+        if pad_r or pad_c:  # the explored part in the middle of the canvas
+            data = np.pad(data, ((pad_r // 2, pad_r - pad_r // 2), (pad_c // 2, pad_c - pad_c // 2)), constant_values=-1)
+        ox, oy = self.ox + (c0 - pad_c // 2) * self.res, self.oy + (r0 - pad_r // 2) * self.res
         return OccupancyGrid(
             data=data,
             resolution_m=self.res,
-            origin_xy_yaw=(self.ox + c0 * self.res, self.oy + r0 * self.res, 0.0),
+            origin_xy_yaw=(ox, oy, 0.0),
             frame_id=frame_id,
             stamp_ns=stamp_ns,
         )

@@ -99,6 +99,8 @@ class SimSpec:
         color_encoding: ``bgr8`` or ``rgb8`` raw images, or ``jpeg`` CompressedImage.
         registered_depth: also publish depth registered to the color camera.
         start_ns: time of the first message.
+        map_min_cells: pad every /map to at least this many cells a side with unknown cells (0: the
+            explored part only, as a SLAM node crops it).
     """
 
     world: str = "apartment"
@@ -114,6 +116,7 @@ class SimSpec:
     start_ns: int = 1_765_000_000_000_000_000
     map_period_s: float = 1.0
     map_resolution_m: float = 0.05
+    map_min_cells: int = 0
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -123,6 +126,8 @@ class SimSpec:
         w, h = self.rig.color_size
         if not (16 <= w <= 4096 and 16 <= h <= 4096):
             raise UsageError(f"color size {w}x{h} is out of range (16..4096 per side)")
+        if not 0 <= self.map_min_cells <= 20000:
+            raise UsageError(f"--map-cells {self.map_min_cells} is out of range (0..20000)")
 
 
 @dataclass(frozen=True)
@@ -284,7 +289,7 @@ def simulate_session(
                 )
                 write("/scan", log_ns, msg)
             elif kind == "map":
-                grid = mapper.grid(t0 + _ns(payload))
+                grid = mapper.grid(t0 + _ns(payload), min_cells=spec.map_min_cells)
                 if grid is not None:
                     write("/map", log_ns, w.occupancy_grid(grid))
             else:
