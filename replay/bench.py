@@ -9,7 +9,9 @@ Each case runs with ``compute.workers`` from the config unless it names its own:
 replay every frame and every third frame once with the sequential loop (workers 0) and once as
 configured, and every row has ``x_sequential``, its speed over the sequential loop's of the same run.
 The goals are the configured rows': x real time detecting every frame and every third frame with MGP
-(the model), or the mapping stages alone (``--detector truth``).
+(the model), or the mapping stages alone (``--detector truth``); and memory: the process's peak RSS at
+most 1.5 GB, and flat within a replay (at most 64 MB gained from frame 100 to the last sample,
+``rss_mb_by_frame`` every 100 frames).
 """
 
 from __future__ import annotations
@@ -50,12 +52,19 @@ DEFAULT_CASES: tuple[Case, ...] = (
 
 GOALS_X_REAL_TIME = {"detect every frame": 1.0, "detect every 3 frames with MGP": 2.0}
 GOAL_TRUTH_X_REAL_TIME = 4.0  # --detector truth: the mapping stages alone
+GOAL_PEAK_RSS_MB = 1536.0  # the process's peak over every case
+GOAL_RSS_GROWTH_MB = 64.0  # resident memory from the first sample (frame 100) to the last of a replay: flat
 
 SCALING_SIZES: tuple[tuple[int, int], ...] = ((640, 480), (960, 540), (1920, 1080))
 """Color resolutions of ``--scaling`` (each with the smallest grid)."""
 SCALING_GRIDS: tuple[int, ...] = (400, 2000, 4000)
 """Occupancy-grid canvases of ``--scaling``, cells a side (each at 960x540): gmapping publishes 4000 x 4000."""
 GOAL_GRID_GROWTH = 1.1  # ms per frame on the biggest canvas over the smallest: the cost must not grow with the area
+
+
+def _growth(samples: list[list[float]]) -> float | None:
+    """Resident MiB gained from the first sample of a replay to its last (``None`` with fewer than two)."""
+    return round(samples[-1][1] - samples[0][1], 1) if len(samples) >= 2 else None
 
 
 def parse_case(text: str) -> Case:
@@ -131,6 +140,8 @@ def bench_replay(
                 "x_real_time": run["x_real_time"],
                 "ms_per_frame": run["timings_ms_per_frame"],
                 "peak_rss_mb": run["peak_rss_mb"],
+                "rss_mb_by_frame": run["rss_mb_by_frame"],
+                "rss_growth_mb": _growth(run["rss_mb_by_frame"]),
                 "objects": run["objects"],
             }
             if res.evaluation is not None:
@@ -164,6 +175,12 @@ def bench_replay(
             continue
         if key not in goals:
             goals[key] = Goal(key, row["x_real_time"], goal, "x real time")
+    peak = max((r["peak_rss_mb"] for r in rows), default=None)
+    goals["peak RSS"] = Goal("peak RSS", peak, GOAL_PEAK_RSS_MB, "MB", higher_is_better=False)
+    growth = [r["rss_growth_mb"] for r in rows if r["rss_growth_mb"] is not None]
+    goals["RSS growth within a replay"] = Goal(
+        "RSS growth within a replay", max(growth) if growth else None, GOAL_RSS_GROWTH_MB, "MB", higher_is_better=False
+    )
     results = {
         "session": str(src),
         "session_checksum": path_checksum(src),

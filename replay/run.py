@@ -30,7 +30,7 @@ from toolkit.errors import SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text
 from toolkit.pipeline import FrameDetector, ReplayPipeline
 from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, thread_budget
-from toolkit.provenance import git_commit, path_checksum, peak_rss_mb
+from toolkit.provenance import git_commit, path_checksum, peak_rss_mb, rss_mb
 from toolkit.records import Frame
 from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
@@ -43,6 +43,7 @@ __all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_fr
 STATE_FILE = "state.npz"
 PARTIAL_JSONL = "detections.jsonl.partial"
 STATE_VERSION = 2
+RSS_EVERY = 100  # frames between the resident-memory samples of run.json's rss_mb_by_frame
 
 
 @dataclass
@@ -104,6 +105,7 @@ def replay(
     frames = used = start_index = 0
     read_s = 0.0
     span = [0, 0]  # first and last stamp of the used frames
+    rss: list[list[float]] = []  # [frames used, resident MiB] every RSS_EVERY frames (this process's; not kept on resume)
     state_path = out / STATE_FILE
     partial = out / PARTIAL_JSONL
     if resume and state_path.exists():
@@ -157,6 +159,8 @@ def replay(
         total = limit or 0
         for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
             used += 1
+            if used % RSS_EVERY == 0:
+                rss.append([used, rss_mb()])
             span = [span[0] or frame.stamp_ns, frame.stamp_ns]
             for res in results:
                 jl.write(json.dumps(frame_record(res, classes)) + "\n")
@@ -218,6 +222,7 @@ def replay(
             "repair": f"{cfg.repair.backend} on {cfg.repair.device}",
         },
         "peak_rss_mb": peak_rss_mb(),
+        "rss_mb_by_frame": rss,
         "commit": git_commit(),
         "session_checksum": path_checksum(session),
     }

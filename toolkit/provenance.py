@@ -17,7 +17,7 @@ from typing import Any
 
 from toolkit.version import __version__
 
-__all__ = ["environment", "git_commit", "path_checksum", "peak_rss_mb"]
+__all__ = ["environment", "git_commit", "path_checksum", "peak_rss_mb", "rss_mb"]
 
 LIBRARIES = ("numpy", "opencv-python-headless", "torch", "torchvision", "onnxruntime", "numba", "open3d", "rosbags", "mcap")
 
@@ -61,6 +61,15 @@ def peak_rss_mb() -> float:
     """Peak resident memory of this process so far, MiB (Linux reports kB, macOS bytes)."""
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return round(r / (1024 * 1024 if sys.platform == "darwin" else 1024), 1)
+
+
+def rss_mb() -> float:
+    """Resident memory of this process now, MiB (``/proc/self/statm``; the peak so far where there is none)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return peak_rss_mb()
+    return round(pages * os.sysconf("SC_PAGE_SIZE") / (1024 * 1024), 1)
 
 
 def usable_cpus() -> int:

@@ -223,7 +223,10 @@ def _propagated_by_phase(run_dir: Path) -> dict[int, int]:
     return out
 
 
-def test_backward_mgp_carries_later_detections_to_earlier_frames(sim: Path, tmp_path: Path) -> None:
+def test_backward_mgp_carries_later_detections_to_earlier_frames(
+    sim: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("replay.run.RSS_EVERY", 30)  # run.json's memory samples every 30 frames
     truth = json.loads(truth_path(sim).read_text())
     classes = tuple(truth["classes"])
     base = PipelineConfig()
@@ -249,6 +252,8 @@ def test_backward_mgp_carries_later_detections_to_earlier_frames(sim: Path, tmp_
     run = json.loads((tmp_path / "both" / "run.json").read_text())
     assert run["mgp_stats"]["backward"]["propagated"] > 0 and run["mgp_stats"]["forward"]["propagated"] > 0
     assert run["session_checksum"].startswith("sha256:") and run["peak_rss_mb"] > 50 and run["x_real_time"] > 0
+    assert [f for f, _ in run["rss_mb_by_frame"]] == [30, 60, 90]
+    assert all(50 < mb <= run["peak_rss_mb"] for _, mb in run["rss_mb_by_frame"])
 
 
 def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
@@ -276,7 +281,11 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
         assert set(r["ms_per_frame"]) >= {"read", "repair", "detect", "mgp", "localise", "fusion"}
     assert rows[3]["ms_per_frame"]["mgp"] < rows[2]["ms_per_frame"]["mgp"] / 10
     g = res["goals"]
-    assert list(g) == ["mapping stages alone (truth detector)"]  # the pipelined rows' goal, the baseline's none
+    # the pipelined rows' speed goal (the baseline's none), and memory
+    assert list(g) == ["mapping stages alone (truth detector)", "peak RSS", "RSS growth within a replay"]
+    assert g["peak RSS"]["value"] == max(r["peak_rss_mb"] for r in rows) and g["peak RSS"]["target"] == 1536.0
+    assert g["RSS growth within a replay"]["value"] is None  # 30 frames: no two samples 100 frames apart
+    assert all(r["rss_mb_by_frame"] == [] and r["rss_growth_mb"] is None for r in rows)
     assert g["mapping stages alone (truth detector)"]["value"] == rows[1]["x_real_time"]
     assert g["mapping stages alone (truth detector)"]["met"] == (rows[1]["x_real_time"] >= 4.0)
     assert res["session_checksum"].startswith("sha256:") and res["environment"]["cpu_count"] >= 1

@@ -13,14 +13,17 @@ Kinect v2 spoils it (see :func:`kinect_defects`). The laser casts its beams in i
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 from toolkit.records import CameraIntrinsics
 from toolkit.sim.world import Material, Part, World
@@ -28,9 +31,15 @@ from toolkit.sim.world import Material, Part, World
 __all__ = ["CameraView", "KinectDepthModel", "LaserModel", "Renderer", "kinect_defects"]
 
 
+def _o3d() -> Any:
+    """open3d, imported when the first scene is built (it costs ~170 MB and seconds; reading a simulated
+    session's truth, as every replay of one does, needs none of it)."""
+    return importlib.import_module("open3d")
+
+
 def _tensor(a: np.ndarray) -> Any:
     """An open3d tensor sharing ``a``'s data (open3d's stubs do not know numpy arrays)."""
-    return o3d.core.Tensor(a)  # type: ignore[call-overload]
+    return _o3d().core.Tensor(a)
 
 
 TEXTURES = ("plain", "noise", "wood", "fabric", "tiles", "screen", "metal")
@@ -41,10 +50,10 @@ def _part_mesh(part: Part, xy: tuple[float, float], z0: float, yaw: float) -> tu
     """Vertices ``(V, 3)`` in the map and triangles ``(T, 3)`` of one part."""
     sx, sy, sz = part.size
     if part.kind == "box":
-        m = o3d.geometry.TriangleMesh.create_box(sx, sy, sz)
+        m = _o3d().geometry.TriangleMesh.create_box(sx, sy, sz)
         v = np.asarray(m.vertices) - np.array([sx / 2, sy / 2, sz / 2])
     else:
-        m = o3d.geometry.TriangleMesh.create_cylinder(radius=sx / 2, height=sz, resolution=16, split=1)
+        m = _o3d().geometry.TriangleMesh.create_cylinder(radius=sx / 2, height=sz, resolution=16, split=1)
         v = np.asarray(m.vertices).copy()
     tri = np.asarray(m.triangles).astype(np.uint32)
     v = v + np.array(part.centre)
@@ -134,7 +143,7 @@ class Renderer:
 
     def __init__(self, world: World, texture_seed: int | None = None) -> None:
         self.world = world
-        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene = _o3d().t.geometry.RaycastingScene()
         materials: list[Material] = list(world.structure_materials)
         geom_obj: list[int] = []
         geom_mat: list[int] = []
@@ -222,7 +231,7 @@ class Renderer:
         hit = self.scene.cast_rays(_tensor(rays))
         t = hit["t_hit"].numpy()  # ray directions have unit optical z, so t is the depth z
         gid = hit["geometry_ids"].numpy().astype(np.int64)
-        miss = gid == o3d.t.geometry.RaycastingScene.INVALID_ID
+        miss = gid == _o3d().t.geometry.RaycastingScene.INVALID_ID
         gid[miss] = -1
         prim = hit["primitive_ids"].numpy().astype(np.int64)
         tri = np.where(miss, -1, self._tri_offset[gid] + prim)
@@ -259,7 +268,7 @@ class Renderer:
         scene = self._iso.get(obj_id)
         if scene is None:
             v, tri = self.object_meshes[obj_id]
-            scene = o3d.t.geometry.RaycastingScene()
+            scene = _o3d().t.geometry.RaycastingScene()
             scene.add_triangles(_tensor(v.astype(np.float32)), _tensor(tri.astype(np.uint32)))
             self._iso[obj_id] = scene
         K = cam.K
