@@ -13,7 +13,7 @@ import numpy as np
 
 nb.config.THREADING_LAYER = "omp"
 
-__all__ = ["project"]
+__all__ = ["expand", "project"]
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -56,3 +56,23 @@ def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_fi
                     continue
             if zc < out[iv, iu]:
                 out[iv, iu] = zc
+
+
+@nb.njit(cache=True, nogil=True)
+def expand(grid, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """``out`` = ``grid`` enlarged with nearest-neighbour sampling, +inf (nothing landed) as 0.
+
+    The same source pixel per target pixel as OpenCV's ``INTER_NEAREST`` (``floor(x * src / dst)``,
+    in double, clamped to the last pixel), in one pass instead of a clean-up pass and a resize."""
+    gh, gw = grid.shape
+    oh, ow = out.shape
+    ifx = 1.0 / (ow / gw)
+    ify = 1.0 / (oh / gh)
+    cols = np.empty(ow, np.int64)
+    for x in range(ow):
+        cols[x] = min(int(np.floor(x * ifx)), gw - 1)
+    for y in range(oh):
+        sy = min(int(np.floor(y * ify)), gh - 1)
+        for x in range(ow):
+            v = grid[sy, cols[x]]
+            out[y, x] = np.float32(0.0) if v == np.inf else v

@@ -81,6 +81,15 @@ def test_compressed_depth_and_color_round_trip(tmp_path) -> None:
     assert np.allclose(dec.decode_compressed_depth(msg), mm / 1000.0)
     rgb = np.random.default_rng(1).integers(0, 255, (8, 8, 3), dtype=np.uint8)
     assert np.array_equal(dec.decode_compressed_color(w.compressed_image(5, "cam", rgb, "png")), rgb)
+    # JPEG decodes straight to RGB: the very pixels of a BGR decode with its channels swapped afterwards.
+    import cv2
+
+    smooth = cv2.GaussianBlur(np.random.default_rng(2).integers(0, 255, (48, 64, 3), dtype=np.uint8), (7, 7), 2)
+    jpg = w.compressed_image(5, "cam", smooth, "jpeg")
+    bgr = cv2.imdecode(np.asarray(jpg.data, np.uint8), cv2.IMREAD_COLOR)
+    got = dec.decode_compressed_color(jpg)
+    assert got.shape == (48, 64, 3) and np.array_equal(got, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    assert np.abs(got.astype(int) - smooth).mean() < 8  # and it is the image, in RGB order
     bad = SimpleNamespace(format="jpeg", data=np.frombuffer(b"not an image", np.uint8))
     with pytest.raises(DecodeError, match="does not decode"):
         dec.decode_compressed_color(bad)

@@ -180,6 +180,14 @@ def test_registration_equals_the_plain_numpy_z_buffer_and_registers_a_repaired_c
     assert np.count_nonzero(rep) > np.count_nonzero(raw)
     with pytest.raises(ValueError, match="differ in shape"):
         register_depth_pair(depth, repaired[:10], dc, cc, T)
+    # A denser color camera: the depth goes into a grid of the depth camera's density, then is enlarged
+    # (nearest neighbour) to the color size, as OpenCV's INTER_NEAREST resize does it.
+    dense = CameraIntrinsics(190, 158, np.array([[160.0, 0, 95.3], [0, 160.0, 79.1], [0, 0, 1]]))
+    big = register_depth(depth, dc, dense, T)
+    gw, gh = round(190 * 91 / 160), round(158 * 91 / 160)
+    small = _zbuffer_numpy(depth, dc, dense.scaled(gw, gh), T, (gw, gh))
+    assert big.shape == (158, 190) and np.count_nonzero(big) > 15000
+    assert np.array_equal(big, cv2.resize(small, (190, 158), interpolation=cv2.INTER_NEAREST))
 
 
 def test_the_iterator_repairs_unregistered_depth_before_registering_it(make_session: Callable[..., Path]) -> None:

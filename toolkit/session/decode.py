@@ -109,7 +109,7 @@ def _depth_to_metres(arr: NDArray[Any], depth_unit_m: float) -> NDArray[np.float
         out = arr.astype(np.float32, copy=True)
         out[~np.isfinite(out) | (out < 0)] = 0.0
         return out
-    return (arr.astype(np.float32) * np.float32(depth_unit_m)).astype(np.float32)
+    return np.multiply(arr, np.float32(depth_unit_m), dtype=np.float32)  # one pass, no temporaries
 
 
 def decode_color(msg: Any, where: str = "color") -> NDArray[np.uint8]:
@@ -132,10 +132,10 @@ def decode_color(msg: Any, where: str = "color") -> NDArray[np.uint8]:
 def decode_compressed_color(msg: Any, where: str = "color") -> NDArray[np.uint8]:
     """Color ``(H, W, 3) uint8`` RGB from a ``sensor_msgs/CompressedImage`` (jpeg or png)."""
     buf = np.asarray(msg.data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB)  # decoded straight to RGB: no second pass to swap channels
     if img is None:
         raise DecodeError(f"{where}: compressed image (format {msg.format!r}) does not decode")
-    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+    return np.asarray(img, dtype=np.uint8)
 
 
 def is_compressed_depth(msg: Any) -> bool:

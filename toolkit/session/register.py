@@ -84,7 +84,7 @@ def _register(
     grid_h = max(1, round(color_cam.height * density))
     target = color_cam if density == 1.0 else color_cam.scaled(grid_w, grid_h)
 
-    from toolkit._register_kernel import project
+    from toolkit._register_kernel import expand, project
 
     R = np.ascontiguousarray(T_color_depth[:3, :3], dtype=np.float32)
     t = np.ascontiguousarray(T_color_depth[:3, 3], dtype=np.float32)
@@ -99,10 +99,11 @@ def _register(
     )  # fmt: skip
     out: list[NDArray[np.float32]] = []
     for g in grids:
-        g[np.isinf(g)] = 0.0
-        if (grid_w, grid_h) != (color_cam.width, color_cam.height):
-            size = (color_cam.width, color_cam.height)
-            out.append(np.asarray(cv2.resize(g, size, interpolation=cv2.INTER_NEAREST), dtype=np.float32))
+        if (grid_w, grid_h) != (color_cam.width, color_cam.height):  # nearest-neighbour enlargement, inf -> 0
+            big = np.empty((color_cam.height, color_cam.width), np.float32)
+            expand(g, big)
+            out.append(big)
         else:
+            g[np.isinf(g)] = 0.0
             out.append(g)
     return out[0], out[1] if repaired_m is not None else None
