@@ -11,7 +11,6 @@ distortion is not modelled (registered Kinect streams are rectified).
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
