@@ -208,12 +208,14 @@ def bench_replay_scaling(
     cache: str | Path | None = None,
     runtime: str | None = None,
     progress: Callable[[str], None] | None = None,
+    rounds: int = 1,
 ) -> dict[str, Any]:
     """ms per frame of a replay against color resolution and occupancy-grid size, on simulated
     sessions of ``frames`` frames (apartment, seed 0, JPEG color, detecting every frame): every size
     of ``sizes`` with the smallest grid, every grid of ``grids`` (a canvas of unknown cells around
     the explored map, :attr:`~toolkit.sim.session.SimSpec.map_min_cells`) at ``grid_size``. The sessions
     are written into ``cache`` (kept, and reused when their spec matches) or a temporary folder.
+    With ``rounds`` > 1 the cases run that many times, interleaved, and each row is its median round.
     The goal: ms per frame on the biggest canvas at most 1.1x the smallest's.
     """
     from toolkit.sim.session import KinectRig, SimSpec, simulate_session
@@ -233,7 +235,8 @@ def bench_replay_scaling(
     with tempfile.TemporaryDirectory(prefix="semmap-bench-scaling-") as tmp:
         where = Path(cache) if cache is not None else Path(tmp)
         where.mkdir(parents=True, exist_ok=True)
-        for k, (w, h, cells) in enumerate(settings):
+        sessions = []
+        for w, h, cells in settings:
             spec = SimSpec(
                 frames=frames, color_encoding="jpeg", rig=dataclasses.replace(KinectRig(), color_size=(w, h)), map_min_cells=cells
             )
@@ -248,15 +251,20 @@ def bench_replay_scaling(
             d = det
             if detector_kind == "truth":
                 d, _ = make_detector("truth", cfg.detector, None, json.loads(truth_path(sess).read_text()), truth_path(sess))
+            sessions.append((sess, d))
+        runs: list[list[dict[str, Any]]] = [[] for _ in settings]
+        for rnd, (k, (w, h, cells)) in itertools.product(range(rounds), enumerate(settings)):
+            sess, d = sessions[k]
             classes = tuple(d.classes)
             if progress is not None:
-                progress(f"case {k + 1}/{len(settings)}: color {w}x{h}, grid {cells}x{cells} cells")
-            replay(sess, where / "warm-up", cfg, d, classes, mgp=True, limit=3)
-            shutil.rmtree(where / "warm-up", ignore_errors=True)
+                where_r = f"round {rnd + 1}/{rounds}, " if rounds > 1 else ""
+                progress(f"{where_r}case {k + 1}/{len(settings)}: color {w}x{h}, grid {cells}x{cells} cells")
+            replay(sess, Path(tmp) / "warm-up", cfg, d, classes, mgp=True, limit=3)
+            shutil.rmtree(Path(tmp) / "warm-up", ignore_errors=True)
             res = replay(sess, Path(tmp) / f"case{k}", cfg, d, classes, mgp=True)
             run = json.loads((res.out / "run.json").read_text())
             mw, mh = _pgm_size(res.out / "map.pgm")
-            rows.append(
+            runs[k].append(
                 {
                     "color_size": [w, h],
                     "grid_cells": cells,
@@ -272,6 +280,11 @@ def bench_replay_scaling(
                 }
             )
             shutil.rmtree(res.out, ignore_errors=True)
+    rows = []
+    for done in runs:  # the median round of each case (the lower middle one of an even count)
+        row = dict(sorted(done, key=lambda r: r["ms_per_frame"])[(len(done) - 1) // 2])
+        row["ms_per_frame_rounds"] = [r["ms_per_frame"] for r in done]
+        rows.append(row)
     at = {r["grid_cells"]: r["ms_per_frame"] for r in rows if tuple(r["color_size"]) == tuple(grid_size)}
     growth = round(at[max(grids)] / at[small], 3) if max(grids) in at and small in at and at[small] else None
     results = {

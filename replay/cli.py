@@ -294,8 +294,8 @@ def bench_replay_cmd(
     from toolkit.cli.options import write_json_or_echo
 
     if scaling:
-        if session is not None or cases or limit is not None or rounds != 1:
-            raise click.UsageError("--scaling simulates its own sessions: give no SESSION, --case, --limit or --rounds")
+        if session is not None or cases or limit is not None:
+            raise click.UsageError("--scaling simulates its own sessions: give no SESSION, --case or --limit")
         res = bench_replay_scaling(
             load_config(config_path),
             weights,
@@ -304,6 +304,7 @@ def bench_replay_cmd(
             cache=cache,
             runtime=runtime,
             progress=lambda m: click.echo(m, err=True),
+            rounds=rounds,
         )
         write_json_or_echo(res, out, as_json)
         return

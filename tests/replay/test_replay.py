@@ -314,8 +314,10 @@ def test_bench_replay_scaling_reports_each_size_and_keeps_the_map_on_the_known_c
     assert g["met"] == (g["value"] <= 1.1)
     stamps = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.bag")}
     assert len(stamps) == 3
-    again = bench_replay_scaling(**{**kw, "sizes": ((160, 120),)}, cache=tmp_path)  # type: ignore[arg-type]
+    again = bench_replay_scaling(**{**kw, "sizes": ((160, 120),)}, cache=tmp_path, rounds=2)  # type: ignore[arg-type]
     assert len(again["cases"]) == 2 and all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # reused, not rewritten
+    for r in again["cases"]:  # two rounds; the row is the faster (the lower middle) one
+        assert len(r["ms_per_frame_rounds"]) == 2 and r["ms_per_frame"] == min(r["ms_per_frame_rounds"])
     # The report reads it: one row per case.
     from click.testing import CliRunner
 
