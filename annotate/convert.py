@@ -151,6 +151,45 @@ def split_items(groups: dict[str, list[Any]], val_fraction: float, test_fraction
     return out
 
 
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+
+
+def safe_stem(key: str, fallback: str) -> str:
+    """A file name stem made from a task's frame key that cannot leave the folder it is written in.
+
+    Task data comes from the server, so anyone who can create tasks chooses it: every character
+    other than letters, digits, ``.``, ``_`` and ``-`` becomes ``_`` (path separators and ``..``
+    included), leading dots go (no hidden files, no ``..``), and the stem is at most 120
+    characters; ``fallback`` when nothing is left."""
+    stem = "".join(c if c in _NAME_CHARS else "_" for c in key).lstrip(".")[:120]
+    return stem if stem.strip("_") else fallback
+
+
+def _check_task(task: Any, index: int) -> None:
+    """A task as Label Studio exports it: an object with an integer ``id`` and a ``data`` object
+    whose ``stamp_ns``, when there, is an integer.
+
+    Raises:
+        UsageError: naming the task and the field."""
+    if not isinstance(task, dict):
+        raise UsageError(f"task #{index} of the export is a {type(task).__name__}, not an object")
+    tid = task.get("id")
+    if not isinstance(tid, int) or isinstance(tid, bool):
+        raise UsageError(f"task #{index}: id {tid!r} is not an integer (Label Studio numbers its tasks)")
+    data = task.get("data")
+    if not isinstance(data, dict):
+        raise UsageError(f"task {tid}: 'data' is a {type(data).__name__}, not an object")
+    stamp = data.get("stamp_ns")
+    if stamp is not None and (isinstance(stamp, bool) or not isinstance(stamp, int)):
+        raise UsageError(f"task {tid}: data.stamp_ns {stamp!r} is not an integer (nanoseconds)")
+
+
+def _inside(root: Path, rel: str) -> Path | None:
+    """``root / rel`` when it stays inside ``root`` (``..`` and absolute parts are refused), else None."""
+    p = (root / rel.lstrip("/")).resolve()
+    return p if p.is_relative_to(root.resolve()) else None
+
+
 def offline_images(images_root: str | Path | None, export_dir: Path | None = None) -> ImageSource:
     """Find task images on this machine.
 
@@ -173,11 +212,17 @@ def offline_images(images_root: str | Path | None, export_dir: Path | None = Non
                     f"task {task.get('id')}: {url} is a local-files URL: pass --images-root "
                     "(the server's LOCAL_FILES_DOCUMENT_ROOT) or set LOCAL_FILES_DOCUMENT_ROOT"
                 )
-            tried.append(root / d.lstrip("/"))
+            inside = _inside(root, d)
+            if inside is None:
+                raise ImageMissingError(f"task {task.get('id')}: image {url} points outside --images-root {root}; refused")
+            tried.append(inside)
         elif kind == "upload":
             rel = url.split("/data/", 1)[1]
             if root is not None:
-                tried += [root / rel, root / "media" / rel, root / name]
+                cands = [_inside(root, rel), _inside(root / "media", rel), _inside(root, name)]
+                if any(c is None for c in cands):
+                    raise ImageMissingError(f"task {task.get('id')}: image {url} points outside --images-root {root}; refused")
+                tried += [c for c in cands if c is not None]
         elif kind == "path":
             p = Path(url)
             tried.append(p)
@@ -207,8 +252,8 @@ def _ext(data: bytes, url: str) -> str:
         return ".jpg"
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         return ".png"
-    suffix = os.path.splitext(url.split("?", 1)[0])[1].lower()
-    return suffix or ".jpg"
+    suffix = os.path.splitext(url.split("?", 1)[0].rsplit("/", 1)[-1])[1].lower()
+    return suffix if 2 <= len(suffix) <= 6 and suffix[1:].isalnum() and suffix.isascii() else ".jpg"
 
 
 def _voc_xml(fn: str, w: int, h: int, boxes: list[tuple[str, list[float]]]) -> bytes:
@@ -279,7 +324,8 @@ def convert_tasks(
     classes = list(spec.classes or ())
     res = ConvertResult(out, spec.fmt, classes, tasks=len(tasks))
     labelled: list[tuple[dict[str, Any], dict[str, Any]]] = []
-    for t in tasks:
+    for k, t in enumerate(tasks):
+        _check_task(t, k)
         state, ann = choose_annotation(t)
         if state == "unlabelled":
             res.unlabelled += 1
@@ -300,10 +346,11 @@ def convert_tasks(
             if not url:
                 raise ImageMissingError(f"task {t.get('id')}: no {data_key!r} field in its data")
             data, w, h = _read_image(images(t, url), f"task {t.get('id')} image {url}")
-            key = task_frame_key(t, data_key) or f"task{t.get('id')}"
+            tid = safe_stem(str(t.get("id")), "x")
+            key = safe_stem(task_frame_key(t, data_key) or "", f"task{tid}")
             fn = key + _ext(data, url)
             if fn in names_used:
-                fn = f"{key}-{t.get('id')}{_ext(data, url)}"
+                fn = f"{key}-{tid}{_ext(data, url)}"
             names_used.add(fn)
             (tmp / "JPEGImages" / fn).write_bytes(data)
             boxes = []

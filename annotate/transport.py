@@ -23,6 +23,7 @@ import base64
 import contextlib
 import json
 import logging
+import re
 import time
 from collections.abc import Callable
 from typing import Any, Self
@@ -70,20 +71,44 @@ class _HeaderAuth(requests.auth.AuthBase):
         return "_HeaderAuth(<hidden>)"
 
 
-def _detail(resp: requests.Response) -> str:
-    """The server's reason in one line: its ``detail`` plus any validation errors, else the body's start."""
+# Key-shaped text in a server's answer: an Authorization value, a JWT, a long run of token characters.
+_KEY_SHAPED = re.compile(r"(?i)\b(?:token|bearer|basic)\s+[\w.~+/=-]{16,}|\beyJ[\w-]+\.[\w-]+(?:\.[\w-]*)?|[A-Za-z0-9_+/=-]{24,}")
+
+
+def _redacted(m: re.Match[str]) -> str:
+    t = m.group(0)
+    if t[:1].isalpha() and " " in t or t.startswith("eyJ"):  # "Token ...", "Bearer ...", a JWT
+        return "<redacted>"
+    # A long run is a key when it mixes letters and digits (a 40-hex legacy token, base64), not when
+    # it is a name such as LOCAL_FILES_DOCUMENT_ROOT or a path.
+    return "<redacted>" if any(c.isdigit() for c in t) and any(c.isalpha() for c in t) and "/" not in t.strip("/") else t
+
+
+def redact(text: str, secrets: tuple[str, ...] = ()) -> str:
+    """``text`` with every secret and anything key-shaped (``Token ...``, ``Bearer ...``, JWTs, runs
+    of 24 or more letters and digits mixed) replaced by ``<redacted>``: a server may echo the
+    request's Authorization header in its error body, and semmap prints that body."""
+    for sec in secrets:
+        if sec:
+            text = text.replace(sec, "<redacted>")
+    return _KEY_SHAPED.sub(_redacted, text)
+
+
+def _detail(resp: requests.Response, secrets: tuple[str, ...] = ()) -> str:
+    """The server's reason in one line: its ``detail`` plus any validation errors, else the body's
+    start; secrets and key-shaped text redacted (:func:`redact`)."""
     try:
         body = resp.json()
     except ValueError:
         text = " ".join(resp.text.split())
-        return text[:200] or resp.reason or ""
+        return redact(text[:200] or resp.reason or "", secrets)
     if isinstance(body, dict):
         parts = [str(body.get("detail") or "")]
         errs = body.get("validation_errors")
         if errs:
             parts.append(json.dumps(errs, separators=(",", ":"))[:400])
-        return ": ".join(p for p in parts if p) or json.dumps(body)[:200]
-    return json.dumps(body)[:200]
+        return redact(": ".join(p for p in parts if p) or json.dumps(body)[:200], secrets)
+    return redact(json.dumps(body)[:200], secrets)
 
 
 class Transport:
@@ -150,7 +175,7 @@ class Transport:
         resp = self._send("POST", "/api/token/refresh/", json={"refresh": self._key}, auth=False)
         if resp.status_code in (400, 401, 403):
             raise LabelStudioAuthError(
-                f"{self.url}: the personal access token was refused ({_detail(resp)}); create a new one in "
+                f"{self.url}: the personal access token was refused ({_detail(resp, self._secrets())}); create a new one in "
                 "Account & Settings and set LABEL_STUDIO_API_KEY"
             )
         if resp.status_code == 404:
@@ -259,11 +284,15 @@ class Transport:
                 f"{self.url}: {method} {path} answered {kind}, not JSON: is that address a Label Studio server?"
             ) from None
 
+    def _secrets(self) -> tuple[str, ...]:
+        """What must never be printed: the key and the access token it was exchanged for."""
+        return tuple(v for v in (self._key, getattr(self, "_access", None)) if isinstance(v, str) and v)
+
     def _check(self, resp: requests.Response, method: str, path: str) -> None:
         code = resp.status_code
         if code < 300:
             return
-        detail = _detail(resp)
+        detail = _detail(resp, self._secrets())
         if code == 401:
             how = "a personal access token" if self.key_kind == "personal" else "a legacy token (40 hex characters)"
             raise LabelStudioAuthError(f"{self.url}: the API key was refused ({detail}); it was read as {how}: check the key")

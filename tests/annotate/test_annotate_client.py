@@ -130,6 +130,29 @@ def test_refused_keys_give_one_line_without_the_key(stub: Scripted, caplog: pyte
     assert PAT not in caplog.text and LEGACY not in caplog.text
 
 
+def test_a_server_echoing_the_key_in_its_error_body_does_not_get_it_printed(stub: Scripted) -> None:
+    """Issue 16: a 401 body that repeats the Authorization header printed the key."""
+    stub.on("GET", "/api/projects/", (401, {"detail": f"bad credentials: Token {LEGACY}"}))
+    stub.on(
+        "GET",
+        "/api/version/",
+        (500, f"<html>upstream said: Authorization=Token {LEGACY}; retry</html>", {"Content-Type": "text/html"}),
+    )
+    c, _ = client(stub, retries=0)
+    with pytest.raises(LabelStudioAuthError) as e:
+        c.project("lab")
+    assert LEGACY not in str(e.value) and "(bad credentials: Token <redacted>)" in str(e.value)
+    with pytest.raises(LabelStudioError) as e2:
+        c.version()
+    assert LEGACY not in str(e2.value) and "<redacted>" in str(e2.value)
+    # The key is hidden even where it is not key-shaped text on its own (a short legacy-looking key).
+    stub.on("GET", "/api/projects/", (401, {"detail": "you sent abcdef0123"}))
+    c3 = LabelStudioClient(stub.url, "abcdef0123", retries=0)
+    with pytest.raises(LabelStudioAuthError) as e3:
+        c3.project("lab")
+    assert "abcdef0123" not in str(e3.value)
+
+
 def test_unreachable_server_and_a_server_that_is_not_label_studio(stub: Scripted) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

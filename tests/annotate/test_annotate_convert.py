@@ -240,3 +240,73 @@ def test_converting_again_replaces_the_dataset(tmp_path: Path, export: Path) -> 
     assert (out / "Annotations").is_dir()
     convert_export(export, out, ConvertSpec("coco", classes=CLASSES), images_root=tmp_path)
     assert not (out / "Annotations").exists() and (out / "coco" / "instances_train.json").is_file()
+
+
+@pytest.mark.parametrize("fmt", ["coco", "voc"])
+def test_task_frame_names_cannot_write_outside_the_dataset(tmp_path: Path, fmt: str) -> None:
+    """Issue 16: a task's ``data.frame`` became a file name, so ``/tmp/x/ABSOLUTE_escape`` and
+    ``../../../REL_escape`` wrote images (and VOC files) outside ``--out``. Now they are file names
+    inside the dataset, and the COCO file names are those."""
+    root = tmp_path / "deep" / "er" / "root"
+    tasks = make_export(root)
+    outside = tmp_path / "x"
+    outside.mkdir()
+    tasks[5]["data"]["frame"] = str(outside / "ABSOLUTE_escape")
+    tasks[6]["data"]["frame"] = "../../../REL_escape"
+    tasks[7]["data"]["frame"] = ".."
+    tasks[8]["data"]["frame"] = tasks[9]["data"]["frame"]  # a name collision, resolved with the task id
+    export = root / "export.json"
+    export.write_text(json.dumps(tasks))
+    before = {p for p in tmp_path.rglob("*")}
+    out = root / "ds"
+    convert_export(export, out, ConvertSpec(fmt, classes=CLASSES), images_root=root)
+    new = {p for p in tmp_path.rglob("*")} - before
+    assert new and all(p.is_relative_to(out) for p in new), sorted(str(p) for p in new if not p.is_relative_to(out))
+    names = sorted(p.name for p in (out / "JPEGImages").iterdir())
+    assert all("/" not in n and not n.startswith(".") for n in names) and len(names) == 10
+    assert any("ABSOLUTE_escape" in n for n in names) and any("REL_escape" in n for n in names)
+    assert "task107.jpg" in names  # ".." leaves nothing of a name: the task id instead
+    if fmt == "coco":
+        coco = sorted((out / "coco").glob("*.json"))
+        files = [i["file_name"] for f in coco for i in json.loads(f.read_text())["images"]]
+        assert coco and sorted(files) == names
+
+
+def test_image_urls_cannot_read_outside_the_images_root(tmp_path: Path) -> None:
+    root = tmp_path / "root"
+    tasks = make_export(root)
+    secret = tmp_path / "secret.png"
+    cv2.imwrite(str(secret), np.zeros((8, 8, 3), np.uint8))
+    tasks[5]["data"]["image"] = "/data/local-files/?d=../secret.png"
+    export = root / "export.json"
+    export.write_text(json.dumps(tasks))
+    with pytest.raises(
+        ImageMissingError, match=r"task 105: image /data/local-files/\?d=../secret.png points outside --images-root"
+    ):
+        convert_export(export, tmp_path / "ds", ConvertSpec(classes=CLASSES), images_root=root)
+    tasks[5]["data"]["image"] = "/data/upload/../../secret.png"
+    export.write_text(json.dumps(tasks))
+    with pytest.raises(ImageMissingError, match="points outside --images-root"):
+        convert_export(export, tmp_path / "ds", ConvertSpec(classes=CLASSES), images_root=root)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_tasks_with_ids_or_stamps_of_the_wrong_type_are_one_line_errors(tmp_path: Path) -> None:
+    for n, (edit, message) in enumerate(
+        (
+            (lambda ts: ts[3].update(id="../../ID_escape"), r"task #3: id '../../ID_escape' is not an integer"),
+            (lambda ts: ts[2].update(data="frame"), r"task 102: 'data' is a str, not an object"),
+            (lambda ts: ts[6]["data"].update(stamp_ns="soon"), r"task 106: data.stamp_ns 'soon' is not an integer"),
+            (lambda ts: ts.append([1, 2]), r"export.json: not a Label Studio JSON export"),
+        )
+    ):
+        root = tmp_path / f"root{n}"
+        tasks = make_export(root)
+        edit(tasks)
+        export = root / "export.json"
+        export.write_text(json.dumps(tasks))
+        r = CliRunner().invoke(cli, ["annotate", "convert", str(export), "--out", str(tmp_path / "ds"), "--images-root", str(root)])  # fmt: skip
+        assert r.exit_code in (1, 2) and "internal error" not in r.output, r.output
+        last = r.output.strip().splitlines()[-1]
+        assert last.startswith("Error: ") and __import__("re").search(message, last), last
+        assert not (tmp_path / "ds").exists()
