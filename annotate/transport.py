@@ -77,7 +77,7 @@ _KEY_SHAPED = re.compile(r"(?i)\b(?:token|bearer|basic)\s+[\w.~+/=-]{16,}|\beyJ[
 
 def _redacted(m: re.Match[str]) -> str:
     t = m.group(0)
-    if t[:1].isalpha() and " " in t or t.startswith("eyJ"):  # "Token ...", "Bearer ...", a JWT
+    if len(t.split()) > 1 or t.startswith("eyJ"):  # "Token ...", "Bearer ...", a JWT
         return "<redacted>"
     # A long run is a key when it mixes letters and digits (a 40-hex legacy token, base64), not when
     # it is a name such as LOCAL_FILES_DOCUMENT_ROOT or a path.

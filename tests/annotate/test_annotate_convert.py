@@ -257,10 +257,10 @@ def test_task_frame_names_cannot_write_outside_the_dataset(tmp_path: Path, fmt: 
     tasks[8]["data"]["frame"] = tasks[9]["data"]["frame"]  # a name collision, resolved with the task id
     export = root / "export.json"
     export.write_text(json.dumps(tasks))
-    before = {p for p in tmp_path.rglob("*")}
+    before = set(tmp_path.rglob("*"))
     out = root / "ds"
     convert_export(export, out, ConvertSpec(fmt, classes=CLASSES), images_root=root)
-    new = {p for p in tmp_path.rglob("*")} - before
+    new = set(tmp_path.rglob("*")) - before
     assert new and all(p.is_relative_to(out) for p in new), sorted(str(p) for p in new if not p.is_relative_to(out))
     names = sorted(p.name for p in (out / "JPEGImages").iterdir())
     assert all("/" not in n and not n.startswith(".") for n in names) and len(names) == 10
