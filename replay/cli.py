@@ -26,7 +26,12 @@ from toolkit.config import load_config
 @click.command("replay", context_settings=CONTEXT)
 @click.argument("session", type=click.Path(exists=True))
 @config_option
-@path_option("--out", "Run folder (default: runs/replay/<session name>).", kind="dir", dest="out_dir")
+@path_option(
+    "--out",
+    "Run folder (default: runs/replay/<session name>, -2, -3... for another session of that name).",
+    kind="dir",
+    dest="out_dir",
+)
 @weights_option("Detector checkpoint (default: config, then the bundled model).", exists=False)
 @detector_kind_option()
 @path_option("--truth", "Ground truth (default: <SESSION>.truth.json when present).", dest="truth_file", exists=True)
@@ -42,6 +47,11 @@ from toolkit.config import load_config
 @click.option("--no-mgp", is_flag=True, help="Do not propagate boxes between frames.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run in --out from its state.npz.")
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Write into --out even when it holds files semmap did not write, or another session's run (they stay).",
+)
 @click.option(
     "--workers",
     type=click.IntRange(0, 2),

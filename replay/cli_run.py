@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from replay.run import replay
+from replay.run import default_run_dir, replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
@@ -33,6 +33,7 @@ class ReplayRequest:
     no_mgp: bool = False
     limit: int | None = None
     resume: bool = False
+    force: bool = False
 
 
 def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
@@ -49,7 +50,7 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
     classes = tuple(det.classes)
     if truth is not None and list(truth["classes"]) != list(classes):
         raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")
-    out = Path(req.out_dir) if req.out_dir else Path("runs") / "replay" / src.name.replace(".", "_")
+    out = Path(req.out_dir) if req.out_dir else default_run_dir(src)
     bar = tqdm(desc="replay", unit="frame", total=req.limit, dynamic_ncols=True, leave=False)
 
     def progress(done: int, _total: int) -> None:
@@ -68,6 +69,7 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
             progress=progress,
             resume=req.resume,
             truth_file=tf if truth is not None else None,
+            force=req.force,
         )
     finally:
         bar.close()

@@ -27,7 +27,7 @@ from replay.outputs import frame_record, write_outputs
 from toolkit.bench.envelope import thread_budget as library_threads
 from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import SyncError, UsageError
-from toolkit.files import atomic_output, atomic_write_text
+from toolkit.files import atomic_output, atomic_write_text, claim_output_dir, read_marker
 from toolkit.pipeline import FrameDetector, ReplayPipeline
 from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, thread_budget
 from toolkit.provenance import git_commit, path_checksum, peak_rss_mb, rss_mb
@@ -60,6 +60,34 @@ class ReplayResult:
     files: list[str] = field(default_factory=list)
 
 
+def recognise_run_dir(folder: Path) -> dict[str, Any] | None:
+    """A replay run folder of a semmap version before output markers: its ``run.json``'s session."""
+    try:
+        run = json.loads((folder / "run.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(run, dict) or "semmap" not in run or "frames_used" not in run:
+        return None
+    return {"kind": "replay", "owner": run.get("session")}
+
+
+def default_run_dir(session: str | Path, root: str | Path = Path("runs") / "replay") -> Path:
+    """``runs/replay/<session name>`` (dots as underscores), or ``<name>-2``, ``-3``... when that
+    folder holds the run of another session with the same name: a new run never replaces another
+    session's."""
+    src = Path(session)
+    owner = str(src.resolve())
+    base = Path(root) / src.name.replace(".", "_")
+    for k in range(1, 10_000):
+        cand = base if k == 1 else base.with_name(f"{base.name}-{k}")
+        if not cand.exists() or (cand.is_dir() and not any(cand.iterdir())):
+            return cand
+        info = read_marker(cand) or recognise_run_dir(cand)
+        if info is not None and info.get("kind") == "replay" and info.get("owner") == owner:
+            return cand
+    raise UsageError(f"{base}: 10,000 run folders of sessions named {src.name}; pass --out")
+
+
 def replay(
     session: str | Path,
     out: str | Path,
@@ -73,8 +101,11 @@ def replay(
     resume: bool = False,
     checkpoint_every: int = 100,
     truth_file: str | Path | None = None,
+    force: bool = False,
 ) -> ReplayResult:
-    """Replay ``session`` into ``out`` (created). See the module doc for the stages.
+    """Replay ``session`` into ``out`` (created and marked as this session's run folder; a folder
+    holding anything else is refused unless ``force``, see :func:`toolkit.files.claim_output_dir`).
+    See the module doc for the stages.
 
     Every ``checkpoint_every`` frames the state (the pipeline's :meth:`~ReplayPipeline.state`, the
     counters, the length of ``detections.jsonl`` so far) is saved atomically to ``state.npz``;
@@ -85,8 +116,7 @@ def replay(
         UsageError: ``resume`` with a state saved by another session, config or options; ``classes``
             other than the detector's.
     """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = claim_output_dir(out, "replay", str(Path(session).resolve()), force=force, recognise=recognise_run_dir)
     t_start = time.perf_counter()
     if classes is not None and tuple(classes) != tuple(detector.classes):
         raise UsageError(f"classes {list(classes)} differ from the detector's {list(detector.classes)}")

@@ -5,7 +5,8 @@ Output folder:
 - ``report.html``: one self-contained file (inline CSS, figures as ``data:`` URIs, no script, no
   request outside the file);
 - ``report.md``: the same text and tables, figures linked from ``figures/``;
-- ``figures/*.png``: every figure (figures of an earlier build that this one did not draw are removed);
+- ``figures/*.png``: every figure (figures an earlier build drew and this one did not are removed, as
+  ``figures/.drawn.json`` lists them; no other file there is touched);
 - ``environment.json``: the machine and libraries the report was built with (a source like the others).
 
 Every file is written atomically.
@@ -48,6 +49,10 @@ class ReportResult:
     seconds: float
 
 
+DRAWN_FILE = ".drawn.json"
+"""In ``figures/``: the figures the last build drew (the only files a later build may remove)."""
+
+
 def build_report(
     inputs: Sequence[str | Path] | Inputs,
     out: str | Path,
@@ -85,9 +90,17 @@ def build_report(
     ctx = BuildContext(inp, fig_dir, paper_src, env_src, Path(realdata) if realdata else None, progress)
     sections: list[Section] = build_sections(ctx)
     keep = {f.path.name for f in ctx.figures}
-    for old in fig_dir.glob("*.png"):
-        if old.name not in keep:
+    drawn = fig_dir / DRAWN_FILE  # what the previous build drew: only those may go (never a file of the user's)
+    try:
+        before = json.loads(drawn.read_text())
+        before = [n for n in before if isinstance(n, str)] if isinstance(before, list) else []
+    except (OSError, ValueError, UnicodeDecodeError):
+        before = []
+    for name in before:
+        old = fig_dir / Path(name).name
+        if old.name not in keep and old.suffix == ".png" and old.is_file():
             old.unlink()
+    atomic_write_text(drawn, json.dumps(sorted(keep)) + "\n")
     n_in = len(inp.replays) + len(inp.trains) + sum(map(len, inp.benches.values())) + len(inp.eval_repair) + len(inp.eval_detect)
     title = title or ("semmap: the paper's experiments reproduced" if inp.paper is not None else "semmap experiment report")
     meta = f"Built {stamp} by semmap {__version__} from {n_in} input(s); every table number cites its source file (see Sources)."

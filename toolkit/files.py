@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
-__all__ = ["atomic_output", "atomic_write_bytes", "atomic_write_text"]
+from toolkit.errors import UsageError
+
+__all__ = ["MARKER", "atomic_output", "atomic_write_bytes", "atomic_write_text", "claim_output_dir", "read_marker"]
+
+MARKER = ".semmap.json"
+"""The file semmap leaves in every output folder it writes: what it wrote there and for what."""
 
 
 @contextlib.contextmanager
@@ -44,3 +51,47 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def read_marker(folder: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The marker of an output folder semmap wrote (``{"kind", "owner", "semmap"}``), or None."""
+    try:
+        info = json.loads((Path(folder) / MARKER).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    return info if isinstance(info, dict) and isinstance(info.get("kind"), str) else None
+
+
+def claim_output_dir(
+    path: str | os.PathLike[str],
+    kind: str,
+    owner: str | None = None,
+    *,
+    force: bool = False,
+    recognise: Callable[[Path], dict[str, Any] | None] | None = None,
+) -> Path:
+    """Make ``path`` an output folder for semmap's ``kind`` outputs of ``owner`` (a session, say), or
+    refuse: a folder that holds files semmap did not write, another kind's outputs or another
+    owner's is never written into without ``force`` (and even then nothing semmap did not write is
+    removed). ``recognise`` tells outputs of older semmap versions, written before the marker, from
+    a user's files. The folder is created and marked (:data:`MARKER`).
+
+    Raises:
+        UsageError: naming the folder and what it holds.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{p}: exists and is not a folder")
+    if p.is_dir() and any(q.name != MARKER for q in p.iterdir()) and not force:
+        info = read_marker(p) or (recognise(p) if recognise is not None else None)
+        if info is None:
+            raise UsageError(f"{p}: exists and holds files semmap did not write; choose another --out (or pass --force)")
+        if info.get("kind") != kind:
+            raise UsageError(f"{p}: holds semmap {info.get('kind')} outputs, not {kind}; choose another --out (or pass --force)")
+        if owner is not None and info.get("owner") not in (None, owner):
+            raise UsageError(f"{p}: holds the {kind} of {info.get('owner')}; choose another --out (or pass --force)")
+    p.mkdir(parents=True, exist_ok=True)
+    from toolkit.version import __version__
+
+    atomic_write_text(p / MARKER, json.dumps({"kind": kind, "owner": owner, "semmap": __version__}) + "\n")
+    return p

@@ -8,6 +8,7 @@ import json
 import time
 from pathlib import Path
 from typing import Any
+from unittest.mock import ANY
 
 import numpy as np
 import pytest
@@ -123,6 +124,57 @@ def test_evaluation_matching_rule() -> None:
     assert ev["strict"]["per_class"]["sofa"]["matched"] == 0 and ev["strict"]["overall"]["f1"] == 0.0
     assert ev["overall"]["matched"] == 1 and ev["overall"]["ignored"] == 1
     assert ev["overall"]["precision"] == pytest.approx(1 / 4)  # 5 map objects, 1 ignored
+
+
+def test_replay_never_replaces_another_sessions_run_or_a_users_files(
+    sim: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 16: ``replay A/s.bag`` then ``replay B/s.bag`` both went to runs/replay/s_bag/ (the first
+    run silently replaced), and ``--out DIR`` overwrote a user's own map.yaml in DIR."""
+    import shutil
+
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+    from toolkit.files import MARKER, read_marker
+
+    other = tmp_path / "B" / "s.bag"
+    other.parent.mkdir()
+    shutil.copy(sim, other)
+    shutil.copy(truth_path(sim), truth_path(other))
+    monkeypatch.chdir(tmp_path)
+    run = CliRunner().invoke
+    args = ["--detector", "truth", "--limit", "20", "--no-mgp"]
+    for session, folder in ((sim, "s_bag"), (other, "s_bag-2"), (sim, "s_bag")):  # the same session: its own folder again
+        r = run(cli, ["replay", str(session), *args])
+        assert r.exit_code == 0, r.output
+        rj = json.loads((tmp_path / "runs" / "replay" / folder / "run.json").read_text())
+        assert rj["session"] == str(session.resolve())
+    assert sorted(p.name for p in (tmp_path / "runs" / "replay").iterdir()) == ["s_bag", "s_bag-2"]
+    assert read_marker(tmp_path / "runs" / "replay" / "s_bag-2") == {
+        "kind": "replay",
+        "owner": str(other.resolve()),
+        "semmap": ANY,
+    }
+    # A folder of the user's: refused, one line, nothing in it touched; --force writes into it.
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "map.yaml").write_text("image: my_map.pgm\n")
+    r = run(cli, ["replay", str(sim), "--out", str(mine), *args])
+    assert r.exit_code == 2 and r.output.strip().splitlines()[-1] == (
+        f"Error: {mine}: exists and holds files semmap did not write; choose another --out (or pass --force)"
+    )
+    assert sorted(p.name for p in mine.iterdir()) == ["map.yaml"] and (mine / "map.yaml").read_text() == "image: my_map.pgm\n"
+    # Another session's run folder given as --out: refused too.
+    r = run(cli, ["replay", str(other), "--out", str(tmp_path / "runs" / "replay" / "s_bag"), *args])
+    assert r.exit_code == 2 and f"holds the replay of {sim.resolve()}" in r.output
+    r = run(cli, ["replay", str(sim), "--out", str(mine), "--force", *args])
+    assert r.exit_code == 0, r.output
+    assert (mine / "run.json").exists() and (mine / MARKER).exists()
+    # A run folder of an older semmap (no marker, a run.json) is recognised as that session's.
+    (tmp_path / "runs" / "replay" / "s_bag" / MARKER).unlink()
+    r = run(cli, ["replay", str(sim), *args])
+    assert r.exit_code == 0 and not (tmp_path / "runs" / "replay" / "s_bag-3").exists()
 
 
 def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:

@@ -224,6 +224,22 @@ def test_report_of_runs_training_and_benchmarks(paper: dict[str, Any], extra: di
     ).replace(str(out), "X")
 
 
+def test_a_rebuild_removes_only_the_figures_semmap_drew(paper: dict[str, Any], tmp_path: Path) -> None:
+    """Issue 16: ``report --out DIR`` deleted ``DIR/figures/my_plot.png``, a file no build had drawn."""
+    w = paper["out"] / "work"
+    out = tmp_path / "rep"
+    r = run("report", str(w / "replay" / "lab_mgp"), str(w / "bench_fusion.json"), "--out", str(out))
+    assert r.exit_code == 0, r.output
+    first = {p.name for p in (out / "figures").glob("*.png")}
+    assert "timing_stages.png" in first
+    (out / "figures" / "my_plot.png").write_bytes(b"\x89PNG mine")
+    r = run("report", str(w / "bench_fusion.json"), "--out", str(out))  # no run: no stage figure this time
+    assert r.exit_code == 0, r.output
+    now = {p.name for p in (out / "figures").glob("*.png")}
+    assert "my_plot.png" in now and (out / "figures" / "my_plot.png").read_bytes() == b"\x89PNG mine"
+    assert "timing_stages.png" not in now  # drawn by the first build, not by this one: removed
+
+
 def test_mgp_strip_shows_frames_where_the_detector_gave_nothing(extra: dict[str, Path], tmp_path: Path) -> None:
     from reports.strip import find_recovery, read_detections
 
