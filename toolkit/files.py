@@ -6,7 +6,9 @@ import contextlib
 import json
 import os
 import shutil
+import socket
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -17,6 +19,44 @@ __all__ = ["MARKER", "atomic_output", "atomic_write_bytes", "atomic_write_text",
 
 MARKER = ".semmap.json"
 """The file semmap leaves in every output folder it writes: what it wrote there and for what."""
+
+
+_HOST = "".join(c if c.isalnum() else "_" for c in socket.gethostname())[:32] or "host"
+_LEGACY_STALE_S = 24 * 3600  # temporary folders without a process id in their name: stale after a day
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # it exists, owned by someone else
+        return True
+    return True
+
+
+def _sweep_stale(final: Path) -> None:
+    """Remove the temporary folders of ``final`` that killed runs left behind: those of a process of
+    this host that no longer runs (and, from versions that did not name the process, those older
+    than a day). A run that is killed cannot clean up after itself; the next one does."""
+    prefix = f".{final.name}."
+    try:
+        entries = [p for p in final.parent.iterdir() if p.name.startswith(prefix) and p.name.endswith(".tmp") and p.is_dir()]
+    except OSError:
+        return
+    for p in entries:
+        tag = p.name[len(prefix) : -len(".tmp")]
+        host, _, rest = tag.partition("-")
+        pid_text = rest.split("-", 1)[0]
+        if host == _HOST and pid_text.isdigit():
+            stale = int(pid_text) != os.getpid() and not _alive(int(pid_text))
+        else:
+            try:
+                stale = time.time() - p.stat().st_mtime > _LEGACY_STALE_S
+            except OSError:
+                stale = False
+        if stale:
+            shutil.rmtree(p, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -31,7 +71,8 @@ def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> I
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    _sweep_stale(final)
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{final.name}.{_HOST}-{os.getpid()}-", suffix=".tmp", dir=final.parent))
     tmp = tmp_dir / final.name
     try:
         yield tmp

@@ -1,0 +1,59 @@
+"""Atomic outputs: temporary folders of killed runs are swept by the next run, live ones never; output
+folders are claimed with a marker."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from toolkit.errors import UsageError
+from toolkit.files import _HOST, MARKER, atomic_write_bytes, claim_output_dir, read_marker
+
+
+def test_the_next_write_removes_what_killed_runs_left_and_nothing_else(tmp_path: Path) -> None:
+    """Issue 16: killed runs left ``.state.npz.<rand>.tmp/`` folders (18 MB for a bag) that later
+    successful runs never removed."""
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    dead = int(done.stdout)  # a process that has ended
+    stale = tmp_path / f".state.npz.{_HOST}-{dead}-abc.tmp"
+    live = tmp_path / f".state.npz.{_HOST}-{os.getppid()}-def.tmp"  # a running process (this test's parent)
+    other_host = tmp_path / f".state.npz.otherhost-{dead}-ghi.tmp"  # may be alive on its own machine
+    old_legacy, new_legacy = tmp_path / ".state.npz.k3j2h1.tmp", tmp_path / ".state.npz.q9w8e7.tmp"
+    unrelated = tmp_path / ".other.npz.zzz.tmp"
+    for d in (stale, live, other_host, old_legacy, new_legacy, unrelated):
+        d.mkdir()
+        (d / "state.npz").write_bytes(b"x" * 1000)
+    day_ago = time.time() - 2 * 24 * 3600
+    os.utime(old_legacy, (day_ago, day_ago))
+    os.utime(other_host, (day_ago, day_ago))
+    atomic_write_bytes(tmp_path / "state.npz", b"new")
+    assert (tmp_path / "state.npz").read_bytes() == b"new"
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "state.npz")
+    assert left == sorted(p.name for p in (live, new_legacy, unrelated))
+
+
+def test_claiming_an_output_folder(tmp_path: Path) -> None:
+    out = claim_output_dir(tmp_path / "run", "replay", "a.bag")
+    assert read_marker(out) == {"kind": "replay", "owner": "a.bag", "semmap": read_marker(out)["semmap"]}  # type: ignore[index]
+    (out / "map.pgm").write_bytes(b"P5")
+    assert claim_output_dir(out, "replay", "a.bag") == out  # the same owner again
+    with pytest.raises(UsageError, match=r"holds the replay of a\.bag; choose another --out \(or pass --force\)"):
+        claim_output_dir(out, "replay", "b.bag")
+    with pytest.raises(UsageError, match="holds semmap replay outputs, not report"):
+        claim_output_dir(out, "report")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(UsageError, match="exists and holds files semmap did not write"):
+        claim_output_dir(mine, "replay", "a.bag")
+    assert not (mine / MARKER).exists()
+    claim_output_dir(mine, "replay", "a.bag", force=True)
+    assert (mine / "notes.txt").read_text() == "keep" and read_marker(mine) is not None
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UsageError, match="exists and is not a folder"):
+        claim_output_dir(tmp_path / "file", "replay")
