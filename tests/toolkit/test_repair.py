@@ -158,6 +158,14 @@ def test_cli_repairs_an_image_a_folder_and_a_session(tmp_path: Path) -> None:
     assert (rep == 0).mean() < truth["frames"][0]["invalid_depth_fraction"]
     g = run(cli, ["repair", str(src / "f0.png"), str(tmp_path / "g.png"), "--range-ref", "guide"])
     assert g.exit_code == 2 and "needs --guide" in g.output
+    # Issue 16: frame.png and frame.npy both became frame.png (with --force: "wrote 2", one lost), and
+    # --force onto a folder ended in IsADirectoryError.
+    np.save(src / "f0.npy", d)
+    r = run(cli, ["repair", str(src), str(tmp_path / "both"), "--force"])
+    assert r.exit_code == 0 and "wrote 3 repaired depth images" in r.output, r.output
+    assert sorted(p.name for p in (tmp_path / "both").iterdir()) == ["f0_npy.png", "f0_png.png", "f1.png"]
+    r = run(cli, ["repair", str(src / "f0.png"), str(tmp_path / "both"), "--force"])
+    assert r.exit_code == 2 and r.output.strip().splitlines()[-1].startswith(f"Error: {tmp_path / 'both'}: is a folder; give")
 
 
 @pytest.mark.realdata

@@ -101,6 +101,8 @@ def run_repair(
         raise UsageError("range_ref = guide needs --guide (a registered gray or color image, or a folder of them)")
     is_image = src.is_file() and src.suffix.lower() in IMAGE_EXT
     if is_image:
+        if dst.is_dir():
+            raise UsageError(f"{dst}: is a folder; give the repaired image's file name (e.g. {dst / (src.stem + '.png')})")
         if dst.exists() and not force:
             raise UsageError(f"{dst}: already exists; pass --force to overwrite")
         d = load_depth(src, depth_scale)
@@ -114,7 +116,10 @@ def run_repair(
         files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_EXT)
         if not files:
             raise UsageError(f"{src}: no depth images ({', '.join(sorted(IMAGE_EXT))})")
-        jobs = [(p.stem + ".png", p) for p in files[:limit]]
+        files = files[:limit]
+        stems = [p.stem for p in files]
+        # frame.png and frame.npy would both become frame.png: colliding names keep their type (frame_npy.png)
+        jobs = [(p.stem + (f"_{p.suffix[1:].lower()}" if stems.count(p.stem) > 1 else "") + ".png", p) for p in files]
     dst.mkdir(parents=True, exist_ok=True)
     filled = unfilled = n = 0
     if jobs:
