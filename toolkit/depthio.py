@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -17,9 +18,18 @@ def load_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray
     """Depth in metres (float32, 0 = invalid) from a 16-bit PNG/PGM (units per metre ``depth_scale``,
     default 1000 = mm; TUM uses 5000), a 32-bit float TIFF/EXR/PFM in metres, or a ``.npy``."""
     p = Path(path)
-    arr = np.load(p) if p.suffix.lower() == ".npy" else cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if depth_scale is not None and not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise UsageError(f"--depth-scale {depth_scale}: must be a positive number of units per metre (mm: 1000, TUM: 5000)")
+    try:
+        arr = np.load(p, allow_pickle=False) if p.suffix.lower() == ".npy" else cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    except (ValueError, EOFError, OSError, cv2.error) as err:  # an empty, truncated or foreign .npy; a damaged image
+        raise UsageError(
+            f"{p}: cannot read as a depth {'array' if p.suffix.lower() == '.npy' else 'image'} ({type(err).__name__})"
+        ) from None
     if arr is None:
         raise UsageError(f"{p}: cannot read as an image")
+    if not isinstance(arr, np.ndarray):
+        raise UsageError(f"{p}: holds no array")
     if arr.ndim != 2:
         raise UsageError(f"{p}: depth must be single-channel, got shape {arr.shape}")
     if arr.dtype == np.uint16:

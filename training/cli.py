@@ -103,7 +103,13 @@ def eval_cmd(**opts: Any) -> None:
 @click.command("detect", context_settings=CONTEXT)
 @weights_option("Trained Light_L checkpoint (default: random weights).")
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(min=1), help="Batched case size.")
-@click.option("--min-seconds", default=3.0, show_default=True, type=float, help="Time each case for at least this long.")
+@click.option(
+    "--min-seconds",
+    default=3.0,
+    show_default=True,
+    type=click.FloatRange(min=0.01, max=3600.0),
+    help="Time each case for at least this long.",
+)
 @click.option("--no-vgg", is_flag=True, help="Skip the VGG16 baseline.")
 @json_out_options
 def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bool, as_json: bool, out: str | None) -> None:

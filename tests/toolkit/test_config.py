@@ -54,6 +54,10 @@ def test_unknown_section(tmp_path: Path) -> None:
         ({"camera": {"translation_m": [0, 0]}}, r"expected 3 values, got 2"),
         ({"repair": {"enabled": "yes"}}, r"expected true or false"),
         ({"session": "x"}, r"expected a mapping"),
+        # issue 16: NaN passed every range check (threshold: .nan gave an empty map)
+        ({"fusion": {"threshold": float("nan")}}, r"fusion\.threshold: nan is not a finite number"),
+        ({"mapping": {"grid_margin_m": float("inf")}}, r"mapping\.grid_margin_m: inf is not a finite number"),
+        ({"camera": {"translation_m": [0, float("nan"), 0]}}, r"camera\.translation_m\[1\]: nan is not a finite number"),
     ],
 )
 def test_bad_values_are_rejected(data: dict, pattern: str) -> None:
@@ -73,6 +77,23 @@ def test_missing_and_malformed_files(tmp_path: Path) -> None:
     p.write_text("repair: [1, 2\n")
     with pytest.raises(ConfigError, match=r"broken\.yaml: not valid YAML at line"):
         load_config(p)
+    # issue 16: a YAML error over several lines, a non-UTF-8 file as exit 1 "internal error"
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+
+    (tmp_path / "nan.yaml").write_text("fusion:\n  threshold: .nan\n")
+    (tmp_path / "latin1.yaml").write_bytes("# caf\xe9\nrepair: {}\n".encode("latin-1"))
+    (tmp_path / "scan.yaml").write_text("repair:\n  window_px: 11\n bad: [\n")
+    for name, pattern in (
+        ("nan.yaml", "fusion.threshold: nan is not a finite number"),
+        ("latin1.yaml", "not a UTF-8 text file (byte 5 is 0xe9); save the config as UTF-8"),
+        ("scan.yaml", "not valid YAML at line"),
+    ):
+        r = CliRunner().invoke(cli, ["config", "show", "--config", str(tmp_path / name)])
+        assert r.exit_code == 2, r.output
+        lines = r.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"Error: {tmp_path / name}") and pattern in lines[0], r.output
 
 
 def test_init_refuses_to_overwrite(tmp_path: Path) -> None:

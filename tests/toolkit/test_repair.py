@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from toolkit.cli.main import cli
 from toolkit.config import RepairConfig
 from toolkit.depthio import load_depth, save_depth_png
+from toolkit.errors import UsageError
 from toolkit.repair import repair_depth, repair_reference
 from toolkit.repair_eval import metrics, nearest_fill, normalized_convolution
 
@@ -126,6 +127,25 @@ def test_depth_io_round_trip_and_scales(tmp_path: Path) -> None:
     (tmp_path / "bad.png").write_bytes(b"not an image")
     r = CliRunner().invoke(cli, ["repair", str(tmp_path / "bad.png"), str(tmp_path / "o.png")])
     assert r.exit_code == 2 and "bad.png: cannot read as an image" in r.output
+    # issue 16: an empty or garbage .npy was an internal error; --depth-scale 0 was silently 1000, -5 made
+    # every pixel invalid; --limit 0 and -1 were taken
+    (tmp_path / "empty.npy").write_bytes(b"")
+    (tmp_path / "junk.npy").write_bytes(b"\x93NUMPY garbage" * 3)
+    save_depth_png(tmp_path / "ok.png", d)
+    for args, pattern in (
+        (["empty.npy", "o.png"], "empty.npy: cannot read as a depth array"),
+        (["junk.npy", "o.png"], "junk.npy: cannot read as a depth array"),
+        (["ok.png", "o.png", "--depth-scale", "0"], "Invalid value for '--depth-scale'"),
+        (["ok.png", "o.png", "--depth-scale", "-5"], "Invalid value for '--depth-scale'"),
+        (["ok.png", "o.png", "--depth-scale", "nan"], "--depth-scale nan: must be a positive number"),
+        ([".", "out", "--limit", "0"], "Invalid value for '--limit'"),
+        ([".", "out", "--limit", "-1"], "Invalid value for '--limit'"),
+    ):
+        r = CliRunner().invoke(cli, ["repair", *[str(tmp_path / a) if k < 2 else a for k, a in enumerate(args)]])
+        assert r.exit_code == 2 and "internal error" not in r.output and pattern in r.output, (args, r.output)
+        assert "Traceback" not in r.output
+    with pytest.raises(UsageError, match="--depth-scale 0.0: must be a positive number"):
+        load_depth(tmp_path / "ok.png", 0.0)
 
 
 def test_cli_repairs_an_image_a_folder_and_a_session(tmp_path: Path) -> None:

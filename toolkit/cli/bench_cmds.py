@@ -95,7 +95,13 @@ def bench_simulate_cmd(frames: int, formats: tuple[str, ...], world: str, jpeg: 
 @click.command("repair", context_settings=CONTEXT)
 @config_option
 @click.option("--batch", default=16, show_default=True, type=click.IntRange(min=1), help="Frames per batched call.")
-@click.option("--min-seconds", default=1.0, show_default=True, type=float, help="Time each case for at least this long.")
+@click.option(
+    "--min-seconds",
+    default=1.0,
+    show_default=True,
+    type=click.FloatRange(min=0.01, max=3600.0),
+    help="Time each case for at least this long.",
+)
 @click.option("--no-reference", is_flag=True, help="Skip the (slow) plain-Python reference.")
 @json_out_options
 def bench_repair_cmd(
@@ -118,7 +124,13 @@ def bench_repair_cmd(
 
 @click.command("mgp", context_settings=CONTEXT)
 @click.option("--boxes", default=10, show_default=True, type=click.IntRange(min=1), help="Boxes per frame.")
-@click.option("--min-seconds", default=2.0, show_default=True, type=float, help="Time each case for at least this long.")
+@click.option(
+    "--min-seconds",
+    default=2.0,
+    show_default=True,
+    type=click.FloatRange(min=0.01, max=3600.0),
+    help="Time each case for at least this long.",
+)
 @json_out_options
 def bench_mgp_cmd(boxes: int, min_seconds: float, as_json: bool, out: str | None) -> None:
     """Milliseconds per frame of motion-guided propagation on one core, beside the literal per-box algorithm.

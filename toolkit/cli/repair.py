@@ -189,7 +189,12 @@ def _repair_cfg(config_path: str | None, **over: Any) -> Any:
 @click.argument("out", type=click.Path())
 @config_option
 @_repair_options
-@click.option("--depth-scale", type=float, default=None, help="Units per metre of integer depth (default 1000 = mm; TUM: 5000).")
+@click.option(
+    "--depth-scale",
+    type=click.FloatRange(min=0, min_open=True, max=1e9),
+    default=None,
+    help="Units per metre of integer depth (default 1000 = mm; TUM: 5000).",
+)
 @click.option(
     "--guide",
     "guide_path",
@@ -198,7 +203,7 @@ def _repair_cfg(config_path: str | None, **over: Any) -> Any:
     help="Registered gray/color image or folder (range_ref=guide).",
 )
 @click.option("--topic", default=None, help="Depth topic of a session INPUT (default: the detected depth role).")
-@click.option("--limit", type=int, default=None, help="Repair at most this many images/messages.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Repair at most this many images/messages.")
 @click.option("--preview", is_flag=True, help="Also write a colour-mapped before/after picture per image (<name>_preview.png).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def repair_cmd(

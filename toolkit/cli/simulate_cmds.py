@@ -147,10 +147,16 @@ def simulate_session_cmd(
     "--view-spread",
     default=math.degrees(1.3),
     show_default="74.5",
-    type=float,
+    type=click.FloatRange(min=0.0, max=180.0),
     help="Degrees either side of an object's front that its views come from (180: every side).",
 )
-@click.option("--min-distance", default=0.8, show_default=True, type=float, help="Nearest view to an object's face, metres.")
+@click.option(
+    "--min-distance",
+    default=0.8,
+    show_default=True,
+    type=click.FloatRange(min=0.05, max=50.0),
+    help="Nearest view to an object's face, metres.",
+)
 @click.option("--force", is_flag=True, help="Replace OUT_DIR if it holds something else.")
 @json_option()
 def simulate_dataset_cmd(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import types
 import typing
@@ -63,6 +64,8 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any]) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         out = float(value)
+        if not math.isfinite(out):
+            raise ConfigError(f"{where}: {value!r} is not a finite number")
     elif tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
@@ -134,14 +137,19 @@ def load_config(path: str | os.PathLike[str] | None) -> PipelineConfig:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError as err:
         raise ConfigError(f"{p}: config file not found") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{p}: not a UTF-8 text file (byte {err.start} is {err.object[err.start]:#04x}); save the config as UTF-8"
+        ) from None
     except OSError as err:
         raise ConfigError(f"{p}: cannot read config file: {err.strerror}") from err
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
-        line = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{line}: {getattr(err, 'problem', err)}") from err
+        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        why = " ".join(str(getattr(err, "problem", None) or err).split())  # one line, whatever YAML said
+        raise ConfigError(f"{p}: not valid YAML{line}: {why}") from None
     return config_from_dict(data, source=str(p))
 
 
