@@ -144,7 +144,7 @@ def test_depth_io_round_trip_and_scales(tmp_path: Path) -> None:
         r = CliRunner().invoke(cli, ["repair", *[str(tmp_path / a) if k < 2 else a for k, a in enumerate(args)]])
         assert r.exit_code == 2 and "internal error" not in r.output and pattern in r.output, (args, r.output)
         assert "Traceback" not in r.output
-    with pytest.raises(UsageError, match="--depth-scale 0.0: must be a positive number"):
+    with pytest.raises(UsageError, match=r"--depth-scale 0\.0: must be a positive number"):
         load_depth(tmp_path / "ok.png", 0.0)
 
 
