@@ -34,7 +34,7 @@ from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
 from toolkit.pipelined import thread_budget
 from toolkit.provenance import path_checksum
-from toolkit.sim.session import truth_path
+from toolkit.sim.session import load_truth, truth_path
 
 __all__ = ["DEFAULT_CASES", "SCALING_GRIDS", "SCALING_SIZES", "bench_replay", "bench_replay_scaling", "parse_case"]
 
@@ -105,7 +105,7 @@ def bench_replay(
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, runtime=runtime))
     src = Path(session)
     tf = truth_path(src)
-    truth = json.loads(tf.read_text()) if tf.exists() else None
+    truth = load_truth(tf) if tf.exists() else None
     det, name = make_detector(detector_kind, cfg.detector, weights, truth, tf, thread_budget(cfg.compute).detector)
     classes = tuple(det.classes)
     if detector_kind != "truth":

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
 from toolkit.pipelined import thread_budget
-from toolkit.sim.session import truth_path
+from toolkit.sim.session import load_truth, truth_path
 
 __all__ = ["ReplayRequest", "run_replay"]
 
@@ -45,7 +44,7 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, **over))
     src = Path(session)
     tf = Path(req.truth_file) if req.truth_file else truth_path(src)
-    truth = json.loads(tf.read_text()) if tf.exists() else None
+    truth = load_truth(tf) if tf.exists() else None
     det, _ = make_detector(req.detector_kind, cfg.detector, req.weights, truth, tf, thread_budget(cfg.compute).detector)
     classes = tuple(det.classes)
     if truth is not None and list(truth["classes"]) != list(classes):

@@ -302,12 +302,9 @@ def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None) -> d
             raise UsageError(f"{run_dir}: no truth file given and {cand} does not exist; pass TRUTH.json")
         truth_file = cand
     tf = Path(truth_file)
-    try:
-        truth = json.loads(tf.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise UsageError(f"{tf}: not a readable truth file: {err}") from err
-    if not isinstance(truth, dict) or not {"classes", "frames", "world"} <= set(truth):
-        raise UsageError(f"{tf}: not a semmap truth file (needs classes, frames and world)")
+    from toolkit.sim.session import load_truth
+
+    truth = load_truth(tf)
     classes = tuple(truth["classes"])
     labels = {o["label"] for o in data.get("objects", [])}
     if not labels <= set(classes):

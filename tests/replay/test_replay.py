@@ -437,6 +437,13 @@ def test_eval_map_scores_a_run_folder_and_names_what_is_missing(sim: Path, tmp_p
     bad.write_text('{"classes": []}')
     wrong = CliRunner().invoke(cli, ["eval", "map", str(run_dir), str(bad)])
     assert wrong.exit_code == 2 and "not a semmap truth file" in wrong.output
+    # issue 16: replay --truth with a file without classes was an internal error (KeyError)
+    nocls = tmp_path / "nocls.json"
+    nocls.write_text('{"frames": [], "world": {}}')
+    r = CliRunner().invoke(cli, ["replay", str(sim), "--detector", "truth", "--truth", str(nocls), "--out", str(tmp_path / "t")])
+    assert r.exit_code == 2 and r.output.strip().splitlines()[-1] == (
+        f"Error: {nocls}: not a semmap truth file: 'classes' is missing, not a list"
+    )
 
 
 def test_the_detector_kind_rule_is_one_for_every_command(tmp_path: Path) -> None:

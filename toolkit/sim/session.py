@@ -153,6 +153,31 @@ def truth_path(session: str | Path) -> Path:
     return p.with_name(p.name.rstrip("/") + ".truth.json")
 
 
+def load_truth(path: str | Path) -> dict[str, Any]:
+    """A simulated session's ground truth (``<session>.truth.json``), checked for what the oracle and
+    the map evaluation read: ``classes`` (names), ``frames`` and ``world`` (its ``objects``).
+
+    Raises:
+        UsageError: unreadable, not JSON, or a key missing or of the wrong type, naming the file and key.
+    """
+    p = Path(path)
+    try:
+        truth = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise UsageError(f"{p}: not a readable truth file ({type(err).__name__}: {' '.join(str(err).split())[:120]})") from None
+    if not isinstance(truth, dict):
+        raise UsageError(f"{p}: not a semmap truth file (a JSON {type(truth).__name__}, not an object)")
+    for key, kind in (("classes", list), ("frames", list), ("world", dict)):
+        if not isinstance(truth.get(key), kind):
+            what = "missing" if key not in truth else f"a {type(truth[key]).__name__}"
+            raise UsageError(f"{p}: not a semmap truth file: '{key}' is {what}, not a {kind.__name__}")
+    if not all(isinstance(c, str) and c for c in truth["classes"]):
+        raise UsageError(f"{p}: 'classes' must be a list of class names")
+    if not isinstance(truth["world"].get("objects", []), list):
+        raise UsageError(f"{p}: 'world.objects' must be a list")
+    return truth
+
+
 def _ns(t_s: float) -> int:
     return round(t_s * 1e9)
 
