@@ -251,7 +251,7 @@ def replay(
             "runtime": getattr(detector, "runtime", None),
             "repair": f"{cfg.repair.backend} on {cfg.repair.device}",
         },
-        "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb": max([peak_rss_mb(), *(mb for _, mb in rss)]),  # the kernel's peak is updated lazily
         "rss_mb_by_frame": rss,
         "commit": git_commit(),
         "session_checksum": path_checksum(session),

@@ -58,18 +58,25 @@ def path_checksum(path: str | os.PathLike[str]) -> str:
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far, MiB (Linux reports kB, macOS bytes)."""
+    """Peak resident memory of this process so far, MiB (Linux reports kB, macOS bytes). Linux updates
+    the peak lazily, so the resident memory now may be above it: the larger of the two."""
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return round(r / (1024 * 1024 if sys.platform == "darwin" else 1024), 1)
+    peak = round(r / (1024 * 1024 if sys.platform == "darwin" else 1024), 1)
+    return max(peak, _current_rss_mb() or 0.0)
+
+
+def _current_rss_mb() -> float | None:
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return round(pages * os.sysconf("SC_PAGE_SIZE") / (1024 * 1024), 1)
 
 
 def rss_mb() -> float:
     """Resident memory of this process now, MiB (``/proc/self/statm``; the peak so far where there is none)."""
-    try:
-        pages = int(Path("/proc/self/statm").read_text().split()[1])
-    except (OSError, ValueError, IndexError):
-        return peak_rss_mb()
-    return round(pages * os.sysconf("SC_PAGE_SIZE") / (1024 * 1024), 1)
+    now = _current_rss_mb()
+    return peak_rss_mb() if now is None else now
 
 
 def usable_cpus() -> int:
