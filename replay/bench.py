@@ -86,6 +86,14 @@ def parse_case(text: str) -> Case:
     return int(every), mgp, int(workers) if workers else None
 
 
+def _median_round(rounds: list[dict[str, Any]], key: str) -> dict[str, Any]:
+    """The round of one case with the median ``key`` (the lower middle one of an even count), with every
+    round's ``key`` beside it as ``<key>_rounds``."""
+    row = dict(sorted(rounds, key=lambda r: r[key] or 0.0)[(len(rounds) - 1) // 2])
+    row[f"{key}_rounds"] = [r[key] for r in rounds]
+    return row
+
+
 def bench_replay(
     session: str | Path,
     cfg: PipelineConfig | None = None,
@@ -152,10 +160,7 @@ def bench_replay(
             shutil.rmtree(res.out, ignore_errors=True)
     rows = []
     for done in runs:
-        by_speed = sorted(done, key=lambda r: r["x_real_time"] or 0.0)
-        row = dict(by_speed[(len(by_speed) - 1) // 2])  # the median round (the lower middle one of an even count)
-        row["x_real_time_rounds"] = [r["x_real_time"] for r in done]
-        rows.append(row)
+        rows.append(_median_round(done, "x_real_time"))
     for row in rows:  # against the sequential loop of the same case in this run
         base = next(
             (r for r in rows if r["workers"] == 0 and (r["detect_every"], r["mgp"]) == (row["detect_every"], row["mgp"])), None
@@ -281,10 +286,8 @@ def bench_replay_scaling(
             )
             shutil.rmtree(res.out, ignore_errors=True)
     rows = []
-    for done in runs:  # the median round of each case (the lower middle one of an even count)
-        row = dict(sorted(done, key=lambda r: r["ms_per_frame"])[(len(done) - 1) // 2])
-        row["ms_per_frame_rounds"] = [r["ms_per_frame"] for r in done]
-        rows.append(row)
+    for done in runs:
+        rows.append(_median_round(done, "ms_per_frame"))
     at = {r["grid_cells"]: r["ms_per_frame"] for r in rows if tuple(r["color_size"]) == tuple(grid_size)}
     growth = round(at[max(grids)] / at[small], 3) if max(grids) in at and small in at and at[small] else None
     results = {

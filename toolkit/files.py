@@ -134,5 +134,8 @@ def claim_output_dir(
     p.mkdir(parents=True, exist_ok=True)
     from toolkit.version import __version__
 
-    atomic_write_text(p / MARKER, json.dumps({"kind": kind, "owner": owner, "semmap": __version__}) + "\n")
+    text = json.dumps({"kind": kind, "owner": owner, "semmap": __version__}) + "\n"
+    marker = p / MARKER
+    if not marker.is_file() or marker.read_text(encoding="utf-8", errors="replace") != text:  # written once per change
+        atomic_write_text(marker, text)
     return p

@@ -13,6 +13,7 @@ from toolkit.cli.options import (
     device_option,
     json_option,
     json_out_options,
+    min_seconds_option,
     path_option,
     runtime_option,
     weights_option,
@@ -103,13 +104,7 @@ def eval_cmd(**opts: Any) -> None:
 @click.command("detect", context_settings=CONTEXT)
 @weights_option("Trained Light_L checkpoint (default: random weights).")
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(min=1), help="Batched case size.")
-@click.option(
-    "--min-seconds",
-    default=3.0,
-    show_default=True,
-    type=click.FloatRange(min=0.01, max=3600.0),
-    help="Time each case for at least this long.",
-)
+@min_seconds_option(3.0)
 @click.option("--no-vgg", is_flag=True, help="Skip the VGG16 baseline.")
 @json_out_options
 def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bool, as_json: bool, out: str | None) -> None:

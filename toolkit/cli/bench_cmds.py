@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from toolkit.cli.main import CONTEXT, PluginGroup
-from toolkit.cli.options import config_option, json_out_options, write_json_or_echo
+from toolkit.cli.options import config_option, json_out_options, min_seconds_option, write_json_or_echo
 from toolkit.config import load_config
 from toolkit.realdata import realdata_root
 
@@ -95,13 +95,7 @@ def bench_simulate_cmd(frames: int, formats: tuple[str, ...], world: str, jpeg: 
 @click.command("repair", context_settings=CONTEXT)
 @config_option
 @click.option("--batch", default=16, show_default=True, type=click.IntRange(min=1), help="Frames per batched call.")
-@click.option(
-    "--min-seconds",
-    default=1.0,
-    show_default=True,
-    type=click.FloatRange(min=0.01, max=3600.0),
-    help="Time each case for at least this long.",
-)
+@min_seconds_option(1.0)
 @click.option("--no-reference", is_flag=True, help="Skip the (slow) plain-Python reference.")
 @json_out_options
 def bench_repair_cmd(
@@ -124,13 +118,7 @@ def bench_repair_cmd(
 
 @click.command("mgp", context_settings=CONTEXT)
 @click.option("--boxes", default=10, show_default=True, type=click.IntRange(min=1), help="Boxes per frame.")
-@click.option(
-    "--min-seconds",
-    default=2.0,
-    show_default=True,
-    type=click.FloatRange(min=0.01, max=3600.0),
-    help="Time each case for at least this long.",
-)
+@min_seconds_option(2.0)
 @json_out_options
 def bench_mgp_cmd(boxes: int, min_seconds: float, as_json: bool, out: str | None) -> None:
     """Milliseconds per frame of motion-guided propagation on one core, beside the literal per-box algorithm.

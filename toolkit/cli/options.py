@@ -31,6 +31,7 @@ __all__ = [
     "json_option",
     "json_out_options",
     "load_effective_config",
+    "min_seconds_option",
     "path_option",
     "realdata_option",
     "runtime_option",
@@ -84,6 +85,17 @@ def fraction_option(name: str, default: float, help: str, *, dest: str | None = 
     """A share in ``[0, 1)`` with its default shown."""
     decls = (name, dest) if dest else (name,)
     return click.option(*decls, default=default, show_default=True, type=click.FloatRange(0, 1, max_open=True), help=help)
+
+
+def min_seconds_option(default: float) -> Decorator:
+    """``--min-seconds``: how long a benchmark times each case, at least."""
+    return click.option(
+        "--min-seconds",
+        default=default,
+        show_default=True,
+        type=click.FloatRange(min=0.01, max=3600.0),
+        help="Time each case for at least this long.",
+    )
 
 
 def json_option(help: str = "Print the summary as JSON.") -> Decorator:
