@@ -104,6 +104,10 @@ class _Item:
     order: tuple[int, int]
 
 
+def _int_or_zero(v: Any) -> int:
+    return v if isinstance(v, int) and not isinstance(v, bool) else 0
+
+
 def choose_annotation(task: dict[str, Any]) -> tuple[str, dict[str, Any] | None]:
     """``(state, annotation)``: ``labelled`` with the annotation used, or ``unlabelled`` / ``skipped``."""
     anns = [a for a in task.get("annotations") or [] if isinstance(a, dict)]
@@ -114,7 +118,7 @@ def choose_annotation(task: dict[str, Any]) -> tuple[str, dict[str, Any] | None]
         return "skipped", None
     gt = [a for a in usable if a.get("ground_truth")]
     pool = gt or usable
-    best = max(pool, key=lambda a: (str(a.get("updated_at") or a.get("created_at") or ""), int(a.get("id") or 0)))
+    best = max(pool, key=lambda a: (str(a.get("updated_at") or a.get("created_at") or ""), _int_or_zero(a.get("id"))))
     return "labelled", best
 
 
@@ -182,6 +186,13 @@ def _check_task(task: Any, index: int) -> None:
     stamp = data.get("stamp_ns")
     if stamp is not None and (isinstance(stamp, bool) or not isinstance(stamp, int)):
         raise UsageError(f"task {tid}: data.stamp_ns {stamp!r} is not an integer (nanoseconds)")
+    for key in ("session", "frame"):
+        v = data.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, str | int)):
+            raise UsageError(f"task {tid}: data.{key} {v!r} is not a name")
+    anns = task.get("annotations")
+    if anns is not None and not isinstance(anns, list):
+        raise UsageError(f"task {tid}: 'annotations' is a {type(anns).__name__}, not a list")
 
 
 def _inside(root: Path, rel: str) -> Path | None:
@@ -335,7 +346,9 @@ def convert_tasks(
             assert ann is not None
             labelled.append((t, ann))
     if not spec.classes:
-        found = sorted({name for _, a in labelled for name, _ in rectangles_of(a.get("result") or [], 100, 100)})
+        found = sorted(
+            {name for t, a in labelled for name, _ in rectangles_of(a.get("result") or [], 100, 100, f"task {t.get('id')}")}
+        )
         classes = found
     with atomic_output(out, directory=True) as tmp:
         (tmp / "JPEGImages").mkdir(parents=True)
@@ -354,7 +367,7 @@ def convert_tasks(
             names_used.add(fn)
             (tmp / "JPEGImages" / fn).write_bytes(data)
             boxes = []
-            for name, box in rectangles_of(ann.get("result") or [], w, h):
+            for name, box in rectangles_of(ann.get("result") or [], w, h, f"task {t.get('id')}"):
                 if box[2] - box[0] < 1 or box[3] - box[1] < 1:
                     res.boxes_dropped += 1
                     continue

@@ -19,7 +19,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 from numpy.typing import NDArray
 
-from toolkit.errors import UsageError
+from toolkit.errors import InputError, UsageError
 from toolkit.records import Detections
 
 __all__ = [
@@ -158,20 +158,41 @@ def prediction_result(dets: Detections, cfg: LabelConfig, width: int, height: in
     return out
 
 
-def rectangles_of(result: list[dict[str, Any]], width: int, height: int) -> list[tuple[str, NDArray[np.float64]]]:
+def rectangles_of(
+    result: list[dict[str, Any]], width: int, height: int, where: str = "result"
+) -> list[tuple[str, NDArray[np.float64]]]:
     """``(label, xyxy pixel box)`` of every labelled rectangle of an annotation or prediction result.
 
     Regions that are not rectangles, or carry no label, are left out.
+
+    Raises:
+        InputError: a region that is not an object, labels that are not a list of strings, or a
+            coordinate that is not a finite number (``where`` names the task in the message).
     """
+    if not isinstance(result, list):
+        raise InputError(f"{where}: 'result' is a {type(result).__name__}, not a list of regions")
     out = []
-    for r in result:
+    for i, r in enumerate(result):
+        if not isinstance(r, dict):
+            raise InputError(f"{where}, region {i}: a {type(r).__name__}, not an object")
         v = r.get("value") or {}
+        if not isinstance(v, dict):
+            raise InputError(f"{where}, region {i}: 'value' is a {type(v).__name__}, not an object")
         names = v.get("rectanglelabels") or v.get("labels") or []
         if r.get("type") not in ("rectanglelabels", "rectangle", "labels") or not names:
             continue
+        if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+            raise InputError(f'{where}, region {i}: labels {names!r} are not a list of names (Label Studio writes ["sofa"])')
         if not all(k in v for k in ("x", "y", "width", "height")):
             continue
-        out.append((str(names[0]), percent_to_xyxy(v, width, height)))
+        for k in ("x", "y", "width", "height", "rotation"):
+            x = v.get(k, 0.0)
+            if x is None and k == "rotation":
+                continue
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                unit = "degrees" if k == "rotation" else "percent of the image"
+                raise InputError(f"{where}, region {i}: value.{k} = {x!r} is not a finite number ({unit})")
+        out.append((names[0], percent_to_xyxy(v, width, height)))
     return out
 
 

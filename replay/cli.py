@@ -98,11 +98,12 @@ def query(run_dir: str, label: str, as_json: bool) -> None:
     from pathlib import Path
 
     from toolkit.errors import UsageError
+    from toolkit.runfiles import read_semantic_map
 
     f = Path(run_dir) / "semantic_map.json"
     if not f.exists():
         raise UsageError(f"{run_dir}: no semantic_map.json (not a replay run folder)")
-    data = json.loads(f.read_text())
+    data = read_semantic_map(f)
     objs = [o for o in data["objects"] if o["label"] == label]
     if as_json:
         click.echo(json.dumps(objs, indent=1))

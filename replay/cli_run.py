@@ -9,7 +9,7 @@ from typing import Any
 
 import click
 
-from replay.run import default_run_dir, replay
+from replay.run import counts, default_run_dir, replay
 from toolkit.config import PipelineConfig
 from toolkit.errors import UsageError
 from toolkit.pipeline import make_detector
@@ -76,6 +76,10 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
     click.echo(
         f"replayed {res.used} of {res.frames} frames in {res.seconds:.1f} s ({fps:.1f} frames/s); {len(res.semantic_map.objects)} objects"
     )
+    if res.dropped:
+        click.echo(f"dropped frames: {counts(res.dropped)}")
+    if res.skipped:
+        click.echo(f"left out (messages or transforms): {counts(res.skipped)}")
     for o in res.semantic_map.objects:
         cx, cy = o.centre_m
         click.echo(

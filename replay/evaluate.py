@@ -19,15 +19,15 @@ files alone (``semantic_map.json``, ``detections.jsonl``, ``run.json``).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from toolkit.errors import UsageError
+from toolkit.errors import InputError, UsageError
 from toolkit.records import Detections
+from toolkit.runfiles import number, read_detections_jsonl, read_json_object, read_semantic_map
 from toolkit.semantic_map import MapObject, SemanticMap
 from toolkit.sim.oracle import detectable, match_frame
 
@@ -243,12 +243,10 @@ def frame_eval_from(jsonl: Path, classes: tuple[str, ...]) -> list[dict[str, Any
             classes,
         )
 
-    out = []
-    with jsonl.open() as f:
-        for line in f:
-            r = json.loads(line)
-            out.append({"stamp_ns": r["stamp_ns"], "fresh": dets(r["fresh"], False), "merged": dets(r["boxes"], True)})
-    return out
+    return [
+        {"stamp_ns": r["stamp_ns"], "fresh": dets(r["fresh"], False), "merged": dets(r["boxes"], True)}
+        for r in read_detections_jsonl(jsonl, classes)
+    ]
 
 
 def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> dict[str, Any]:
@@ -288,16 +286,15 @@ def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None) -> d
     for f in (run_file, map_file):
         if not f.exists():
             raise UsageError(f"{run_dir}: no {f.name} (not a finished replay run folder)")
-    try:
-        run = json.loads(run_file.read_text())
-        data = json.loads(map_file.read_text())
-    except json.JSONDecodeError as err:
-        raise UsageError(f"{run_dir}: cannot read run.json/semantic_map.json: {err}") from err
+    run = read_json_object(run_file, "replay record")
+    data = read_semantic_map(map_file)
     if truth_file is None:
         from toolkit.sim.session import truth_path
 
-        named = run.get("truth_file")
-        cand = Path(named) if named else truth_path(run.get("session", ""))
+        named, session = run.get("truth_file"), run.get("session")
+        if not isinstance(named, str | None) or not isinstance(session, str | None):
+            raise InputError(f"{run_file}: truth_file {named!r} or session {session!r} is not a path")
+        cand = Path(named) if named else truth_path(session or "")
         if not cand.exists():
             raise UsageError(f"{run_dir}: no truth file given and {cand} does not exist; pass TRUTH.json")
         truth_file = cand
@@ -310,7 +307,10 @@ def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None) -> d
     if not labels <= set(classes):
         raise UsageError(f"{tf}: classes {list(classes)} do not include the map's {sorted(labels - set(classes))}")
     smap = SemanticMap.from_json(data)
-    max_range = float(run.get("config", {}).get("fusion", {}).get("max_range_m", 4.5))
+    fusion = run.get("config", {}).get("fusion", {}) if isinstance(run.get("config", {}), dict) else None
+    if not isinstance(fusion, dict):
+        raise InputError(f"{run_file}: config.fusion is not an object")
+    max_range = number(fusion.get("max_range_m", 4.5), f"{run_file}: config.fusion.max_range_m")
     frame_eval = frame_eval_from(jsonl, classes) if jsonl.exists() else None
     ev = evaluate_map(smap, truth, frame_eval, max_range_m=max_range)
     ev["truth_file"] = str(tf.resolve())

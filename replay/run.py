@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator
+import zipfile
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from replay.evaluate import evaluate_map, frame_eval_from
 from replay.outputs import frame_record, write_outputs
 from toolkit.bench.envelope import thread_budget as library_threads
 from toolkit.config import PipelineConfig, config_hash, config_to_dict
-from toolkit.errors import SyncError, UsageError
+from toolkit.errors import InputError, SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text, claim_output_dir, read_marker
 from toolkit.pipeline import FrameDetector, ReplayPipeline
 from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, thread_budget
@@ -58,6 +59,13 @@ class ReplayResult:
     timings_ms: dict[str, float]
     evaluation: dict[str, Any] | None = None
     files: list[str] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
+
+
+def counts(counter: Mapping[str, int]) -> str:
+    """``reason: n, reason: n`` in falling count."""
+    return ", ".join(f"{k}: {v}" for k, v in sorted(counter.items(), key=lambda kv: -kv[1]))
 
 
 def recognise_run_dir(folder: Path) -> dict[str, Any] | None:
@@ -139,14 +147,24 @@ def replay(
     state_path = out / STATE_FILE
     partial = out / PARTIAL_JSONL
     if resume and state_path.exists():
-        with np.load(state_path) as st:
-            if str(st["key"]) != key:
-                raise UsageError(f"{state_path}: saved by a run of another session, config or options; start without --resume")
-            pipe.restore(st)
-            start_index, used = pipe.next_index, int(st["used"])
-            span = [int(v) for v in st["span"]]
-            read_s = float(st["read_s"])
-            offset = int(st["jsonl_offset"])
+        try:
+            with np.load(state_path, allow_pickle=False) as st:
+                if str(st["key"]) != key:
+                    raise UsageError(
+                        f"{state_path}: saved by a run of another session, config or options; start without --resume"
+                    )
+                pipe.restore(st)
+                start_index, used = pipe.next_index, int(st["used"])
+                span = [int(v) for v in st["span"]]
+                read_s = float(st["read_s"])
+                offset = int(st["jsonl_offset"])
+        except (OSError, EOFError, ValueError, KeyError, TypeError, IndexError, zipfile.BadZipFile) as err:
+            why = " ".join(str(err).split())[:100]
+            raise InputError(
+                f"{state_path}: the resume state is damaged ({type(err).__name__}: {why}); start again without --resume"
+            ) from None
+        if not (partial.exists() and 0 <= offset <= partial.stat().st_size):
+            raise InputError(f"{partial}: missing or shorter than the resume state says; start again without --resume")
         with partial.open("r+b") as f:
             f.truncate(offset)
     else:
@@ -181,7 +199,9 @@ def replay(
             if frame.index < start_index:
                 continue
             reading.seconds += time.perf_counter() - t
-            if frame.T_map_cam is not None and frame.grid is not None:
+            if frame.grid is None:
+                source.stats.drop("no /map yet")
+            elif frame.T_map_cam is not None:
                 yield frame
 
     with open_session(session) as s, partial.open("a") as jl:
@@ -204,8 +224,11 @@ def replay(
         read_s += reading.seconds
         stats = it.stats
     if used == 0:
+        left_out = f"; messages left out: {counts(stats.skipped)}" if stats.skipped else ""
+        first = f" (first: {stats.notes[0]})" if stats.notes else ""
         raise SyncError(
-            f"{session}: no usable frame (color+depth pair with a pose and a /map); read {frames}, dropped {dict(stats.dropped)}"
+            f"{session}: no usable frame (color+depth pair with a pose and a /map); read {frames}, "
+            f"dropped {counts(stats.dropped) or 'none'}{left_out}{first}"
         )
     partial.replace(out / "detections.jsonl")
     smap = pipe.finish()
@@ -237,6 +260,8 @@ def replay(
         "frames_used": used,
         "resumed_at_frame": start_index if resume else None,
         "dropped": dict(stats.dropped),
+        "skipped_messages": dict(stats.skipped),
+        "read_notes": stats.notes[:20],
         "seconds": round(seconds, 3),
         "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
         "session_seconds": round(session_s, 3),
@@ -259,7 +284,9 @@ def replay(
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str) + "\n")
     state_path.unlink(missing_ok=True)
     files += ["run.json", "detections.jsonl"]
-    return ReplayResult(out, smap, frames, used, seconds, run["timings_ms_per_frame"], evaluation, files)
+    return ReplayResult(
+        out, smap, frames, used, seconds, run["timings_ms_per_frame"], evaluation, files, dict(stats.dropped), dict(stats.skipped)
+    )
 
 
 @dataclass

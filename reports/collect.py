@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.errors import SemmapError, UsageError
-from toolkit.schema import check_read
+from toolkit.runfiles import number, read_semantic_map
+from toolkit.schema import check_read, shape_errors
 
 __all__ = [
     "BENCH_KINDS",
@@ -90,9 +91,20 @@ class SourceRegistry:
         self._by_path: dict[tuple[Path, str], Source] = {}
 
     def add(self, path: Path, kind: str, data: Any, label: str, doc: str) -> Source:
+        """Number a source; a JSON document is checked for its shape first.
+
+        Raises:
+            ReportInputError: a JSON document that is not an object, or holds a plain value where its
+                schema declares keys (:func:`toolkit.schema.shape_errors`)."""
         key = (path.resolve(), kind)
         if key in self._by_path:
             return self._by_path[key]
+        if kind == "json":
+            if not isinstance(data, dict):
+                raise ReportInputError(f"{path}: a JSON {type(data).__name__}, not an object ({label})")
+            wrong = shape_errors(doc, data)
+            if wrong:
+                raise ReportInputError(f"{path}: {wrong[0]} ({label})")
         src = Source(f"S{len(self.sources) + 1}", path, kind, data, label, doc)
         self.sources.append(src)
         self._by_path[key] = src
@@ -235,9 +247,12 @@ def _replay(folder: Path, reg: SourceRegistry, taken: set[str]) -> ReplayRun:
     name = _unique(folder.name, taken)
     src = reg.add(folder / "run.json", "json", run, f"replay run {name}: run.json", "run")
     found = {}
+    for key, value in (run.get("timings_ms_per_frame") or {}).items():
+        number(value, f"{folder / 'run.json'}: timings_ms_per_frame.{key}")
     for fname, what, doc in (("evaluation.json", "evaluation", "evaluation"), ("semantic_map.json", "map", "semantic_map")):
         if (folder / fname).exists():
-            found[doc] = reg.add(folder / fname, "json", _load_json(folder / fname), f"replay run {name}: {what}", doc)
+            data = read_semantic_map(folder / fname) if doc == "semantic_map" else _load_json(folder / fname)
+            found[doc] = reg.add(folder / fname, "json", data, f"replay run {name}: {what}", doc)
     ev, sm = found.get("evaluation"), found.get("semantic_map")
 
     def opt(n: str) -> Path | None:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from reports.figures import StripFrame
+from toolkit.errors import InputError
 from toolkit.geometry import iou_matrix
 
 __all__ = ["Recovery", "counted", "find_recovery", "read_detections", "strip_frames"]
@@ -44,10 +45,16 @@ class Recovery:
 def read_detections(path: Path) -> list[dict[str, Any]]:
     """The records of a ``detections.jsonl``."""
     out = []
-    with path.open() as f:
-        for line in f:
+    with path.open(encoding="utf-8", errors="replace") as f:
+        for n, line in enumerate(f, 1):
             if line.strip():
-                out.append(json.loads(line))
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError as err:
+                    raise InputError(f"{path}: line {n} is not JSON ({err.msg}, column {err.colno})") from None
+                if not isinstance(rec, dict):
+                    raise InputError(f"{path}: line {n} is a JSON {type(rec).__name__}, not a frame record")
+                out.append(rec)
     return out
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DecodeError",
+    "InputError",
+    "RecordError",
     "SemmapError",
     "SessionError",
     "SyncError",
@@ -39,12 +41,35 @@ class ConfigError(UsageError):
     """A config file or value is malformed, unknown or out of range."""
 
 
+class InputError(SemmapError):
+    """A file semmap reads (an export, a run's files, a checkpoint, a truth file, a report's inputs)
+    holds values it cannot use; the message names the file, the key or index, and the value."""
+
+
 class SessionError(SemmapError):
     """A session file cannot be opened or read: missing, unknown format, truncated, corrupt."""
 
 
 class DecodeError(SessionError):
-    """A message cannot be decoded: unknown type, unsupported encoding, inconsistent sizes."""
+    """A message cannot be decoded: unknown type, unsupported encoding, inconsistent sizes.
+
+    Attributes:
+        reason: a few words that say why, the same for every message with this fault (readers count
+            dropped messages by it); the message itself names the topic and the values.
+    """
+
+    def __init__(self, message: str, reason: str = "does not decode") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class RecordError(DecodeError):
+    """A record would hold an impossible value: a non-finite number, a zero quaternion, a non-positive
+    size or resolution, arrays of the wrong shape. Raised where the record is made; the reader that
+    made it adds the file, topic and message index."""
+
+    def __init__(self, message: str, reason: str = "impossible value") -> None:
+        super().__init__(message, reason)
 
 
 class TFError(SemmapError):

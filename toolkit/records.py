@@ -6,10 +6,13 @@ metres, ``T_a_b`` maps points of frame ``b`` into frame ``a`` (see :mod:`toolkit
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
+from toolkit.errors import RecordError
 
 __all__ = [
     "CameraIntrinsics",
@@ -19,7 +22,52 @@ __all__ = [
     "OccupancyGrid",
     "Odometry",
     "StampedTransform",
+    "check_rotation",
 ]
+
+
+def _finite(name: str, value: object) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise RecordError(f"{name} is not numeric ({err})", "not numeric") from None
+    if not np.isfinite(arr).all():
+        raise RecordError(
+            f"{name} holds a non-finite value ({np.array2string(arr.ravel()[:9], precision=4)})", "non-finite value"
+        )
+    return arr
+
+
+def _shape(name: str, arr: NDArray[np.float64], shape: tuple[int, ...]) -> None:
+    if arr.shape != shape:
+        raise RecordError(f"{name} has shape {arr.shape}, expected {shape}", "wrong shape")
+
+
+def check_rotation(name: str, q_xyzw: object) -> NDArray[np.float64]:
+    """``q_xyzw`` as a finite quaternion of non-zero norm (it is normalised where it is used).
+
+    Raises:
+        RecordError: non-finite, not 4 numbers, or of zero norm (no rotation at all).
+    """
+    q = _finite(name, q_xyzw)
+    _shape(name, q, (4,))
+    if float(np.linalg.norm(q)) < 1e-6:
+        raise RecordError(f"{name} is a zero quaternion (x, y, z, w all 0), which is no rotation", "zero quaternion")
+    return q
+
+
+def _check_K(name: str, K: object, width: int, height: int) -> None:
+    k = _finite(name, K)
+    _shape(name, k, (3, 3))
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise RecordError(
+            f"{name} has focal lengths fx={k[0, 0]:g}, fy={k[1, 1]:g}; both must be positive", "focal length not positive"
+        )
+    if max(k[0, 0], k[1, 1]) > 1000 * max(width, height, 1):
+        raise RecordError(
+            f"{name} has focal lengths fx={k[0, 0]:g}, fy={k[1, 1]:g}, far beyond any camera of {width}x{height}",
+            "focal length impossible",
+        )
 
 
 @dataclass(frozen=True)
@@ -41,6 +89,14 @@ class CameraIntrinsics:
     D: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     distortion_model: str = "plumb_bob"
     frame_id: str = ""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.width, int | np.integer) and isinstance(self.height, int | np.integer)):
+            raise RecordError(f"camera size {self.width!r}x{self.height!r} is not two integers", "size not integer")
+        if self.width <= 0 or self.height <= 0:
+            raise RecordError(f"camera size {self.width}x{self.height}: width and height must be positive", "size not positive")
+        _check_K("camera matrix K", self.K, int(self.width), int(self.height))
+        _finite("distortion D", self.D)
 
     @property
     def fx(self) -> float:
@@ -78,6 +134,15 @@ class StampedTransform:
     child: str
     translation: NDArray[np.float64]
     rotation_xyzw: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        _check_pose(f"transform {self.parent} -> {self.child}", self.translation, self.rotation_xyzw)
+
+
+def _check_pose(name: str, translation: object, rotation_xyzw: object) -> None:
+    t = _finite(f"{name}: translation", translation)
+    _shape(f"{name}: translation", t, (3,))
+    check_rotation(f"{name}: rotation", rotation_xyzw)
 
 
 @dataclass(frozen=True)
@@ -117,6 +182,9 @@ class Odometry:
     translation: NDArray[np.float64]
     rotation_xyzw: NDArray[np.float64]
 
+    def __post_init__(self) -> None:
+        _check_pose(f"odometry {self.frame_id} -> {self.child_frame}", self.translation, self.rotation_xyzw)
+
 
 @dataclass(frozen=True)
 class OccupancyGrid:
@@ -136,6 +204,24 @@ class OccupancyGrid:
     origin_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
     frame_id: str = "map"
     stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        r = self.resolution_m
+        if not (isinstance(r, float | int | np.floating | np.integer) and math.isfinite(r) and r > 0):
+            raise RecordError(f"map resolution {r!r} is not a positive number of metres", "resolution not positive")
+        if r > 1000:
+            raise RecordError(f"map resolution {r:g} m per cell is beyond any map", "resolution impossible")
+        o = _finite("map origin (x, y, yaw)", self.origin_xy_yaw)
+        _shape("map origin (x, y, yaw)", o, (3,))
+        if np.abs(o[:2]).max() > 1e7:
+            raise RecordError(f"map origin ({o[0]:g}, {o[1]:g}) m lies beyond any map", "origin impossible")
+        d = self.data
+        if not isinstance(d, np.ndarray) or d.ndim != 2 or d.dtype != np.int8:
+            raise RecordError(
+                f"map cells are {getattr(d, 'dtype', type(d))} of shape {getattr(d, 'shape', '?')}, expected 2-D int8"
+            )
+        if d.size == 0:
+            raise RecordError(f"map has no cells ({d.shape[1]}x{d.shape[0]})", "no cells")
 
     @property
     def height(self) -> int:
@@ -211,6 +297,18 @@ class Frame:
     index: int = 0
     depth_stamp_ns: int = 0
     depth_repaired_m: NDArray[np.float32] | None = None
+
+    def __post_init__(self) -> None:
+        c, d = self.color, self.depth_m
+        if c.ndim != 3 or c.shape[2] != 3 or c.dtype != np.uint8 or c.size == 0:
+            raise RecordError(f"color is {c.dtype} of shape {c.shape}, expected (H, W, 3) uint8")
+        if d.shape != c.shape[:2]:
+            raise RecordError(
+                f"depth is {d.shape[1] if d.ndim == 2 else '?'}x{d.shape[0]}, color {c.shape[1]}x{c.shape[0]}: they must be registered"
+            )
+        _check_K("camera matrix K", self.K, c.shape[1], c.shape[0])
+        if self.T_map_cam is not None:
+            _shape("camera pose T_map_cam", _finite("camera pose T_map_cam", self.T_map_cam), (4, 4))
 
 
 @dataclass(frozen=True)

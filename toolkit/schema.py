@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from functools import cache
 
-__all__ = ["DOCUMENTS", "SchemaError", "check_read", "declared", "missing_pointers"]
+__all__ = ["DOCUMENTS", "SchemaError", "check_read", "declared", "missing_pointers", "shape_errors"]
 
 
 class SchemaError(KeyError):
@@ -325,3 +325,29 @@ def missing_pointers(doc: str, data: object) -> list[str]:
         return all(has(k, rest) for k in kids) if head == "*" else bool(kids) and has(kids[0], rest)
 
     return ["/" + "/".join(pat) for pat, optional in _patterns(doc) if not optional and not has(data, pat)]
+
+
+def shape_errors(doc: str, data: object) -> list[str]:
+    """Where ``data`` holds a plain value in place of an object or list that ``doc`` declares keys
+    under (``/per_class`` a number, ``/timings_ms_per_frame`` a string): one ``"<pointer> is a <type>"``
+    per such place. A reader checks this once when it loads a document, so no later lookup walks
+    into a string or a number."""
+    containers = {pat[:i] for pat, _ in _patterns(doc) for i in range(len(pat))}
+    out: list[str] = []
+
+    def walk(node: object, toks: tuple[str, ...], path: str) -> None:
+        if toks in containers:
+            if not isinstance(node, dict | list):
+                out.append(f"{path or '/'} is a {type(node).__name__}, not an object or list")
+                return
+        else:
+            return
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in items:
+            for cand in ((*toks, str(k)), (*toks, "*")):
+                if cand in containers:
+                    walk(v, cand, f"{path}/{k}")
+                    break
+
+    walk(data, (), "")
+    return out

@@ -69,6 +69,6 @@ def test_a_session_without_usable_frames_says_what_is_missing(tmp_path: Path) ->
     cfg = PipelineConfig()
     # Depth comes 2 ms after color: with a 0.5 ms tolerance no pair forms.
     cfg = dataclasses.replace(cfg, session=dataclasses.replace(cfg.session, time_tolerance_ms=0.5))
-    with pytest.raises(SyncError, match=r"s\.bag: no usable frame .*'no depth within tolerance': 10"):
+    with pytest.raises(SyncError, match=r"s\.bag: no usable frame .*no depth within tolerance: 10"):
         replay(session, tmp_path / "run", cfg, CentreBox(), CLASSES, mgp=False)
     assert not (tmp_path / "run" / "semantic_map.txt").exists()

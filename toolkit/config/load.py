@@ -51,7 +51,12 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any]) -> Any:
         if meta.get("length") is not None and len(value) != meta["length"]:
             raise ConfigError(f"{where}: expected {meta['length']} values, got {len(value)}")
         (item_tp,) = typing.get_args(tp)
-        return [_convert(v, item_tp, f"{where}[{i}]", meta) for i, v in enumerate(value)]
+        items = [_convert(v, item_tp, f"{where}[{i}]", meta) for i, v in enumerate(value)]
+        if meta.get("quaternion") and math.fsum(v * v for v in items) < 1e-12:
+            raise ConfigError(
+                f"{where}: {value!r} is a zero quaternion, which is no rotation (level and forward: [-0.5, 0.5, -0.5, 0.5])"
+            )
+        return items
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")

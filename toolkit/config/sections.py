@@ -18,6 +18,7 @@ def param(
     choices: tuple[Any, ...] | None = None,
     odd: bool = False,
     length: int | None = None,
+    quaternion: bool = False,
 ) -> Any:
     """Declare a config field with its help text and the checks applied on load.
 
@@ -29,8 +30,9 @@ def param(
         choices: allowed values.
         odd: the integer must be odd (window sizes).
         length: exact length of a list value.
+        quaternion: the list is a quaternion ``(x, y, z, w)`` of non-zero norm.
     """
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "odd": odd, "length": length}
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "odd": odd, "length": length, "quaternion": quaternion}
     if isinstance(default, list):
         items = list(default)
         return field(default_factory=lambda: list(items), metadata=meta)
@@ -79,6 +81,7 @@ class CameraConfig:
         length=4,
         min=-1.0,
         max=1.0,
+        quaternion=True,
     )
 
 

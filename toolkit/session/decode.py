@@ -7,19 +7,24 @@ with 0 = invalid; color always as ``uint8`` RGB.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from toolkit.errors import DecodeError
+from toolkit.errors import DecodeError, RecordError
 from toolkit.geometry import yaw_from_quat
 from toolkit.records import CameraIntrinsics, LaserScan, OccupancyGrid, Odometry, StampedTransform
 
 __all__ = [
     "COLOR_ENCODINGS",
     "DEPTH_ENCODINGS",
+    "MIN_IMAGE_SIDE",
+    "check_image_layout",
+    "check_image_size",
     "decode_camera_info",
     "decode_color",
     "decode_compressed_color",
@@ -52,6 +57,19 @@ DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
 COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8UC3", "8UC4", "8UC1")
 
 
+#: the smallest image side the frame iterator takes for a camera image; narrower ones are damaged
+MIN_IMAGE_SIDE = 8
+
+
+@contextlib.contextmanager
+def _about(where: str) -> Iterator[None]:
+    """Prefix a :class:`RecordError` raised while a record is made with the message it came from."""
+    try:
+        yield
+    except RecordError as err:
+        raise RecordError(f"{where}: {err}", err.reason) from None
+
+
 def _field(msg: Any, *names: str) -> Any:
     for n in names:
         if hasattr(msg, n):
@@ -65,24 +83,40 @@ def header_stamp_ns(msg: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+def check_image_layout(msg: Any, where: str = "image") -> tuple[str, int]:
+    """Check a ``sensor_msgs/Image``'s encoding, size, step and data length without touching its
+    pixels; returns the numpy kind and channel count of its encoding.
+
+    Raises:
+        DecodeError: unsupported encoding, an impossible size, a step shorter than a row, or fewer
+            data bytes than ``height`` rows of ``step``.
+    """
+    enc = msg.encoding
+    if enc not in _IMAGE_LAYOUT:
+        raise DecodeError(
+            f"{where}: unsupported image encoding {enc!r}; supported: {', '.join(_IMAGE_LAYOUT)}", "unsupported encoding"
+        )
+    kind, ch = _IMAGE_LAYOUT[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    check_image_size(w, h, where)
+    row_bytes = w * ch * np.dtype(kind).itemsize
+    if step < row_bytes:
+        raise DecodeError(f"{where}: step {step} is smaller than width*channels*bytes = {row_bytes}", "step too small")
+    if len(msg.data) < h * step - (step - row_bytes):
+        raise DecodeError(f"{where}: {len(msg.data)} data bytes, expected {h} rows of step {step}", "data too short")
+    return kind, ch
+
+
 def decode_image_array(msg: Any, where: str = "image") -> NDArray[Any]:
     """Pixels of a ``sensor_msgs/Image`` as ``(H, W)`` or ``(H, W, C)``, honouring ``step`` and endianness.
 
     Raises:
-        DecodeError: unsupported encoding, or a buffer shorter than ``height * step``.
+        DecodeError: see :func:`check_image_layout`.
     """
-    enc = msg.encoding
-    if enc not in _IMAGE_LAYOUT:
-        raise DecodeError(f"{where}: unsupported image encoding {enc!r}; supported: {', '.join(_IMAGE_LAYOUT)}")
-    kind, ch = _IMAGE_LAYOUT[enc]
+    kind, ch = check_image_layout(msg, where)
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    itemsize = np.dtype(kind).itemsize
-    row_bytes = w * ch * itemsize
+    row_bytes = w * ch * np.dtype(kind).itemsize
     buf = np.asarray(msg.data, dtype=np.uint8)
-    if step < row_bytes:
-        raise DecodeError(f"{where}: step {step} is smaller than width*channels*bytes = {row_bytes}")
-    if buf.size < h * step - (step - row_bytes):
-        raise DecodeError(f"{where}: {buf.size} data bytes, expected {h} rows of step {step}")
     if buf.size < h * step:  # last row may omit its padding
         buf = np.concatenate([buf, np.zeros(h * step - buf.size, np.uint8)])
     rows = buf[: h * step].reshape(h, step)[:, :row_bytes]
@@ -91,6 +125,18 @@ def decode_image_array(msg: Any, where: str = "image") -> NDArray[Any]:
     if dtype.byteorder == ">" or (dtype.byteorder == "=" and not np.little_endian):
         arr = arr.astype(dtype.newbyteorder("="))
     return arr
+
+
+def check_image_size(width: int, height: int, where: str = "image") -> None:
+    """Refuse an image size no image has (0x0, a negative or astronomical side).
+
+    Raises:
+        DecodeError: either side is below 1 pixel or above 100,000.
+    """
+    if not (1 <= width <= 100_000 and 1 <= height <= 100_000):
+        raise DecodeError(
+            f"{where}: image declares {width}x{height} pixels; an image has 1 to 100000 on each side", "impossible image size"
+        )
 
 
 def decode_depth(msg: Any, depth_unit_m: float = 0.001, where: str = "depth") -> NDArray[np.float32]:
@@ -134,7 +180,10 @@ def decode_compressed_color(msg: Any, where: str = "color") -> NDArray[np.uint8]
     buf = np.asarray(msg.data, dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB)  # decoded straight to RGB: no second pass to swap channels
     if img is None:
-        raise DecodeError(f"{where}: compressed image (format {msg.format!r}) does not decode")
+        raise DecodeError(
+            f"{where}: compressed image (format {msg.format!r}) does not decode", "compressed image does not decode"
+        )
+    check_image_size(img.shape[1], img.shape[0], where)
     return np.asarray(img, dtype=np.uint8)
 
 
@@ -155,14 +204,21 @@ def decode_compressed_depth(msg: Any, depth_unit_m: float = 0.001, where: str = 
     a = b = None
     if "compressedDepth" in fmt:
         if len(data) < 12:
-            raise DecodeError(f"{where}: compressedDepth message shorter than its 12-byte header")
+            raise DecodeError(
+                f"{where}: compressedDepth message shorter than its 12-byte header", "compressed depth does not decode"
+            )
         a, b = np.frombuffer(data[4:12], dtype="<f4")
         data = data[12:]
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise DecodeError(f"{where}: compressed depth (format {fmt!r}) does not decode as PNG")
+        raise DecodeError(
+            f"{where}: compressed depth (format {fmt!r}) does not decode as PNG", "compressed depth does not decode"
+        )
     if img.ndim != 2 or img.dtype != np.uint16:
-        raise DecodeError(f"{where}: compressed depth decodes to {img.dtype} with shape {img.shape}, expected 16-bit mono")
+        raise DecodeError(
+            f"{where}: compressed depth decodes to {img.dtype} with shape {img.shape}, expected 16-bit mono", "not 16-bit mono"
+        )
+    check_image_size(img.shape[1], img.shape[0], where)
     if "32FC1" in fmt and a is not None and b is not None:
         v = img.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -172,23 +228,32 @@ def decode_compressed_depth(msg: Any, depth_unit_m: float = 0.001, where: str = 
     return _depth_to_metres(img, depth_unit_m)
 
 
-def decode_camera_info(msg: Any) -> CameraIntrinsics:
-    """Intrinsics from ``sensor_msgs/CameraInfo`` (ROS1 ``K/D`` or ROS2 ``k/d``)."""
-    K: NDArray[np.float64] = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(3, 3)
-    D = np.asarray(_field(msg, "d", "D"), dtype=np.float64).ravel()
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        P = np.asarray(_field(msg, "p", "P"), dtype=np.float64).reshape(3, 4)
-        if P[0, 0] <= 0:
-            raise DecodeError("CameraInfo has zero focal length in both K and P")
-        K = P[:, :3].copy()
-    return CameraIntrinsics(
-        width=int(msg.width),
-        height=int(msg.height),
-        K=K,
-        D=D,
-        distortion_model=str(msg.distortion_model),
-        frame_id=str(msg.header.frame_id).lstrip("/"),
-    )
+def decode_camera_info(msg: Any, where: str = "CameraInfo") -> CameraIntrinsics:
+    """Intrinsics from ``sensor_msgs/CameraInfo`` (ROS1 ``K/D`` or ROS2 ``k/d``).
+
+    Raises:
+        RecordError: a size, focal length or matrix no camera has, or a principal point far from the
+            centre of the declared image (the matrix belongs to another size).
+    """
+    with _about(where):
+        K: NDArray[np.float64] = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(3, 3)
+        D = np.asarray(_field(msg, "d", "D"), dtype=np.float64).ravel()
+        if not (K[0, 0] > 0 and K[1, 1] > 0) and np.isfinite(K).all():
+            P = np.asarray(_field(msg, "p", "P"), dtype=np.float64).reshape(3, 4)
+            if not P[0, 0] > 0:
+                raise RecordError("zero focal length in both K and P", "focal length not positive")
+            K = P[:, :3].copy()
+        w, h = int(msg.width), int(msg.height)
+        cam = CameraIntrinsics(
+            width=w, height=h, K=K, D=D, distortion_model=str(msg.distortion_model), frame_id=str(msg.header.frame_id).lstrip("/")
+        )
+        if abs(cam.cx / w - 0.5) > 0.25 or abs(cam.cy / h - 0.5) > 0.25:
+            raise RecordError(
+                f"principal point ({cam.cx:.1f}, {cam.cy:.1f}) is far from the centre of the declared {w}x{h} image: "
+                "the matrix is not for that size",
+                "size does not fit K",
+            )
+        return cam
 
 
 def decode_laser_scan(msg: Any) -> LaserScan:
@@ -204,49 +269,72 @@ def decode_laser_scan(msg: Any) -> LaserScan:
     )
 
 
-def decode_occupancy_grid(msg: Any) -> OccupancyGrid:
-    """An :class:`OccupancyGrid` from ``nav_msgs/OccupancyGrid`` (row-major, origin at cell (0, 0))."""
+def decode_occupancy_grid(msg: Any, where: str = "OccupancyGrid") -> OccupancyGrid:
+    """An :class:`OccupancyGrid` from ``nav_msgs/OccupancyGrid`` (row-major, origin at cell (0, 0)).
+
+    Raises:
+        DecodeError: the cell count is not width x height, or (a :class:`RecordError`) the resolution,
+            origin or size is impossible.
+    """
     info = msg.info
     w, h = int(info.width), int(info.height)
     data = np.asarray(msg.data, dtype=np.int8)
     if data.size != w * h:
-        raise DecodeError(f"OccupancyGrid has {data.size} cells, expected width*height = {w}*{h}")
+        raise DecodeError(f"{where}: {data.size} cells, expected width*height = {w}*{h}", "cell count is not width*height")
     o = info.origin
     q = [o.orientation.x, o.orientation.y, o.orientation.z, o.orientation.w]
-    yaw = yaw_from_quat(q) if any(q) else 0.0
-    return OccupancyGrid(
-        data=data.reshape(h, w).copy(),
-        resolution_m=float(info.resolution),
-        origin_xy_yaw=(float(o.position.x), float(o.position.y), yaw),
-        frame_id=str(msg.header.frame_id).lstrip("/") or "map",
-        stamp_ns=header_stamp_ns(msg),
-    )
+    with _about(where):
+        if not np.isfinite(q).all():
+            raise RecordError(f"map origin orientation {q} is not finite", "non-finite value")
+        yaw = yaw_from_quat(q) if any(q) else 0.0
+        return OccupancyGrid(
+            data=data.reshape(h, w).copy(),
+            resolution_m=float(info.resolution),
+            origin_xy_yaw=(float(o.position.x), float(o.position.y), yaw),
+            frame_id=str(msg.header.frame_id).lstrip("/") or "map",
+            stamp_ns=header_stamp_ns(msg),
+        )
 
 
-def decode_odometry(msg: Any) -> Odometry:
+def decode_odometry(msg: Any, where: str = "Odometry") -> Odometry:
     """An :class:`Odometry` pose from ``nav_msgs/Odometry``."""
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    return Odometry(
-        stamp_ns=header_stamp_ns(msg),
-        frame_id=str(msg.header.frame_id).lstrip("/"),
-        child_frame=str(msg.child_frame_id).lstrip("/"),
-        translation=np.array([p.x, p.y, p.z], dtype=np.float64),
-        rotation_xyzw=np.array([q.x, q.y, q.z, q.w], dtype=np.float64),
-    )
+    with _about(where):
+        return Odometry(
+            stamp_ns=header_stamp_ns(msg),
+            frame_id=str(msg.header.frame_id).lstrip("/"),
+            child_frame=str(msg.child_frame_id).lstrip("/"),
+            translation=np.array([p.x, p.y, p.z], dtype=np.float64),
+            rotation_xyzw=np.array([q.x, q.y, q.z, q.w], dtype=np.float64),
+        )
 
 
-def decode_tf(msg: Any) -> list[StampedTransform]:
-    """Edges of a ``tf2_msgs/TFMessage`` (or ROS1 ``tf/tfMessage``); frame names lose a leading '/'."""
+def decode_tf(msg: Any, where: str = "TFMessage", bad: list[DecodeError] | None = None) -> list[StampedTransform]:
+    """Edges of a ``tf2_msgs/TFMessage`` (or ROS1 ``tf/tfMessage``); frame names lose a leading '/'.
+
+    Args:
+        bad: where to put the transforms that hold a non-finite value or a zero quaternion, which are
+            then left out; without it the first one raises.
+
+    Raises:
+        RecordError: an impossible transform, when ``bad`` is not given.
+    """
     out = []
     for tr in msg.transforms:
         t, r = tr.transform.translation, tr.transform.rotation
-        out.append(
-            StampedTransform(
-                stamp_ns=header_stamp_ns(tr),
-                parent=str(tr.header.frame_id).lstrip("/"),
-                child=str(tr.child_frame_id).lstrip("/"),
-                translation=np.array([t.x, t.y, t.z], dtype=np.float64),
-                rotation_xyzw=np.array([r.x, r.y, r.z, r.w], dtype=np.float64),
-            )
-        )
+        try:
+            with _about(where):
+                out.append(
+                    StampedTransform(
+                        stamp_ns=header_stamp_ns(tr),
+                        parent=str(tr.header.frame_id).lstrip("/"),
+                        child=str(tr.child_frame_id).lstrip("/"),
+                        translation=np.array([t.x, t.y, t.z], dtype=np.float64),
+                        rotation_xyzw=np.array([r.x, r.y, r.z, r.w], dtype=np.float64),
+                    )
+                )
+        except RecordError as err:
+            if bad is None:
+                raise
+            bad.append(err)
     return out

@@ -114,6 +114,9 @@ def _inspect(session: Session, cfg: PipelineConfig) -> InspectReport:
     images: dict[str, dict[str, Any]] = {}
     tf = TFBuffer(int(s.tf_extrapolation_ms * 1e6))
     decode_failures: dict[str, str] = {}
+    unusable: dict[str, list[Any]] = {}  # topic -> [messages that cannot be used, the first one's error]
+    index: dict[str, int] = {}
+    sizes: dict[str, tuple[int, int]] = {}
     stamped_roles = {roles.color: "color", roles.depth: "depth"}
     header_topics = {
         t for t in (roles.color, roles.depth, roles.scan, roles.map, roles.odom, roles.color_info, roles.depth_info) if t
@@ -122,22 +125,33 @@ def _inspect(session: Session, cfg: PipelineConfig) -> InspectReport:
         t = msg.topic
         first.setdefault(t, msg.log_time_ns)
         last[t] = msg.log_time_ns
+        i = index[t] = index.get(t, -1) + 1
         info = session.topics[t]
         wants = t in header_topics or t in roles.tf or t in roles.tf_static
         if not wants or not info.decodable or t in decode_failures:
             continue
         try:
             obj = session.decode(msg)
-            if t in roles.tf or t in roles.tf_static:
-                tf.add_many(dec.decode_tf(obj), static=t in roles.tf_static)
+        except DecodeError as err:
+            decode_failures[t] = str(err)
+            continue
+        try:
+            _check_message(t, i, msg.msgtype, obj, roles, tf, sizes)
+        except DecodeError as err:
+            bad = unusable.setdefault(t, [0, err])
+            bad[0] += 1
+            if t in roles.tf or t in roles.tf_static or t not in stamped_roles:
                 continue
+        if t in roles.tf or t in roles.tf_static:
+            continue
+        try:
             h = dec.header_stamp_ns(obj)
             offs = header_offsets.setdefault(t, [])
             if len(offs) < 1000:
                 offs.append(msg.log_time_ns - h)
             if t in stamped_roles:
                 stamps.setdefault(t, []).append(msg.log_time_ns if s.stamp_source == "receive" else h)
-                if t not in images:
+                if t not in images and t not in unusable:
                     images[t] = _describe_image(stamped_roles[t], msg.msgtype, obj, s.depth_unit_m)
         except DecodeError as err:
             decode_failures[t] = str(err)
@@ -183,7 +197,63 @@ def _inspect(session: Session, cfg: PipelineConfig) -> InspectReport:
     data["tf"] = _tf_section(tf, roles, images, cfg)
     data["sync"] = _sync_section(stamps, roles, tf, images, cfg)
     problems.extend(_diagnose(session, data, roles, decode_failures, cfg))
+    problems.extend(_unusable(unusable, index, roles))
     return InspectReport(data, problems)
+
+
+def _check_message(
+    topic: str, i: int, msgtype: str, obj: Any, roles: Roles, tf: TFBuffer, sizes: dict[str, tuple[int, int]]
+) -> None:
+    """Make from one message the record replay would make (TF edges go into ``tf``), so that the values
+    replay would refuse are named here; raw images are checked by their declared size only."""
+    where = f"{topic} message {i}"
+    if topic in roles.tf or topic in roles.tf_static:
+        bad: list[DecodeError] = []
+        tf.add_many(dec.decode_tf(obj, where, bad), static=topic in roles.tf_static)
+        if bad:
+            raise bad[0]
+    elif topic in (roles.color_info, roles.depth_info):
+        dec.decode_camera_info(obj, where)
+    elif topic == roles.map:
+        dec.decode_occupancy_grid(obj, where)
+    elif topic == roles.odom:
+        dec.decode_odometry(obj, where)
+    elif topic in (roles.color, roles.depth) and not msgtype.endswith("CompressedImage"):
+        w, h = int(obj.width), int(obj.height)
+        dec.check_image_layout(obj, where)
+        size = sizes.setdefault(topic, (w, h))
+        if size != (w, h):
+            raise DecodeError(
+                f"{where}: an image of {w}x{h} in a stream of {size[0]}x{size[1]}", "size differs from the stream's"
+            )
+
+
+#: what to do about unusable messages, by the role of their topic
+_UNUSABLE_FIX = {
+    "color": "those frames are dropped; re-record or repair the color topic",
+    "depth": "those frames are dropped; re-record or repair the depth topic",
+    "color_info": "pass --intrinsics FILE (camera_calibration YAML) if no message is usable",
+    "depth_info": "pass --depth-intrinsics FILE (camera_calibration YAML) if no message is usable",
+    "map": "those maps are left out; frames before the first usable map are dropped",
+    "odom": "odometry is used only to fill TF gaps; those messages are left out",
+    "tf": "those transforms are left out; frames whose pose needs them are dropped",
+}
+
+
+def _unusable(unusable: dict[str, list[Any]], counts: dict[str, int], roles: Roles) -> list[dict[str, str]]:
+    out = []
+    role_of = {t: r for r, t in roles.as_dict().items() if isinstance(t, str)}
+    for t in [*roles.tf, *roles.tf_static]:
+        role_of[t] = "tf"
+    for t, (n, err) in unusable.items():
+        total = counts.get(t, -1) + 1
+        role = role_of.get(t, "")
+        severity = "error" if n == total and role in ("color", "depth", "color_info", "map", "tf") else "warning"
+        what = f"none of the {total} messages can be used" if n == total else f"{n} of {total} messages cannot be used"
+        if role == "tf":
+            what = f"{n} of {total} messages hold a transform that cannot be used"
+        out.append(_problem(severity, f"{t}: {what} ({err.reason}); first: {err}", _UNUSABLE_FIX.get(role, "")))
+    return out
 
 
 def _describe_image(role: str, msgtype: str, obj: Any, unit: float) -> dict[str, Any]:

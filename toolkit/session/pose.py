@@ -13,8 +13,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.config import PipelineConfig
-from toolkit.errors import DecodeError, TFError
+from toolkit.errors import ConfigError, DecodeError, RecordError, TFError
 from toolkit.geometry import transform_from_tq
+from toolkit.records import check_rotation
 from toolkit.session import decode as dec
 from toolkit.session.reader import Session
 from toolkit.session.tf import TFBuffer
@@ -31,7 +32,7 @@ def load_odometry(session: Session, topic: str | None) -> list[tuple[int, Pose]]
         return out
     for msg in session.messages([topic]):
         try:
-            o = dec.decode_odometry(session.decode(msg))
+            o = dec.decode_odometry(session.decode(msg), topic)
         except DecodeError:
             continue
         out.append((o.stamp_ns, transform_from_tq(o.translation, o.rotation_xyzw)))
@@ -60,6 +61,10 @@ class CameraPoses:
         self._odom = list(odometry)
         self._odom_stamps = np.array([s for s, _ in self._odom], np.int64)
         c = config.camera
+        try:
+            check_rotation("camera.rotation_xyzw", c.rotation_xyzw)
+        except RecordError as err:
+            raise ConfigError(f"config: {err}") from None
         self._T_base_cam = transform_from_tq(c.translation_m, c.rotation_xyzw)
         self.used_extrinsic = False
 

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolkit.config import PipelineConfig
-from toolkit.errors import DecodeError, SyncError, TFError
+from toolkit.errors import DecodeError, RecordError, SyncError, TFError
 from toolkit.plain import plain_fields
 from toolkit.records import CameraIntrinsics, Frame, OccupancyGrid
 from toolkit.repair import repair_depth
@@ -39,7 +39,7 @@ from toolkit.session.register import needs_registration, register_depth, registe
 from toolkit.session.roles import Roles, detect_roles
 from toolkit.session.tf import TFBuffer
 
-__all__ = ["FrameIterator", "SyncStats", "load_tf"]
+__all__ = ["FrameIterator", "SyncStats", "first_info", "load_tf"]
 
 _QUEUE_MAX = 256
 
@@ -52,31 +52,88 @@ class SyncStats:
     depth_read: int = 0
     frames: int = 0
     dropped: Counter[str] = field(default_factory=Counter)
+    skipped: Counter[str] = field(default_factory=Counter)
     notes: list[str] = field(default_factory=list)
+
+    def drop(self, reason: str, err: Exception | None = None) -> None:
+        """Count a dropped frame; the first error of each reason is kept as a note."""
+        self.dropped[reason] += 1
+        if err is not None and self.dropped[reason] == 1:
+            self.notes.append(str(err))
+
+    def skip(self, topic: str, err: DecodeError) -> None:
+        """Count a message (a map) or part of one (a transform) left out as ``"<topic>: <reason>"``;
+        the first of each is kept as a note."""
+        key = f"{topic}: {err.reason}"
+        self.skipped[key] += 1
+        if self.skipped[key] == 1:
+            self.notes.append(str(err))
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict for JSON."""
         return plain_fields(self)
 
 
-def load_tf(session: Session, roles: Roles, max_extrapolation_ns: int) -> tuple[TFBuffer, int]:
-    """Read every TF message of the session into a buffer; returns it and the number of messages."""
+def load_tf(session: Session, roles: Roles, max_extrapolation_ns: int, stats: SyncStats | None = None) -> tuple[TFBuffer, int]:
+    """Read every TF message of the session into a buffer; returns it and the number of messages.
+
+    A message that does not decode, and every impossible transform (non-finite, zero quaternion), is
+    left out, counted in ``stats.skipped`` (by topic and reason) when ``stats`` is given.
+    """
     buf = TFBuffer(max_extrapolation_ns)
     topics = list(roles.tf) + list(roles.tf_static)
     n = 0
+    index: Counter[str] = Counter()
     if topics:
         for msg in session.messages(topics):
-            buf.add_many(dec.decode_tf(session.decode(msg)), static=msg.topic in roles.tf_static)
+            i = index[msg.topic]
+            index[msg.topic] += 1
+            bad: list[DecodeError] = []
+            try:
+                edges = dec.decode_tf(session.decode(msg), f"{msg.topic} message {i}", bad)
+            except DecodeError as failed:
+                bad.append(failed)
+                edges = []
+            for fault in bad:
+                if stats is not None:
+                    stats.skip(msg.topic, fault)
+            buf.add_many(edges, static=msg.topic in roles.tf_static)
             n += 1
     return buf, n
 
 
-def _first_info(session: Session, topic: str | None) -> CameraIntrinsics | None:
+def first_info(session: Session, topic: str | None, what: str) -> CameraIntrinsics | None:
+    """The first usable CameraInfo on ``topic`` (``None`` without a topic or a message).
+
+    Raises:
+        SyncError: no message on the topic describes a camera; names the first one's fault.
+    """
     if topic is None:
         return None
-    for msg in session.messages([topic]):
-        return dec.decode_camera_info(session.decode(msg))
-    return None
+    first: DecodeError | None = None
+    for i, msg in enumerate(session.messages([topic])):
+        try:
+            return dec.decode_camera_info(session.decode(msg), f"{topic} message {i}")
+        except DecodeError as err:
+            first = first or err
+    if first is None:
+        return None
+    raise SyncError(
+        f"{session.path}: no usable CameraInfo for the {what} camera: {first}; "
+        f"pass a camera_calibration YAML (session.{'depth_' if what == 'depth' else ''}intrinsics_file)"
+    )
+
+
+def _insert(queue: deque[tuple[int, RawMessage, Any]], item: tuple[int, RawMessage, Any]) -> None:
+    """Append ``item`` keeping ``queue`` in stamp order (a message stamped out of order, even far in the
+    future or the past, then waits its turn instead of holding up or flushing the others)."""
+    if not queue or queue[-1][0] <= item[0]:
+        queue.append(item)
+        return
+    i = len(queue) - 1
+    while i > 0 and queue[i - 1][0] > item[0]:
+        i -= 1
+    queue.insert(i, item)
 
 
 class FrameIterator:
@@ -133,12 +190,12 @@ class FrameIterator:
             info = self.session.topics[t]  # type: ignore[index]
             if not info.decodable:
                 raise SyncError(f"{self.session.path}: topic {t} cannot be decoded: {info.problem}")
-        self.tf, _ = load_tf(self.session, roles, int(s.tf_extrapolation_ms * 1e6))
+        self.tf, _ = load_tf(self.session, roles, int(s.tf_extrapolation_ms * 1e6), self.stats)
         self.poses = CameraPoses(self.tf, self.config)
         if s.intrinsics_file:
             color_cam = load_camera_yaml(s.intrinsics_file)
         else:
-            cam = _first_info(self.session, roles.color_info)
+            cam = first_info(self.session, roles.color_info, "color")
             if cam is None:
                 raise SyncError(
                     f"{self.session.path}: no CameraInfo for {roles.color}: pass --intrinsics FILE "
@@ -146,7 +203,9 @@ class FrameIterator:
                 )
             color_cam = cam
         depth_cam = (
-            load_camera_yaml(s.depth_intrinsics_file) if s.depth_intrinsics_file else _first_info(self.session, roles.depth_info)
+            load_camera_yaml(s.depth_intrinsics_file)
+            if s.depth_intrinsics_file
+            else first_info(self.session, roles.depth_info, "depth")
         )
         return color_cam, depth_cam
 
@@ -191,18 +250,42 @@ class FrameIterator:
         grid: OccupancyGrid | None = None
         T_color_depth: NDArray[np.float64] | None = None
         registration_checked = False
-        produced = 0
+        produced = maps = 0
+        sizes: dict[str, tuple[int, ...]] = {}
+        last_depth: list[int | None] = [None]
 
         def emit(c_stamp: int, c_msg: RawMessage, c_obj: Any, d_stamp: int, d_msg: RawMessage, d_obj: Any) -> Frame | None:
             nonlocal T_color_depth, registration_checked, depth_cam
             try:
                 color = self._color(c_msg, c_obj)
+            except DecodeError as err:
+                self.stats.drop(f"color {err.reason}", err)
+                return None
+            try:
                 depth = self._depth(d_msg, d_obj)
             except DecodeError as err:
-                self.stats.dropped["decode error"] += 1
-                if self.stats.dropped["decode error"] == 1:
-                    self.stats.notes.append(str(err))
+                self.stats.drop(f"depth {err.reason}", err)
                 return None
+            for role, arr in (("color", color), ("depth", depth)):  # the first frame fixes each stream's size
+                if min(arr.shape[:2]) < dec.MIN_IMAGE_SIDE:
+                    topic = c_msg.topic if role == "color" else d_msg.topic
+                    self.stats.drop(
+                        f"{role} image too small",
+                        DecodeError(
+                            f"{topic}: an image of {arr.shape[1]}x{arr.shape[0]}, below {dec.MIN_IMAGE_SIDE} px a side: dropped"
+                        ),
+                    )
+                    return None
+                size = sizes.setdefault(role, arr.shape[:2])
+                if arr.shape[:2] != size:
+                    self.stats.drop(
+                        f"{role} size differs from the stream's",
+                        DecodeError(
+                            f"{c_msg.topic if role == 'color' else d_msg.topic}: an image of {arr.shape[1]}x{arr.shape[0]} "
+                            f"in a stream of {size[1]}x{size[0]}: dropped"
+                        ),
+                    )
+                    return None
             cam = color_cam
             if (cam.width, cam.height) != (color.shape[1], color.shape[0]):
                 cam = cam.scaled(color.shape[1], color.shape[0])
@@ -237,25 +320,30 @@ class FrameIterator:
                     depth = register_depth(depth, depth_cam, cam, T)
             pose = self._pose(c_frame, c_stamp)
             if pose is None and self.require_pose:
-                self.stats.dropped["no pose (TF)"] += 1
+                self.stats.drop("no pose (TF)")
                 return None
-            return Frame(
-                stamp_ns=c_stamp,
-                color=color,
-                depth_m=depth,
-                K=cam.K.copy(),
-                T_map_cam=pose,
-                grid=grid,
-                index=self.stats.frames,
-                depth_stamp_ns=d_stamp,
-                depth_repaired_m=repaired,
-            )
+            try:
+                return Frame(
+                    stamp_ns=c_stamp,
+                    color=color,
+                    depth_m=depth,
+                    K=cam.K.copy(),
+                    T_map_cam=pose,
+                    grid=grid,
+                    index=self.stats.frames,
+                    depth_stamp_ns=d_stamp,
+                    depth_repaired_m=repaired,
+                )
+            except RecordError as err:
+                self.stats.drop(err.reason, RecordError(f"{c_msg.topic} at {c_stamp} ns: {err}", err.reason))
+                return None
 
         def resolve(final: bool) -> Iterator[Frame]:
             # Decide the oldest color once no later depth can be closer to it.
             while colors:
                 c_stamp, c_msg, c_obj = colors[0]
-                waiting = not depths or depths[-1][0] < c_stamp + tol  # a closer depth may still come
+                # A closer depth may still come while the depth read last (in log order) is older.
+                waiting = last_depth[0] is None or last_depth[0] < c_stamp + tol
                 if not final and waiting and len(colors) < _QUEUE_MAX:
                     return
                 colors.popleft()
@@ -269,7 +357,7 @@ class FrameIterator:
                     if best is None or abs(d_stamp - c_stamp) < abs(depths[best][0] - c_stamp):
                         best = i
                 if best is None:
-                    self.stats.dropped["no depth within tolerance"] += 1
+                    self.stats.drop("no depth within tolerance")
                     continue
                 d_stamp, d_msg, d_obj = depths[best]
                 del depths[best]
@@ -283,27 +371,28 @@ class FrameIterator:
                 return
             if msg.topic == roles.map:
                 try:
-                    grid = dec.decode_occupancy_grid(self.session.decode(msg))
+                    grid = dec.decode_occupancy_grid(self.session.decode(msg), f"{msg.topic} message {maps}")
                 except DecodeError as err:
-                    self.stats.notes.append(str(err))
+                    self.stats.skip(msg.topic, err)
+                maps += 1
                 continue
+            role = "color" if msg.topic == roles.color else "depth"
             try:
                 obj = self.session.decode(msg)
                 stamp = self._stamp(msg, obj)
             except DecodeError as err:
-                self.stats.dropped["decode error"] += 1
-                if self.stats.dropped["decode error"] == 1:
-                    self.stats.notes.append(str(err))
+                self.stats.drop(f"{role} {err.reason}", err)
                 continue
-            if msg.topic == roles.color:
+            if role == "color":
                 self.stats.color_read += 1
-                colors.append((stamp, msg, obj))
+                _insert(colors, (stamp, msg, obj))
             else:
                 self.stats.depth_read += 1
-                depths.append((stamp, msg, obj))
+                last_depth[0] = stamp
+                _insert(depths, (stamp, msg, obj))
                 if len(depths) > _QUEUE_MAX:
                     depths.popleft()
-                    self.stats.dropped["depth without color"] += 1
+                    self.stats.drop("depth without color")
             for frame in resolve(final=False):
                 produced += 1
                 yield frame
