@@ -168,7 +168,7 @@ def _drop(topic: str, which: Callable[[int], bool] = lambda i: True) -> Edit:
     return edit
 
 
-ONE = (lambda i: i == 5)  # noqa: E731 - one message in the middle of a 30-frame session
+ONE = lambda i: i == 5  # noqa: E731 - one message in the middle of a 30-frame session
 
 #: name -> (edit, kind). ``impossible``: a value no sensor or SLAM system produces; the tools must
 #: refuse it or drop it with a counted reason, never map it silently. ``damaged``: a broken message;
