@@ -26,6 +26,10 @@ __all__ = [
 ]
 
 
+#: no robot drives further than this from its map's origin (a translation beyond it is damage)
+MAX_DISTANCE_M = 1e6
+
+
 def _finite(name: str, value: object) -> NDArray[np.float64]:
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -142,6 +146,8 @@ class StampedTransform:
 def _check_pose(name: str, translation: object, rotation_xyzw: object) -> None:
     t = _finite(f"{name}: translation", translation)
     _shape(f"{name}: translation", t, (3,))
+    if np.abs(t).max() > MAX_DISTANCE_M:
+        raise RecordError(f"{name}: translation {np.array2string(t, precision=4)} m is beyond any map", "translation impossible")
     check_rotation(f"{name}: rotation", rotation_xyzw)
 
 
@@ -213,7 +219,7 @@ class OccupancyGrid:
             raise RecordError(f"map resolution {r:g} m per cell is beyond any map", "resolution impossible")
         o = _finite("map origin (x, y, yaw)", self.origin_xy_yaw)
         _shape("map origin (x, y, yaw)", o, (3,))
-        if np.abs(o[:2]).max() > 1e7:
+        if np.abs(o[:2]).max() > MAX_DISTANCE_M:
             raise RecordError(f"map origin ({o[0]:g}, {o[1]:g}) m lies beyond any map", "origin impossible")
         d = self.data
         if not isinstance(d, np.ndarray) or d.ndim != 2 or d.dtype != np.int8:
@@ -240,7 +246,8 @@ class OccupancyGrid:
         p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2) - (ox, oy)
         c, s = np.cos(yaw), np.sin(yaw)
         local = np.stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]], axis=1)
-        return np.floor(local / self.resolution_m).astype(np.int64)
+        # far points (a wild depth, a distant pose) stay far outside the grid instead of overflowing
+        return np.floor(np.clip(local / self.resolution_m, -(2.0**62), 2.0**62)).astype(np.int64)
 
     def cell_to_world(self, cells_cr: NDArray[np.integer] | NDArray[np.floating]) -> NDArray[np.float64]:
         """World points ``(N, 2)`` at the centres of cells ``(N, 2)`` given as ``(col, row)`` (fractional
