@@ -31,7 +31,7 @@ import torch
 
 from toolkit.detector import IMAGE_MEAN, IMAGE_STD, build_model, load_checkpoint, save_checkpoint
 from toolkit.devices import resolve_device
-from toolkit.errors import SemmapError, UsageError
+from toolkit.errors import InputError, SemmapError, UsageError
 from toolkit.files import atomic_write_text
 from training.data import DetectionDataset, collate, eval_transform, has_split, load_split, ssd_train_transform
 from training.evaluate import DetectionSet, coco_map, pr_curve, voc_ap
@@ -213,10 +213,15 @@ def train(
         model, _, payload = load_checkpoint(last, dev)
         model = model.to(dev).to(memory_format=torch.channels_last)
         opt = torch.optim.SGD(model.parameters(), lr=spec.lr, momentum=spec.momentum, weight_decay=spec.weight_decay)
-        opt.load_state_dict(payload["optimizer"])
-        start_epoch, it, best = int(payload["epoch"]) + 1, int(payload["iteration"]), float(payload["best_map"])
-        torch.set_rng_state(payload["rng_torch"])
-        if payload["meta"]["dataset"]["train"] != fp_train:
+        try:
+            opt.load_state_dict(payload["optimizer"])
+            start_epoch, it, best = int(payload["epoch"]) + 1, int(payload["iteration"]), float(payload["best_map"])
+            torch.set_rng_state(payload["rng_torch"])
+            trained_on = payload["meta"]["dataset"]["train"]
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as err:
+            why = " ".join(str(err).split())[:100]
+            raise InputError(f"{last}: the resume state is damaged ({type(err).__name__}: {why}); start a new run") from None
+        if trained_on != fp_train:
             raise UsageError(f"{spec.data}: the dataset changed since {last} was written; start a new run")
     gen = torch.Generator().manual_seed(spec.seed + start_epoch)
     loader = torch.utils.data.DataLoader(

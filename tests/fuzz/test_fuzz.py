@@ -375,3 +375,38 @@ def test_damaged_resume_state_is_one_line(damage: str, run_dir: Path, sessions: 
     r = invoke("replay", str(sessions["ros1"]), "--detector", "truth", "--out", str(folder), "--resume")
     assert_clean(r, damage)
     assert r.exit_code == 1 and "resume state is damaged" in r.output and "without --resume" in r.output
+
+
+# ------------------------------------------------------------------------------------------------ MCAP files
+def _summary_start(data: bytes) -> int:
+    # the footer: opcode 0x02, length, summary_start, summary_offset_start, summary_crc; then the magic
+    op, _, start, _, _ = struct.unpack("<BQQQI", data[-8 - 29 : -8])
+    assert op == 2 and 0 < start < len(data)
+    return int(start)
+
+
+@pytest.mark.parametrize("damage", ["summary zeroed", "summary bit-flipped", "chunk bit-flipped"])
+def test_damaged_mcap(damage: str, sessions: dict[str, Path], tmp_path: Path) -> None:
+    data = bytearray(sessions["mcap"].read_bytes())
+    start = _summary_start(bytes(data))
+    rng = np.random.default_rng(5)
+    if damage == "summary zeroed":
+        data[start : len(data) - 37] = bytes(len(data) - 37 - start)
+    elif damage == "summary bit-flipped":
+        for i in rng.integers(start, len(data) - 37, 20):
+            data[i] ^= 0xFF
+    else:
+        for i in rng.integers(200, start - 200, 5):
+            data[i] ^= 0x55
+    f = tmp_path / "d.mcap"
+    f.write_bytes(bytes(data))
+    shutil.copy(f"{sessions['mcap']}.truth.json", f"{f}.truth.json")
+    ins = invoke("inspect", str(f))
+    assert_clean(ins, damage)
+    rep = invoke("replay", str(f), "--detector", "truth", "--out", str(tmp_path / "out"))
+    assert_clean(rep, damage)
+    if damage.startswith("summary"):  # the data section is intact: read by a scan, and said so
+        assert ins.exit_code == 0 and "summary section unreadable" in ins.output and "scanned the data section" in ins.output
+        assert rep.exit_code == 0 and check_run(tmp_path / "out")["frames_used"] == SPEC.frames
+    else:
+        assert rep.exit_code == 1 and "d.mcap" in rep.output

@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from toolkit.cli.main import cli
 from toolkit.detector import build_model, load_checkpoint, model_stats, save_checkpoint
-from toolkit.errors import UsageError
+from toolkit.errors import InputError
 
 
 def test_light_l_has_the_papers_size_and_ssd300_maps() -> None:
@@ -48,11 +48,43 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path: Path) -> None:
         assert torch.equal(a, b), k
     torch.load(tmp_path / "m.pt", weights_only=True)  # loadable without unpickling code
     save_checkpoint(tmp_path / "bad.pt", model, {**meta, "classes": list("abc")})
-    with pytest.raises(UsageError, match="weights do not match a light_l model with 3 classes"):
+    with pytest.raises(InputError, match="weights do not match a light_l model with 3 classes"):
         load_checkpoint(tmp_path / "bad.pt")
     (tmp_path / "junk.pt").write_bytes(b"junk")
-    with pytest.raises(UsageError, match=r"junk\.pt: not a loadable checkpoint"):
+    with pytest.raises(InputError, match=r"junk\.pt: not a loadable checkpoint"):
         load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_damaged_checkpoints_are_refused_in_one_line(tmp_path: Path) -> None:
+    """Metadata of the wrong type, a pickle of Python objects, weights changed after saving."""
+    import pickle
+
+    model = build_model(3, "light_l")
+    meta = {"classes": ["a", "b", "c"], "input_size": 300, "base_net": "light_l"}
+    for key, value, said in (
+        ("classes", 3, "'classes' is 3"),
+        ("classes", [1, 2, 3], "not a list of class names"),
+        ("input_size", "300", "'input_size' is '300'"),
+        ("base_net", 7, "'base_net' is 7"),
+    ):
+        save_checkpoint(tmp_path / "m.pt", model, {**meta, key: value})
+        with pytest.raises(InputError, match=said):
+            load_checkpoint(tmp_path / "m.pt")
+
+    with (tmp_path / "evil.pt").open("wb") as f:  # an object that is not plain data: a pickle that would call code
+        torch.save({"meta": meta, "state_dict": {}, "x": Path("/etc")}, f, pickle_module=pickle)
+    with pytest.raises(InputError) as err:
+        load_checkpoint(tmp_path / "evil.pt")
+    assert "refused: it holds Python objects" in str(err.value) and "\n" not in str(err.value)
+
+    save_checkpoint(tmp_path / "ok.pt", model, meta)
+    load_checkpoint(tmp_path / "ok.pt")
+    payload = torch.load(tmp_path / "ok.pt", weights_only=True)
+    name = next(k for k, v in payload["state_dict"].items() if v.dtype == torch.float32 and v.numel() > 8)
+    payload["state_dict"][name].view(-1)[3] += 1e-3  # one weight changed, the stored checksum kept
+    torch.save(payload, tmp_path / "ok.pt")
+    with pytest.raises(InputError, match="do not match their checksum"):
+        load_checkpoint(tmp_path / "ok.pt")
 
 
 def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@ batch-norm-folded core used for inference and ONNX export."""
 
 from __future__ import annotations
 
+import pickle
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, ClassVar
@@ -12,7 +13,7 @@ from torch import nn
 from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
 from torchvision.models.detection.ssd import SSD, SSDHead
 
-from toolkit.errors import UsageError
+from toolkit.errors import InputError, UsageError
 from toolkit.version import __version__
 
 __all__ = [
@@ -29,12 +30,15 @@ __all__ = [
     "load_checkpoint",
     "model_stats",
     "save_checkpoint",
+    "weights_checksum",
 ]
 
 BASE_NETS = ("light_l", "vgg16")
 IMAGE_MEAN = [0.485, 0.456, 0.406]
 IMAGE_STD = [0.229, 0.224, 0.225]
 BUNDLED_WEIGHTS = Path(__file__).resolve().parents[1] / "data" / "light_l_sim.pt"
+#: :func:`weights_checksum` of the bundled model (written before checkpoints stored their own)
+BUNDLED_WEIGHTS_SHA256 = "bc84f196f3301cd31c62cdb0b71a1b873ff5314aa231e6ecd150876aabac8529"
 CHECKPOINT_FORMAT = 1
 
 
@@ -184,41 +188,89 @@ def save_checkpoint(path: str | Path, model: SSD, meta: dict[str, Any], extra: d
     """Write ``{format, meta, state_dict, ...extra}`` atomically (loads with ``weights_only=True``)."""
     from toolkit.files import atomic_output
 
+    state = model.state_dict()
     payload = {
         "format": CHECKPOINT_FORMAT,
         "meta": {**meta, "semmap": __version__},
-        "state_dict": model.state_dict(),
+        "state_dict": state,
+        "weights_sha256": weights_checksum(state),
         **(extra or {}),
     }
     with atomic_output(Path(path)) as tmp:
         torch.save(payload, tmp)
 
 
+def weights_checksum(state_dict: dict[str, Any]) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order: what
+    :func:`save_checkpoint` stores so that :func:`load_checkpoint` can tell damaged weights."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        if not isinstance(t, torch.Tensor):
+            continue
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _check_meta(p: Path, meta: Any) -> None:
+    if not isinstance(meta, dict):
+        raise InputError(f"{p}: checkpoint 'meta' is a {type(meta).__name__}, not a mapping")
+    classes = meta.get("classes")
+    if not isinstance(classes, list | tuple) or not classes or not all(isinstance(c, str) and c for c in classes):
+        raise InputError(f"{p}: checkpoint meta 'classes' is {classes!r}, not a list of class names")
+    if meta.get("base_net") not in ("light_l", "vgg16"):
+        raise InputError(f"{p}: checkpoint meta 'base_net' is {meta.get('base_net')!r}, not light_l or vgg16")
+    size = meta.get("input_size")
+    if isinstance(size, bool) or not isinstance(size, int) or not 64 <= size <= 2048:
+        raise InputError(f"{p}: checkpoint meta 'input_size' is {size!r}, not an image side of 64 to 2048 pixels")
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[SSD, dict[str, Any], dict[str, Any]]:
     """Rebuild the model of a checkpoint; returns ``(model, meta, payload)``.
 
+    Only tensors and plain data are loaded (``weights_only``): a file that holds other Python
+    objects is refused, not run. When the checkpoint stores ``weights_sha256`` (every checkpoint
+    this version writes; the bundled model's is :data:`BUNDLED_WEIGHTS_SHA256`), the weights must
+    match it.
+
     Raises:
-        UsageError: missing file, not a semmap checkpoint, or weights that do not fit the model.
+        UsageError: missing file.
+        InputError: not a loadable or not a semmap checkpoint, metadata of the wrong type, weights
+            that do not fit the model, or weights that differ from their checksum.
     """
     p = Path(path)
     if not p.exists():
         raise UsageError(f"{p}: no such checkpoint")
     try:
         payload = torch.load(p, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError:
+        raise InputError(
+            f"{p}: refused: it holds Python objects besides tensors and plain data, which semmap does not load "
+            "(a checkpoint semmap wrote never does)"
+        ) from None
     except Exception as e:
-        raise UsageError(f"{p}: not a loadable checkpoint ({type(e).__name__}: {e})") from None
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        raise InputError(f"{p}: not a loadable checkpoint ({type(e).__name__}: {first})") from None
     if not isinstance(payload, dict) or "meta" not in payload or "state_dict" not in payload:
-        raise UsageError(f"{p}: not a semmap detector checkpoint (no meta/state_dict)")
+        raise InputError(f"{p}: not a semmap detector checkpoint (no meta/state_dict)")
     meta = payload["meta"]
+    _check_meta(p, meta)
+    state = payload["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise InputError(f"{p}: checkpoint 'state_dict' is not a mapping of tensors")
+    stored = payload.get("weights_sha256") or (BUNDLED_WEIGHTS_SHA256 if p.resolve() == BUNDLED_WEIGHTS else None)
+    if stored is not None and stored != weights_checksum(state):
+        raise InputError(f"{p}: the weights do not match their checksum: the file was changed or damaged after it was written")
+    model = build_model(len(meta["classes"]), meta["base_net"], int(meta["input_size"]))
     try:
-        model = build_model(len(meta["classes"]), meta["base_net"], int(meta["input_size"]))
-    except KeyError as e:
-        raise UsageError(f"{p}: checkpoint metadata lacks {e}") from None
-    try:
-        model.load_state_dict(payload["state_dict"])
+        model.load_state_dict(state)
     except RuntimeError as e:
         first = str(e).strip().splitlines()[0]
-        raise UsageError(
+        raise InputError(
             f"{p}: weights do not match a {meta['base_net']} model with {len(meta['classes'])} classes: {first}"
         ) from None
     return model, meta, payload

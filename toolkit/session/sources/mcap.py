@@ -16,8 +16,10 @@ class McapSource:
     """One MCAP file (ros1 or ros2 profile), read with the ``mcap`` library.
 
     With an intact summary section, messages come through its index in log-time order. Without one
-    (or when it cannot be read), the file is scanned record by record; messages then come in file
-    order, and messages on channels the file never defines are counted and reported, not decoded.
+    (or when it cannot be read: zeroed, bit-flipped), the data section is scanned record by record up
+    to its end; messages then come in file order, and messages on channels the file never defines
+    are counted and reported, not decoded. Chunk CRCs are checked: a damaged chunk ends the read
+    with an error naming the file.
     """
 
     def __init__(self, path: Path) -> None:
@@ -29,7 +31,7 @@ class McapSource:
         self._summary = None
         self._topics: dict[str, SourceTopic] = {}
         try:
-            reader = make_reader(self._fh)
+            reader = make_reader(self._fh, validate_crcs=True)
             self.profile = reader.get_header().profile
             try:
                 summary = reader.get_summary()
@@ -72,10 +74,16 @@ class McapSource:
         self._topics[ch.topic] = SourceTopic(name, total, ser, d)
 
     def _stream(self) -> Iterator[Any]:
+        """The data section's records in file order (chunk CRCs checked), up to its DataEnd record: the
+        summary after it is not read, so a damaged one does not stop the scan."""
+        from mcap import records
         from mcap.stream_reader import StreamReader
 
         self._fh.seek(0)
-        yield from StreamReader(self._fh, skip_magic=False, emit_chunks=False).records
+        for rec in StreamReader(self._fh, skip_magic=False, emit_chunks=False, validate_crcs=True).records:
+            if isinstance(rec, records.DataEnd):
+                return
+            yield rec
 
     def _scan(self) -> None:
         from mcap import records
