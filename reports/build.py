@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from reports import paper_values
 from reports.collect import Inputs, collect_inputs
@@ -27,7 +28,7 @@ from reports.document import Figure, Para, Section, Table
 from reports.render import render_html, render_markdown
 from reports.sections import BuildContext, build_sections
 from toolkit.errors import UsageError
-from toolkit.files import atomic_write_text
+from toolkit.files import atomic_write_text, claim_output_dir
 from toolkit.provenance import environment
 from toolkit.version import __version__
 
@@ -53,26 +54,35 @@ DRAWN_FILE = ".drawn.json"
 """In ``figures/``: the figures the last build drew (the only files a later build may remove)."""
 
 
+def recognise_report_dir(folder: Path) -> dict[str, Any] | None:
+    """A report folder of a semmap version before output markers: ``report.html`` beside ``figures/``."""
+    if (folder / "report.html").is_file() and (folder / "figures" / DRAWN_FILE).is_file():
+        return {"kind": "report", "owner": None}
+    return None
+
+
 def build_report(
     inputs: Sequence[str | Path] | Inputs,
     out: str | Path,
     title: str | None = None,
     realdata: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
+    force: bool = False,
 ) -> ReportResult:
     """Build the report of ``inputs`` (paths, or what :func:`~reports.collect.collect_inputs` read) into ``out``.
 
+    A folder that holds files semmap did not write is not written into without ``force`` (and even
+    then only the report's own files are replaced).
+
     Raises:
-        UsageError: no inputs, a missing path, or inputs with nothing to report.
+        UsageError: no inputs, a missing path, inputs with nothing to report, or ``out`` holds other files.
         ReportInputError: an input of no known kind or missing what its kind needs.
     """
     t0 = time.perf_counter()
     inp = inputs if isinstance(inputs, Inputs) else collect_inputs(inputs)
     if inp.empty:
         raise UsageError("the inputs hold no run, benchmark or evaluation to report on")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{out}: exists and is not a folder")
+    out = claim_output_dir(out, "report", None, force=force, recognise=recognise_report_dir)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     stamp = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")

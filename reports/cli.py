@@ -42,7 +42,12 @@ def report() -> None:
 @path_option("--out", "Report folder (report.html, report.md, figures/).", kind="dir", dest="out_dir", required=True)
 @click.option("--title", default=None, help="Report title.")
 @realdata_option("Real-data folder for the before/after depth pictures (default: $SEMMAP_REALDATA, then ../shared/realdata).")
-def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata: str | None) -> None:
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Write into --out even when it holds files semmap did not write (only the report's own files are replaced).",
+)
+def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata: str | None, force: bool) -> None:
     """Write report.html (self-contained), report.md and figures/*.png from runs, benchmarks and evaluations.
 
     INPUT is a replay run folder, a training run folder, a 'semmap report paper' folder, or a JSON file
@@ -56,7 +61,7 @@ def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata
     """
     from reports.build import build_report
 
-    res = build_report(inputs, out_dir, title, realdata, progress=_echo_err)
+    res = build_report(inputs, out_dir, title, realdata, progress=_echo_err, force=force)
     click.echo(
         f"wrote {res.html} and {res.markdown} ({len(res.sections)} sections, {res.tables} tables, "
         f"{len(res.figures)} figures in {res.out / 'figures'}, {res.sources} sources) in {res.seconds:.1f} s"
@@ -80,7 +85,11 @@ def build_cmd(inputs: tuple[str, ...], out_dir: str, title: str | None, realdata
     default=None,
     help="Detect every N frames (default: 1 with the model, 3 with the oracle, which never misses).",
 )
-@click.option("--force", is_flag=True, help="Redo every step instead of reusing the finished ones in --out.")
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Redo every step instead of reusing the finished ones in --out (and write into an --out that holds files semmap did not write).",
+)
 def paper_cmd(out_dir: str, quick: bool, weights: str | None, detector_kind: str, detect_every: int | None, force: bool) -> None:
     """Run the paper's experiments on the embedded data and write their report.
 

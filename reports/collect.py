@@ -152,7 +152,16 @@ def read_csv_rows(path: Path) -> list[dict[str, Any]]:
             return v
 
     with path.open(newline="") as f:
-        return [{k: conv(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        reader = csv.DictReader(f)
+        rows = []
+        for row in reader:
+            if None in row or any(v is None for v in row.values()):
+                raise ReportInputError(
+                    f"{path}: line {reader.line_num} has {len(row.get(None) or []) + sum(v is not None for v in row.values())} "
+                    f"cells, the header {len(reader.fieldnames or [])}"
+                )
+            rows.append({k: conv(v) for k, v in row.items()})
+        return rows
 
 
 def _load_json(path: Path) -> Any:
@@ -273,6 +282,10 @@ def _checkpoint_meta(path: Path) -> dict[str, Any] | None:
     return json.loads(json.dumps(meta, default=str)) if isinstance(meta, dict) else None
 
 
+#: the columns of a training run's metrics.csv that hold numbers (loss may be NaN: a run that diverged)
+_TRAIN_NUMBERS = ("epoch", "iterations", "lr", "loss", "loss_cls", "loss_box", "val_voc_map", "val_coco_map", "seconds")
+
+
 def _train(folder: Path, reg: SourceRegistry, taken: set[str]) -> TrainRun:
     csv_path = folder / "metrics.csv"
     try:
@@ -286,6 +299,12 @@ def _train(folder: Path, reg: SourceRegistry, taken: set[str]) -> TrainRun:
         )
     if not rows:
         raise ReportInputError(f"{csv_path}: no epoch finished yet (only the header)")
+    for n, row in enumerate(rows, 2):  # line 1 is the header
+        for col, v in row.items():
+            if col in _TRAIN_NUMBERS and (isinstance(v, bool) or not isinstance(v, int | float)):
+                raise ReportInputError(f"{csv_path}: line {n}, column {col}: {v!r} is not a number")
+        if not (isinstance(row["epoch"], int) and row["epoch"] >= 1):
+            raise ReportInputError(f"{csv_path}: line {n}: epoch {row['epoch']!r} is not an epoch number (1, 2, ...)")
     name = _unique(folder.name, taken)
     metrics = reg.add(csv_path, "csv", rows, f"training run {name}: metrics.csv", "train_metrics")
     summary = None

@@ -34,7 +34,7 @@ from typing import Any
 
 from reports.build import ReportResult, build_report
 from toolkit.errors import UsageError
-from toolkit.files import atomic_write_text
+from toolkit.files import atomic_write_text, claim_output_dir
 from toolkit.pipeline import detector_kind, make_detector
 from toolkit.pipelined import thread_budget
 from toolkit.realdata import realdata_root
@@ -215,7 +215,9 @@ def run_paper(
 
     t_start = time.perf_counter()
     plan = plan or (QUICK if quick else FULL)
-    out = Path(out)
+    from reports.build import recognise_report_dir
+
+    out = claim_output_dir(out, "report", None, force=force, recognise=recognise_report_dir)
     work = out / "work"
     work.mkdir(parents=True, exist_ok=True)
     kind, wpath, note = _resolve_detector(weights, detector)

@@ -329,7 +329,8 @@ def missing_pointers(doc: str, data: object) -> list[str]:
 
 def shape_errors(doc: str, data: object) -> list[str]:
     """Where ``data`` holds a plain value in place of an object or list that ``doc`` declares keys
-    under (``/per_class`` a number, ``/timings_ms_per_frame`` a string): one ``"<pointer> is a <type>"``
+    under (``/per_class`` a number, ``/timings_ms_per_frame`` a string; ``null`` counts as absent):
+    one ``"<pointer> is a <type>"``
     per such place. A reader checks this once when it loads a document, so no later lookup walks
     into a string or a number."""
     containers = {pat[:i] for pat, _ in _patterns(doc) for i in range(len(pat))}
@@ -337,6 +338,8 @@ def shape_errors(doc: str, data: object) -> list[str]:
 
     def walk(node: object, toks: tuple[str, ...], path: str) -> None:
         if toks in containers:
+            if node is None:  # null: the part is absent (no MGP, no GPU)
+                return
             if not isinstance(node, dict | list):
                 out.append(f"{path or '/'} is a {type(node).__name__}, not an object or list")
                 return

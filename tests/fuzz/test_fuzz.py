@@ -262,7 +262,7 @@ def mutate_json(doc: Any, rng: np.random.Generator) -> Any:
     return doc
 
 
-@pytest.mark.parametrize("seed", range(30))
+@pytest.mark.parametrize("seed", range(100))
 def test_random_export_damage(seed: int, tmp_path: Path) -> None:
     task, root = _export(tmp_path)
     doc = mutate_json([task, {**copy.deepcopy(task), "id": 2}], np.random.default_rng(seed))
@@ -278,7 +278,7 @@ def test_random_export_damage(seed: int, tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ configs
-@pytest.mark.parametrize("seed", range(30))
+@pytest.mark.parametrize("seed", range(100))
 def test_random_config_damage(seed: int, tmp_path: Path) -> None:
     cfg_file = tmp_path / "c.yaml"
     assert invoke("config", "init", str(cfg_file)).exit_code == 0
@@ -410,3 +410,59 @@ def test_damaged_mcap(damage: str, sessions: dict[str, Path], tmp_path: Path) ->
         assert rep.exit_code == 0 and check_run(tmp_path / "out")["frames_used"] == SPEC.frames
     else:
         assert rep.exit_code == 1 and "d.mcap" in rep.output
+
+
+# ------------------------------------------------------------------------------------------------ training logs
+_METRICS = (
+    "epoch,iterations,lr,loss,loss_cls,loss_box,val_voc_map,val_coco_map,seconds\n"
+    "1,334,0.001,2.27642,1.67752,0.59890,0.93468,0.64859,1235.6\n"
+    "2,668,0.001,2.26998,1.66604,0.60394,0.93518,0.64523,2669.8\n"
+)
+METRICS_CASES = {
+    "a word for a number": _METRICS.replace("0.93468", "abc"),
+    "a row cut short": _METRICS + "3,5\n",
+    "a row too long": _METRICS + "3,1,2,3,4,5,6,7,8,9,10\n",
+    "epoch a word": _METRICS.replace("\n2,", "\nx,"),
+    "epoch negative": _METRICS.replace("\n2,", "\n-2,"),
+    "header only": _METRICS.splitlines()[0] + "\n",
+}
+
+
+@pytest.mark.parametrize("name", list(METRICS_CASES))
+def test_damaged_training_log_in_a_report(name: str, tmp_path: Path) -> None:
+    run = tmp_path / "train"
+    run.mkdir()
+    (run / "metrics.csv").write_text(METRICS_CASES[name])
+    r = invoke("report", "build", str(run), "--out", str(tmp_path / "report"))
+    assert_clean(r, name)
+    assert r.exit_code == 1 and "metrics.csv" in r.output, r.output
+
+
+# ------------------------------------------------------------------------------------------------ intrinsics files
+@pytest.mark.parametrize("seed", range(8))
+def test_random_intrinsics_file_damage(seed: int, sessions: dict[str, Path], tmp_path: Path) -> None:
+    from toolkit.session.intrinsics import write_camera_yaml
+
+    cam = SPEC.rig.color_camera()
+    f = tmp_path / "cam.yaml"
+    write_camera_yaml(f, cam)
+    f.write_text(yaml.safe_dump(mutate_json(yaml.safe_load(f.read_text()), np.random.default_rng(seed))))
+    r = invoke("inspect", str(sessions["ros1"]), "--intrinsics", str(f))
+    assert_clean(r, f"intrinsics seed {seed}")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"session": {"intrinsics_file": str(f)}}))
+    r = invoke("replay", str(sessions["ros1"]), "-c", str(cfg), "--detector", "truth", "--out", str(tmp_path / "o"))
+    assert_clean(r, f"intrinsics seed {seed}")
+    if r.exit_code == 0:
+        check_run(tmp_path / "o")
+
+
+def test_shape_errors_name_the_pointer_and_take_null_as_absent() -> None:
+    from toolkit.schema import shape_errors
+
+    assert shape_errors("evaluation", {"per_class": 5}) == ["/per_class is a int, not an object or list"]
+    assert shape_errors("semantic_map", {"objects": [{"centre_m": "ab"}, 3]}) == [
+        "/objects/0/centre_m is a str, not an object or list",
+        "/objects/1 is a int, not an object or list",
+    ]
+    assert shape_errors("run", {"mgp_stats": None, "timings_ms_per_frame": {"read": 1.0}}) == []

@@ -387,3 +387,22 @@ def test_schema_matches_wildcards_and_refuses_undeclared_reads() -> None:
     missing = schema.missing_pointers("evaluation", data)
     assert "/per_class/*/precision" in missing  # the tv entry lacks it: every entry must have it
     assert "/mean_f1" in missing and "/frames" not in missing  # /frames is optional
+
+
+def test_a_report_never_writes_into_a_folder_of_other_files_without_force(paper: dict[str, Any], tmp_path: Path) -> None:
+    """Issue 16: output folders semmap did not create are not written into without --force."""
+    w = paper["out"] / "work"
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "report.html").write_text("my own page")
+    r = run("report", str(w / "bench_fusion.json"), "--out", str(out))
+    assert r.exit_code == 2 and "holds files semmap did not write" in r.output
+    assert (out / "report.html").read_text() == "my own page"
+    r = run("report", "build", str(w / "bench_fusion.json"), "--out", str(out), "--force")
+    assert r.exit_code == 0, r.output
+    assert (out / ".semmap.json").is_file() and "my own page" not in (out / "report.html").read_text()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    r = run("report", "paper", "--out", str(tmp_path / "other"), "--quick")
+    assert r.exit_code == 2 and (tmp_path / "other" / "notes.txt").read_text() == "mine"
+    assert not (tmp_path / "other" / "work").exists()

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from toolkit.errors import ConfigError
+from toolkit.errors import ConfigError, RecordError
 from toolkit.files import atomic_write_text
 from toolkit.records import CameraIntrinsics
 
@@ -25,7 +25,10 @@ def _matrix(data: dict[str, Any], key: str, rows: int, cols: int, path: Path) ->
     block = data.get(key)
     if not isinstance(block, dict) or "data" not in block:
         raise ConfigError(f"{path}: key {key!r} must be a mapping with 'rows', 'cols' and 'data'")
-    values = np.asarray(block["data"], dtype=np.float64)
+    try:
+        values = np.asarray(block["data"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{path}: {key}.data {block['data']!r} is not a list of numbers") from None
     if values.size != rows * cols:
         raise ConfigError(f"{path}: {key}.data has {values.size} values, expected {rows}x{cols}")
     return values.reshape(rows, cols)
@@ -51,16 +54,19 @@ def load_camera_yaml(path: str | os.PathLike[str], frame_id: str = "") -> Camera
             raise ConfigError(f"{p}: missing key {key!r} (camera_calibration format)")
     K = _matrix(data, "camera_matrix", 3, 3, p)
     D: np.ndarray = np.zeros(0)
-    if "distortion_coefficients" in data:
-        D = np.asarray(data["distortion_coefficients"].get("data", []), dtype=np.float64)
-    return CameraIntrinsics(
-        width=int(data["image_width"]),
-        height=int(data["image_height"]),
-        K=K,
-        D=D,
-        distortion_model=str(data.get("distortion_model", "plumb_bob")),
-        frame_id=frame_id,
-    )
+    try:
+        if "distortion_coefficients" in data:
+            D = np.asarray(data["distortion_coefficients"].get("data", []), dtype=np.float64)
+        w, h = data["image_width"], data["image_height"]
+        if isinstance(w, bool) or isinstance(h, bool) or not isinstance(w, int) or not isinstance(h, int):
+            raise ConfigError(f"{p}: image_width {w!r} and image_height {h!r} must be integers")
+        return CameraIntrinsics(
+            width=w, height=h, K=K, D=D, distortion_model=str(data.get("distortion_model", "plumb_bob")), frame_id=frame_id
+        )
+    except RecordError as err:
+        raise ConfigError(f"{p}: {err}") from None
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ConfigError(f"{p}: distortion_coefficients: {err}") from None
 
 
 def write_camera_yaml(path: str | os.PathLike[str], cam: CameraIntrinsics, name: str = "camera") -> None:
