@@ -13,7 +13,6 @@ object, preferring runs with a hit on both sides, as in the paper's figure.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from reports.figures import StripFrame
-from toolkit.errors import InputError
 from toolkit.geometry import iou_matrix
+from toolkit.runfiles import json_lines
 
 __all__ = ["Recovery", "counted", "find_recovery", "read_detections", "strip_frames"]
 
@@ -44,18 +43,7 @@ class Recovery:
 
 def read_detections(path: Path) -> list[dict[str, Any]]:
     """The records of a ``detections.jsonl``."""
-    out = []
-    with path.open(encoding="utf-8", errors="replace") as f:
-        for n, line in enumerate(f, 1):
-            if line.strip():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError as err:
-                    raise InputError(f"{path}: line {n} is not JSON ({err.msg}, column {err.colno})") from None
-                if not isinstance(rec, dict):
-                    raise InputError(f"{path}: line {n} is a JSON {type(rec).__name__}, not a frame record")
-                out.append(rec)
-    return out
+    return [rec for _, rec in json_lines(path)]
 
 
 def counted(o: dict[str, Any]) -> bool:

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from toolkit.errors import InputError
 
-__all__ = ["number", "read_detections_jsonl", "read_json", "read_json_object", "read_semantic_map"]
+__all__ = ["json_lines", "number", "read_detections_jsonl", "read_json", "read_json_object", "read_semantic_map"]
 
 
 def read_json(path: str | Path, what: str = "JSON file") -> Any:
@@ -119,14 +120,13 @@ def _boxes(items: Any, where: str, classes: tuple[str, ...]) -> list[dict[str, A
     return items
 
 
-def read_detections_jsonl(path: str | Path, classes: tuple[str, ...]) -> list[dict[str, Any]]:
-    """Every line of a run's ``detections.jsonl`` (``stamp_ns``, ``boxes``, ``fresh``), checked.
+def json_lines(path: str | Path, what: str = "frame record") -> Iterator[tuple[str, dict[str, Any]]]:
+    """``("<file>: line <n>", record)`` for every non-empty line of a JSON-lines file.
 
     Raises:
-        InputError: naming the file, the line and the key.
+        InputError: unreadable, not UTF-8, or a line that is not a JSON object, naming the file and line.
     """
     p = Path(path)
-    out = []
     try:
         with p.open(encoding="utf-8") as f:
             for n, line in enumerate(f, 1):
@@ -138,13 +138,24 @@ def read_detections_jsonl(path: str | Path, classes: tuple[str, ...]) -> list[di
                 except json.JSONDecodeError as err:
                     raise InputError(f"{where} is not JSON ({err.msg}, column {err.colno})") from None
                 if not isinstance(r, dict):
-                    raise InputError(f"{where} is a JSON {type(r).__name__}, not a frame record")
-                number(r.get("stamp_ns"), f"{where}: stamp_ns", integer=True)
-                _boxes(r.get("boxes"), f"{where}: boxes", classes)
-                _boxes(r.get("fresh"), f"{where}: fresh", classes)
-                out.append(r)
+                    raise InputError(f"{where} is a JSON {type(r).__name__}, not a {what}")
+                yield where, r
     except OSError as err:
         raise InputError(f"{p}: cannot read ({err.strerror or err})") from None
     except UnicodeDecodeError:
-        raise InputError(f"{p}: not a text file (expected one JSON frame record per line)") from None
+        raise InputError(f"{p}: not a text file (expected one JSON {what} per line)") from None
+
+
+def read_detections_jsonl(path: str | Path, classes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Every line of a run's ``detections.jsonl`` (``stamp_ns``, ``boxes``, ``fresh``), checked.
+
+    Raises:
+        InputError: naming the file, the line and the key.
+    """
+    out = []
+    for where, r in json_lines(path):
+        number(r.get("stamp_ns"), f"{where}: stamp_ns", integer=True)
+        _boxes(r.get("boxes"), f"{where}: boxes", classes)
+        _boxes(r.get("fresh"), f"{where}: fresh", classes)
+        out.append(r)
     return out
