@@ -76,6 +76,10 @@ def spatial_kernel(window_px: int, sigma_px: float) -> NDArray[np.float32]:
 def _check(depth: np.ndarray, guide: np.ndarray | None, cfg: RepairConfig) -> None:
     if depth.ndim not in (2, 3):
         raise UsageError(f"depth must be (H, W) or (N, H, W), got shape {depth.shape}")
+    if depth.shape[-1] * depth.shape[-2] >= 2**31:
+        raise UsageError(
+            f"a depth image of {depth.shape[-1]}x{depth.shape[-2]} pixels is too big to repair (2^31 pixels at most)"
+        )
     if cfg.range_ref == "guide":
         if guide is None:
             raise UsageError("repair range_ref = guide needs a guide image (registered gray color or IR)")
@@ -181,9 +185,10 @@ def _numba_kernel() -> Any:
 
 def _range_lut(sigma: float, steps_per_sigma: int = 2000, extent: float = 9.0) -> tuple[NDArray[np.float32], float]:
     """``exp(-d^2 / 2 sigma^2)`` tabulated at ``sigma / steps_per_sigma`` steps out to ``extent`` sigmas
-    (the kernel computes the rare weights beyond it exactly)."""
+    and a 0 after it (the kernel's weight for every larger difference)."""
     q = np.arange(int(extent * steps_per_sigma) + 1, dtype=np.float64) / steps_per_sigma
-    return np.exp(-0.5 * q * q).astype(np.float32), steps_per_sigma / sigma
+    # The last entry, 0, takes every |d| beyond the table (see the kernel).
+    return np.append(np.exp(-0.5 * q * q), 0.0).astype(np.float32), steps_per_sigma / sigma
 
 
 _MODES = {"none": 0, "median": 1, "guide": 2}
@@ -196,13 +201,15 @@ def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> 
     lut, lut_scale = _range_lut(_sigma_r(cfg))
     src = np.ascontiguousarray(depth, dtype=np.float32)
     elig = _eligible(src > 0, cfg)
+    r = cfg.window_px // 2
+    gpad = np.pad(g, r) if guide is not None else g
+    inv_2s2 = np.float32(1.0 / (2 * _sigma_r(cfg) ** 2))
     for _ in range(_passes(cfg)):
-        rows, cols = np.nonzero(elig & (src == 0))
-        if rows.size == 0:
+        flat = np.flatnonzero(elig & (src == 0))
+        if flat.size == 0:
             break
         out = src.copy()
-        inv_2s2 = 1.0 / (2 * _sigma_r(cfg) ** 2)
-        kernel(src, g, rows.astype(np.int32), cols.astype(np.int32), ws, _MODES[cfg.range_ref], lut, lut_scale, inv_2s2, out)
+        kernel(np.pad(src, r), gpad, flat, ws, _MODES[cfg.range_ref], lut, np.float32(lut_scale), inv_2s2, out)
         src = out
     return src
 

@@ -54,6 +54,21 @@ def test_backends_match_the_reference_within_a_millimetre(cfg: RepairConfig, bac
     assert ref.filled.sum() > 100
 
 
+def test_a_guide_far_from_every_neighbour_still_gets_the_exact_weighted_mean() -> None:
+    """Where every neighbour's guide differs by more than the kernel's table reaches (9 sigmas),
+    the numba kernel computes those tiny weights exactly instead of leaving the pixel unfilled."""
+    d, g = _scene()
+    g[20:36, 0:20] = 250.0  # far above the left plane's guide of about 60
+    d[28, 9] = 0
+    g[28, 9] = 0.0  # the hole's own guide: 250 away from every neighbour, 20 sigmas at sigma 12
+    cfg = RepairConfig(range_ref="guide", sigma_guide=12.0)
+    ref = repair_reference(d, cfg, g)
+    got = repair_depth(d, cfg, g)
+    assert ref.filled[28, 9] and got.filled[28, 9]
+    assert abs(float(got.depth[28, 9]) - float(ref.depth[28, 9])) < 1e-3
+    assert np.abs(got.depth - ref.depth).max() < 1e-3
+
+
 def test_torch_batch_equals_frame_by_frame() -> None:
     frames = np.stack([_scene(s)[0] for s in range(3)])
     cfg = RepairConfig(range_ref="median", backend="torch", device="cpu")
