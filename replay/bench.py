@@ -78,10 +78,10 @@ def parse_case(text: str) -> Case:
     mgp, _, workers = rest.partition(":")
     mgp = mgp or "forward"
     ok = every.isdigit() and int(every) >= 1 and mgp in ("forward", "backward", "both", "off")
-    if not ok or (workers and (not workers.isdigit() or int(workers) > 2)):
+    if not ok or (workers and (not workers.isdigit() or int(workers) > 3)):
         raise UsageError(
             f"--case {text!r}: expected N[:forward|backward|both|off[:W]] with N >= 1 (detect every N frames) "
-            "and W in 0..2 (compute.workers)"
+            "and W in 0..3 (compute.workers)"
         )
     return int(every), mgp, int(workers) if workers else None
 

@@ -54,10 +54,10 @@ from toolkit.config import load_config
 )
 @click.option(
     "--workers",
-    type=click.IntRange(0, 2),
+    type=click.IntRange(0, 3),
     default=None,
     help="Override compute.workers: threads beside the main one (0 = one stage after another; 2 = reading, "
-    "detection and mapping overlap). The map is the same.",
+    "detection and mapping overlap; 3 = the depth's repair and registration get a thread too). The map is the same.",
 )
 def replay(session: str, config_path: str | None, mgp_direction: str | None, workers: int | None, **rest: Any) -> None:
     """Replay a session through repair, detection, MGP, localisation and Bayes fusion into a semantic map.

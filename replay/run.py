@@ -30,7 +30,7 @@ from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import InputError, SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text, claim_output_dir, read_marker
 from toolkit.pipeline import FrameDetector, ReplayPipeline
-from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, thread_budget
+from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, set_numba_threads, thread_budget
 from toolkit.provenance import git_commit, path_checksum, peak_rss_mb, rss_mb
 from toolkit.records import Frame
 from toolkit.semantic_map import SemanticMap
@@ -205,7 +205,15 @@ def replay(
                 yield frame
 
     with open_session(session) as s, partial.open("a") as jl:
-        it = FrameIterator(s, cfg, require_pose=True, limit=limit, repair=True)
+        it = FrameIterator(
+            s,
+            cfg,
+            require_pose=True,
+            limit=limit,
+            repair=True,
+            register_ahead=cfg.compute.queue_frames if budget.workers >= 3 else 0,
+            thread_setup=lambda: set_numba_threads(budget.repair),
+        )
         total = limit or 0
         for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
             used += 1
@@ -246,7 +254,10 @@ def replay(
         atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
         files.append("evaluation.json")
     # Depth repaired while it was read (before registration) counts as repair, not reading.
-    timings = {**pipe.timings, "read": read_s - it.repair_s}
+    # "read" is decoding, pairing and registration; in a thread of its own (workers 3) registration
+    # is not inside the reading thread's time, but the waits for it are.
+    threaded = it.register_ahead > 0
+    timings = {**pipe.timings, "read": read_s - it.wait_s - it.repair_s + (it.register_s if threaded else 0.0)}
     timings["repair"] += it.repair_s
     run: dict[str, Any] = {
         "semmap": __version__,

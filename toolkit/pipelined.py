@@ -10,7 +10,10 @@ A frame's work splits into three parts (see :class:`toolkit.pipeline.ReplayPipel
   look-ahead window, localisation and fusion, in stream order.
 
 ``compute.workers`` sets how many threads run beside the main one: 0 runs the three parts one after
-another, 1 moves reading to a thread, 2 gives preparation a thread too. The queues between them are
+another, 1 moves reading to a thread, 2 gives preparation a thread too, and 3 splits reading in two:
+one thread parses, pairs and decodes the messages, another repairs and registers the depth
+(:class:`~toolkit.session.sync.FrameIterator` ``register_ahead``), so the heaviest part of reading
+no longer holds up the next frame's decoding. The queues between them are
 first-in first-out with one producer and one consumer each, so every frame reaches the map in stream
 order and the map is the one the sequential loop builds. With ``compute.detect_batch`` > 1 the
 preparation thread detects the frames waiting in its queue in one call.
@@ -33,7 +36,7 @@ from toolkit.pipeline import FrameResult, Prepared, ReplayPipeline
 from toolkit.provenance import usable_cpus
 from toolkit.records import Frame
 
-__all__ = ["ThreadBudget", "apply_thread_budget", "run_frames", "thread_budget"]
+__all__ = ["ThreadBudget", "apply_thread_budget", "run_frames", "set_numba_threads", "thread_budget"]
 
 
 @dataclass(frozen=True)
@@ -86,10 +89,10 @@ def apply_thread_budget(budget: ThreadBudget, torch_detector: bool) -> None:
 
         torch.set_num_threads(budget.detector)
     cv2.setNumThreads(budget.opencv)
-    _set_numba_threads(budget.repair)
+    set_numba_threads(budget.repair)
 
 
-def _set_numba_threads(n: int) -> None:
+def set_numba_threads(n: int) -> None:
     """numba's thread count for the calling thread (the kernels' module picks the threading layer first)."""
     import numba
 
@@ -179,7 +182,7 @@ def run_frames(
     Closing the generator early stops the threads (they exit at their next queue operation)."""
 
     def reader_setup() -> None:
-        _set_numba_threads(budget.repair)
+        set_numba_threads(budget.repair)
 
     if budget.workers == 0:
         for frame in frames:
@@ -188,7 +191,7 @@ def run_frames(
     stop = threading.Event()
     read = _Stage("read", iter(frames), compute.queue_frames, stop, reader_setup)
     try:
-        if budget.workers == 1:
+        if budget.workers == 1:  # 3 and 2 differ only in the reader (register_ahead)
             for frame in read:
                 yield frame, pipe.step(frame)
             return

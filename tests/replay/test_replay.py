@@ -320,8 +320,8 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
     assert [(r["detect_every"], r["mgp"], r["workers"]) for r in rows] == [
         (1, "forward", 0),
         (1, "forward", 2),
-        (3, "both", 2),
-        (3, "off", 2),
+        (3, "both", 3),
+        (3, "off", 3),
     ]
     assert rows[0]["x_sequential"] == 1.0 and rows[2]["x_sequential"] is None
     assert rows[1]["x_sequential"] == pytest.approx(rows[1]["x_real_time"] / rows[0]["x_real_time"], rel=0.01)
@@ -343,7 +343,8 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
     assert res["session_checksum"].startswith("sha256:") and res["environment"]["cpu_count"] >= 1
     assert parse_case("3:both") == (3, "both", None) and parse_case("2") == (2, "forward", None)
     assert parse_case("1:forward:0") == (1, "forward", 0)
-    for bad in ("x", "1:forward:3", "1:forward:w"):
+    assert parse_case("1:forward:3") == (1, "forward", 3)
+    for bad in ("x", "1:forward:4", "1:forward:w"):
         with pytest.raises(UsageError, match=f"--case '{bad}'"):
             parse_case(bad)
 
@@ -504,7 +505,7 @@ class _BatchingOracle(TruthDetector):
         return [self.detect(f) for f in frames]
 
 
-@pytest.mark.parametrize(("workers", "batch", "every"), [(1, 1, 2), (2, 1, 2), (2, 3, 1)])
+@pytest.mark.parametrize(("workers", "batch", "every"), [(1, 1, 2), (2, 1, 2), (2, 3, 1), (3, 1, 2), (3, 3, 1)])
 def test_the_pipelined_replay_builds_the_sequential_loops_map(
     sim: Path, tmp_path: Path, workers: int, batch: int, every: int
 ) -> None:
@@ -521,7 +522,7 @@ def test_the_pipelined_replay_builds_the_sequential_loops_map(
     run = json.loads((tmp_path / "par" / "run.json").read_text())
     assert run["threads"]["budget"]["workers"] == workers and run["frames_used"] == seq.used
     assert run["config_hash"] == json.loads((tmp_path / "seq" / "run.json").read_text())["config_hash"]
-    if workers == 2 and batch > 1:
+    if workers >= 2 and batch > 1:
         assert det.calls and max(det.calls) == 3  # the frames that waited while the first was detected
     else:
         assert not det.calls

@@ -1,7 +1,9 @@
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -210,6 +212,50 @@ def test_the_iterator_repairs_unregistered_depth_before_registering_it(make_sess
     assert it.repair_s > 0
     # The registered copy of the repaired sensor image, not a repair of the registered image.
     assert not np.array_equal(fixed[1].depth_repaired_m, repair_depth(fixed[1].depth_m).depth)
+
+
+def test_registering_ahead_in_a_thread_gives_the_same_frames_in_the_same_order(make_session: Callable[..., Path]) -> None:
+    path = make_session("ros1", frames=8)
+    with open_session(path) as s:
+        inline = list(FrameIterator(s, repair=True))
+        threads: list[str] = []
+        ahead_it = FrameIterator(
+            s, repair=True, register_ahead=3, thread_setup=lambda: threads.append(threading.current_thread().name)
+        )
+        ahead = list(ahead_it)
+        limited = list(FrameIterator(s, repair=True, register_ahead=3, limit=5))
+    assert len(inline) == 8 and threads and threads[0].startswith("semmap-register")
+    assert ahead_it.repair_s > 0 and ahead_it.stats.frames == 8
+    for a, b in zip(inline, ahead, strict=True):
+        assert (a.index, a.stamp_ns, a.depth_stamp_ns) == (b.index, b.stamp_ns, b.depth_stamp_ns)
+        assert np.array_equal(a.depth_m, b.depth_m) and np.array_equal(a.depth_repaired_m, b.depth_repaired_m)
+        assert np.array_equal(a.color, b.color) and np.array_equal(a.T_map_cam, b.T_map_cam)
+    assert [f.index for f in limited] == [0, 1, 2, 3, 4]
+
+
+def test_an_error_in_the_registering_thread_reaches_the_iterating_one(
+    make_session: Callable[..., Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = make_session("ros1", frames=6)
+    calls = []
+    real = FrameIterator._register
+
+    def failing(self: FrameIterator, *args: Any) -> Any:
+        calls.append(threading.current_thread().name)
+        if len(calls) == 4:
+            raise RuntimeError("registration failed")
+        return real(self, *args)
+
+    monkeypatch.setattr(FrameIterator, "_register", failing)
+    got: list[int] = []
+
+    def read_all() -> None:
+        with open_session(path) as s:
+            got.extend(frame.index for frame in FrameIterator(s, repair=True, register_ahead=2))
+
+    with pytest.raises(RuntimeError, match="registration failed"):
+        read_all()
+    assert got == [0, 1, 2] and all(name.startswith("semmap-register") for name in calls)
 
 
 def test_bad_files_are_refused_with_the_cause(tmp_path: Path, make_session: Callable[..., Path]) -> None:

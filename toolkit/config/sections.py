@@ -324,11 +324,12 @@ class ComputeConfig:
     its last bit), so it is left out of the config hash: a run may be resumed with other values."""
 
     workers: int = param(
-        2,
+        3,
         "threads beside the main one: 0 = every stage one after another; 1 = reading (decoding, repair, "
-        "registration) overlaps the rest; 2 = reading, detection and mapping (MGP, map) each in a thread of its own",
+        "registration) overlaps the rest; 2 = reading, detection and mapping (MGP, map) each in a thread of its own; "
+        "3 = the sensor depth's repair and registration in a thread of their own too",
         min=0,
-        max=2,
+        max=3,
     )
     queue_frames: int = param(4, "frames each queue between two threads holds", min=1, max=64)
     detect_batch: int = param(1, "frames detected in one network call when that many are waiting (workers = 2)", min=1, max=64)

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -136,6 +137,20 @@ def _insert(queue: deque[tuple[int, RawMessage, Any]], item: tuple[int, RawMessa
     queue.insert(i, item)
 
 
+@dataclass
+class _Pending:
+    """A paired, decoded frame whose depth is being registered (``job``: a future, or the result)."""
+
+    topic: str
+    stamp_ns: int
+    color: NDArray[np.uint8]
+    cam: CameraIntrinsics
+    pose: NDArray[np.float64] | None
+    grid: OccupancyGrid | None
+    depth_stamp_ns: int
+    job: Any
+
+
 class FrameIterator:
     """Iterate synchronised :class:`~toolkit.records.Frame` records of a session.
 
@@ -149,6 +164,10 @@ class FrameIterator:
             ``repair`` section says so (``enabled``, ``at = sensor``, a range reference other than
             ``guide``): the frame then carries :attr:`~toolkit.records.Frame.depth_repaired_m`
             beside the raw ``depth_m``. The seconds it took are in :attr:`repair_s`.
+        register_ahead: repair and register the depth of up to this many frames in a thread of its
+            own while the iterating thread reads and decodes the next messages (0: in the iterating
+            thread). Frames come out in the same order with the same contents either way.
+        thread_setup: run first in that thread (the repair kernel's thread count is per thread).
 
     Raises:
         SyncError: (when iteration starts) the session has no color or depth topic, or no intrinsics.
@@ -162,14 +181,22 @@ class FrameIterator:
         require_pose: bool = True,
         limit: int | None = None,
         repair: bool = False,
+        register_ahead: int = 0,
+        thread_setup: Callable[[], None] | None = None,
     ) -> None:
         self.session = session
+        self.register_ahead = max(0, register_ahead)
+        self._thread_setup = thread_setup
         self.config = config or PipelineConfig()
         self.require_pose = require_pose
         self.limit = limit
         rc = self.config.repair
         self.repair_sensor = repair and rc.enabled and rc.at == "sensor" and rc.range_ref != "guide"
         self.repair_s = 0.0
+        #: seconds in repair and registration (in the registering thread when ``register_ahead``)
+        self.register_s = 0.0
+        #: seconds the iterating thread waited for the registering thread
+        self.wait_s = 0.0
         self.stats = SyncStats()
         self.roles = detect_roles(session.topics, self.config.session)
         self.tf: TFBuffer | None = None
@@ -239,6 +266,21 @@ class FrameIterator:
             self._fallback_note = True
         return hit[1]
 
+    def _register(
+        self, depth: NDArray[np.float32], depth_cam: CameraIntrinsics, cam: CameraIntrinsics, T: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+        """The depth registered into the color camera, repaired first when the sensor's depth is
+        repaired (:attr:`repair_sensor`): ``(depth, repaired or None)``."""
+        t0 = time.perf_counter()
+        try:
+            if not self.repair_sensor:
+                return register_depth(depth, depth_cam, cam, T), None
+            fixed = repair_depth(depth, self.config.repair).depth
+            self.repair_s += time.perf_counter() - t0
+            return register_depth_pair(depth, fixed, depth_cam, cam, T)
+        finally:
+            self.register_s += time.perf_counter() - t0
+
     # ------------------------------------------------------------------------------------------ iteration
     def __iter__(self) -> Iterator[Frame]:
         color_cam, depth_cam = self._setup()
@@ -254,7 +296,7 @@ class FrameIterator:
         sizes: dict[str, tuple[int, ...]] = {}
         last_depth: list[int | None] = [None]
 
-        def emit(c_stamp: int, c_msg: RawMessage, c_obj: Any, d_stamp: int, d_msg: RawMessage, d_obj: Any) -> Frame | None:
+        def emit(c_stamp: int, c_msg: RawMessage, c_obj: Any, d_stamp: int, d_msg: RawMessage, d_obj: Any) -> _Pending | None:
             nonlocal T_color_depth, registration_checked, depth_cam
             try:
                 color = self._color(c_msg, c_obj)
@@ -308,35 +350,60 @@ class FrameIterator:
                         )
                     depth_cam = cam
             assert depth_cam is not None
-            repaired = None
-            if needs_registration(depth_cam.scaled(depth.shape[1], depth.shape[0]), cam, T_color_depth):
-                T = T_color_depth if T_color_depth is not None else np.eye(4)
-                if self.repair_sensor:
-                    t0 = time.perf_counter()
-                    fixed = repair_depth(depth, self.config.repair).depth
-                    self.repair_s += time.perf_counter() - t0
-                    depth, repaired = register_depth_pair(depth, fixed, depth_cam, cam, T)
-                else:
-                    depth = register_depth(depth, depth_cam, cam, T)
             pose = self._pose(c_frame, c_stamp)
             if pose is None and self.require_pose:
                 self.stats.drop("no pose (TF)")
                 return None
+            job: Future[tuple[NDArray[np.float32], NDArray[np.float32] | None]] | tuple[NDArray[np.float32], None]
+            if needs_registration(depth_cam.scaled(depth.shape[1], depth.shape[0]), cam, T_color_depth):
+                T = T_color_depth if T_color_depth is not None else np.eye(4)
+                job = _submit(self._register, depth, depth_cam, cam, T)
+            else:
+                job = (depth, None)
+            return _Pending(c_msg.topic, c_stamp, color, cam, pose, grid, d_stamp, job)
+
+        def finish(item: _Pending) -> Frame | None:
+            if isinstance(item.job, Future):
+                t0 = time.perf_counter()
+                depth, repaired = item.job.result()
+                self.wait_s += time.perf_counter() - t0
+            else:
+                depth, repaired = item.job
             try:
                 return Frame(
-                    stamp_ns=c_stamp,
-                    color=color,
+                    stamp_ns=item.stamp_ns,
+                    color=item.color,
                     depth_m=depth,
-                    K=cam.K.copy(),
-                    T_map_cam=pose,
-                    grid=grid,
+                    K=item.cam.K.copy(),
+                    T_map_cam=item.pose,
+                    grid=item.grid,
                     index=self.stats.frames,
-                    depth_stamp_ns=d_stamp,
+                    depth_stamp_ns=item.depth_stamp_ns,
                     depth_repaired_m=repaired,
                 )
             except RecordError as err:
-                self.stats.drop(err.reason, RecordError(f"{c_msg.topic} at {c_stamp} ns: {err}", err.reason))
+                self.stats.drop(err.reason, RecordError(f"{item.topic} at {item.stamp_ns} ns: {err}", err.reason))
                 return None
+
+        pool = ThreadPoolExecutor(1, "semmap-register", self._thread_setup) if self.register_ahead else None
+        pending: deque[_Pending] = deque()
+
+        def _submit(fn: Callable[..., Any], *args: Any) -> Any:
+            if pool is None:
+                return fn(*args)
+            return pool.submit(fn, *args)
+
+        def ready(final: bool) -> Iterator[Frame]:
+            # The oldest pending frame is finished once its depth is, or at once when the look-ahead is full.
+            while pending:
+                head = pending[0]
+                if not final and len(pending) <= self.register_ahead and isinstance(head.job, Future) and not head.job.done():
+                    return
+                pending.popleft()
+                frame = finish(head)
+                if frame is not None:
+                    self.stats.frames += 1
+                    yield frame
 
         def resolve(final: bool) -> Iterator[Frame]:
             # Decide the oldest color once no later depth can be closer to it.
@@ -361,47 +428,53 @@ class FrameIterator:
                     continue
                 d_stamp, d_msg, d_obj = depths[best]
                 del depths[best]
-                frame = emit(c_stamp, c_msg, c_obj, d_stamp, d_msg, d_obj)
-                if frame is not None:
-                    self.stats.frames += 1
-                    yield frame
+                item = emit(c_stamp, c_msg, c_obj, d_stamp, d_msg, d_obj)
+                if item is not None:
+                    pending.append(item)
+                yield from ready(final=False)
+            if final:
+                yield from ready(final=True)
 
-        for msg in self.session.messages(topics):
-            if self.limit is not None and produced >= self.limit:
-                return
-            if msg.topic == roles.map:
+        try:
+            for msg in self.session.messages(topics):
+                if self.limit is not None and produced >= self.limit:
+                    return
+                if msg.topic == roles.map:
+                    try:
+                        grid = dec.decode_occupancy_grid(self.session.decode(msg), f"{msg.topic} message {maps}")
+                    except DecodeError as err:
+                        self.stats.skip(msg.topic, err)
+                    maps += 1
+                    continue
+                role = "color" if msg.topic == roles.color else "depth"
                 try:
-                    grid = dec.decode_occupancy_grid(self.session.decode(msg), f"{msg.topic} message {maps}")
+                    obj = self.session.decode(msg)
+                    stamp = self._stamp(msg, obj)
                 except DecodeError as err:
-                    self.stats.skip(msg.topic, err)
-                maps += 1
-                continue
-            role = "color" if msg.topic == roles.color else "depth"
-            try:
-                obj = self.session.decode(msg)
-                stamp = self._stamp(msg, obj)
-            except DecodeError as err:
-                self.stats.drop(f"{role} {err.reason}", err)
-                continue
-            if role == "color":
-                self.stats.color_read += 1
-                _insert(colors, (stamp, msg, obj))
-            else:
-                self.stats.depth_read += 1
-                last_depth[0] = stamp
-                _insert(depths, (stamp, msg, obj))
-                if len(depths) > _QUEUE_MAX:
-                    depths.popleft()
-                    self.stats.drop("depth without color")
-            for frame in resolve(final=False):
+                    self.stats.drop(f"{role} {err.reason}", err)
+                    continue
+                if role == "color":
+                    self.stats.color_read += 1
+                    _insert(colors, (stamp, msg, obj))
+                else:
+                    self.stats.depth_read += 1
+                    last_depth[0] = stamp
+                    _insert(depths, (stamp, msg, obj))
+                    if len(depths) > _QUEUE_MAX:
+                        depths.popleft()
+                        self.stats.drop("depth without color")
+                for frame in resolve(final=False):
+                    produced += 1
+                    yield frame
+                    if self.limit is not None and produced >= self.limit:
+                        return
+            for frame in resolve(final=True):
                 produced += 1
                 yield frame
                 if self.limit is not None and produced >= self.limit:
                     return
-        for frame in resolve(final=True):
-            produced += 1
-            yield frame
-            if self.limit is not None and produced >= self.limit:
-                return
-        if depths:
-            self.stats.dropped["depth without color"] += len(depths)
+            if depths:
+                self.stats.dropped["depth without color"] += len(depths)
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
