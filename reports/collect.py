@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from toolkit.errors import SemmapError, UsageError
-from toolkit.runfiles import number, read_semantic_map
+from toolkit.errors import InputError, SemmapError, UsageError
+from toolkit.runfiles import number, read_json, read_semantic_map
 from toolkit.schema import check_read, shape_errors
 
 __all__ = [
@@ -165,16 +165,12 @@ def read_csv_rows(path: Path) -> list[dict[str, Any]]:
 
 
 def _load_json(path: Path) -> Any:
+    """:func:`toolkit.runfiles.read_json` (one wording for every JSON file semmap reads back), its
+    error as a report input error."""
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ReportInputError(f"{path}: cannot read ({e.strerror or e})") from None
-    except UnicodeDecodeError:
-        raise ReportInputError(f"{path}: not a text file (expected JSON)") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ReportInputError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        return read_json(path, "file")
+    except InputError as err:
+        raise ReportInputError(str(err)) from None
 
 
 # ------------------------------------------------------------------------------------------------ records

@@ -277,7 +277,7 @@ def test_bad_inputs_fail_in_one_line_naming_the_file(tmp_path: Path) -> None:
     cases: list[tuple[Path, int, str]] = []
     for name, content, why in [
         ("list.json", "[1, 2]", "a JSON list, not a semmap benchmark or evaluation object"),
-        ("broken.json", '{"benchmark": ', "not valid JSON (line 1, column 15: Expecting value)"),
+        ("broken.json", '{"benchmark": ', "the file is not valid JSON (line 1, column 15: Expecting value)"),
         ("other.json", '{"benchmark": "teleport", "x": 1}', "unknown benchmark 'teleport' (known: repair, detect, mgp, fusion, replay, replay_scaling, read, simulate)"),
         ("plain.json", '{"a": 1}', "not a semmap benchmark or evaluation (no 'benchmark' key"),
     ]:  # fmt: skip
