@@ -63,7 +63,8 @@ def expand(grid, out):  # type: ignore[no-untyped-def]  # pragma: no cover - com
     """``out`` = ``grid`` enlarged with nearest-neighbour sampling, +inf (nothing landed) as 0.
 
     The same source pixel per target pixel as OpenCV's ``INTER_NEAREST`` (``floor(x * src / dst)``,
-    in double, clamped to the last pixel), in one pass instead of a clean-up pass and a resize."""
+    in double, clamped to the last pixel), in one pass instead of a clean-up pass and a resize. A
+    target row that samples the same source row as the one above it is a copy of it."""
     gh, gw = grid.shape
     oh, ow = out.shape
     ifx = 1.0 / (ow / gw)
@@ -71,8 +72,13 @@ def expand(grid, out):  # type: ignore[no-untyped-def]  # pragma: no cover - com
     cols = np.empty(ow, np.int64)
     for x in range(ow):
         cols[x] = min(int(np.floor(x * ifx)), gw - 1)
+    last = -1
     for y in range(oh):
         sy = min(int(np.floor(y * ify)), gh - 1)
+        if sy == last:
+            out[y, :] = out[y - 1, :]
+            continue
+        last = sy
         for x in range(ow):
             v = grid[sy, cols[x]]
             out[y, x] = np.float32(0.0) if v == np.inf else v
