@@ -22,37 +22,47 @@ def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_fi
     through ``R, t`` (float32, depth -> color); ``out`` holds +inf where nothing lands.
 
     When ``filled`` has the shape of ``depth`` (its repaired copy) it goes into ``out_filled`` in the
-    same pass, its valid pixels included; pass ``(0, 0)`` arrays to skip it."""
+    same pass, its valid pixels included; pass ``(0, 0)`` arrays to skip it.
+
+    Row by row in two loops: the first projects every pixel without a data-dependent branch (so it
+    vectorises) and notes its target pixel, or -1; the second writes the z-buffer."""
     h, w = depth.shape
     gh, gw = out.shape
     both = filled.shape[0] == h and filled.shape[1] == w
     xn = np.empty(w, np.float32)
     for u in range(w):
         xn[u] = np.float32((u - cx) / fx)
+    target = np.empty(w, np.int64)
+    zs = np.empty(w, np.float32)
+    fgw = np.float32(gw)
+    fgh = np.float32(gh)
     for v in range(h):
         yn = np.float32((v - cy) / fy)
+        src = filled[v] if both else depth[v]
         for u in range(w):
-            raw = depth[v, u]
-            z = filled[v, u] if both else raw
-            if not z > 0:
-                continue
+            z = src[u]
             x = xn[u] * z
             y = yn * z
             xc = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
             yc = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
             zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
-            if not zc > np.float32(1e-6):
-                continue
             fu = np.rint(xc / zc * tfx + tcx)  # an LLVM intrinsic on float32: round half to even, as numpy's
             fv = np.rint(yc / zc * tfy + tcy)
-            if not (fu >= 0 and fu < gw and fv >= 0 and fv < gh):  # NaN fails too
+            # NaN fails every comparison, so a NaN depth or projection lands nowhere
+            ok = (z > 0) & (zc > np.float32(1e-6)) & (fu >= 0) & (fu < fgw) & (fv >= 0) & (fv < fgh)
+            target[u] = np.int64(fv) * gw + np.int64(fu) if ok else -1
+            zs[u] = zc
+        for u in range(w):
+            k = target[u]
+            if k < 0:
                 continue
-            iu = int(fu)
-            iv = int(fv)
+            zc = zs[u]
+            iv = k // gw
+            iu = k - iv * gw
             if both:
                 if zc < out_filled[iv, iu]:
                     out_filled[iv, iu] = zc
-                if not raw > 0:
+                if not depth[v, u] > 0:
                     continue
             if zc < out[iv, iu]:
                 out[iv, iu] = zc
