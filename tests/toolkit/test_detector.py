@@ -29,6 +29,26 @@ def test_light_l_has_the_papers_size_and_ssd300_maps() -> None:
     assert vgg["gflops"] > 20 * st["gflops"]
 
 
+def test_default_boxes_follow_the_source_maps_at_another_input_size() -> None:
+    """At 300 px the boxes are SSD300's (steps 8 ... 300); at 268 px (the smallest input whose last
+    map is still 1x1) their centres sit on each source map's own grid, spread over the whole image."""
+    from toolkit.detector import default_boxes
+
+    for size, first in ((300, 38), (268, 34)):
+        model = build_model(3, "light_l", size).eval()
+        model.anchor_generator.clip = False  # centres as placed, not moved by clipping at the border
+        boxes = default_boxes(model, size)
+        with torch.no_grad():
+            feats = [f.shape[-1] for f in model.backbone(torch.zeros(1, 3, size, size)).values()]
+        assert feats[0] == first and feats[-1] == 1
+        n0 = first * first * 4  # four boxes per cell on the first map
+        cx = torch.round((boxes[:n0, 0] + boxes[:n0, 2]) / 2, decimals=2).unique()
+        assert len(cx) == first
+        step = 8.0 if size == 300 else size / first
+        assert float(cx.min()) == pytest.approx(0.5 * step, abs=0.01)
+        assert float(cx.max()) == pytest.approx((first - 0.5) * step, abs=0.01)
+
+
 def test_inference_returns_boxes_in_input_pixels() -> None:
     model = build_model(3, "light_l", score_thresh=0.0).eval()
     with torch.inference_mode():
@@ -66,6 +86,8 @@ def test_damaged_checkpoints_are_refused_in_one_line(tmp_path: Path) -> None:
         ("classes", [1, 2, 3], "not a list of class names"),
         ("input_size", "300", "'input_size' is '300'"),
         ("base_net", 7, "'base_net' is 7"),
+        ("input_size", 200, "Light_L's source maps need an input of 268 to 331 pixels"),
+        ("input_size", 512, "Light_L's source maps need an input of 268 to 331 pixels"),
     ):
         save_checkpoint(tmp_path / "m.pt", model, {**meta, key: value})
         with pytest.raises(InputError, match=said):

@@ -3,6 +3,7 @@ batch-norm-folded core used for inference and ONNX export."""
 
 from __future__ import annotations
 
+import math
 import pickle
 from collections import OrderedDict
 from pathlib import Path
@@ -93,11 +94,27 @@ class LightLBackbone(nn.Module):
         return feats
 
 
-def _anchors() -> DefaultBoxGenerator:
+def _light_l_last_map(size: int) -> int:
+    """The side of Light_L's last source map for a ``size`` x ``size`` input (see the layers)."""
+    f = math.ceil((size // 2 // 2) / 2)  # two floor pools, one ceil pool: the 38x38 map at 300
+    f = f // 2  # the 19x19 map
+    f = math.ceil(math.ceil(f / 2) / 2)  # two 3x3 stride-2 convolutions, padded: 10, then 5
+    return f - 4  # two 3x3 valid convolutions: 3, then 1
+
+
+#: Input sides at which Light_L's last source map is 1x1 (300 is SSD300's).
+LIGHT_L_SIZES = range(
+    min(s for s in range(64, 2049) if _light_l_last_map(s) == 1), max(s for s in range(64, 2049) if _light_l_last_map(s) == 1) + 1
+)
+
+
+def _anchors(size: int = 300) -> DefaultBoxGenerator:
+    """SSD300's default boxes; at another input size their centres follow the source maps' own
+    grids (``steps=None``: cell centres at ``(j + 0.5) / f``), the same scales and aspect ratios."""
     return DefaultBoxGenerator(
         [[2], [2, 3], [2, 3], [2, 3], [2], [2]],
         scales=[0.07, 0.15, 0.33, 0.51, 0.69, 0.87, 1.05],
-        steps=[8, 16, 32, 64, 100, 300],
+        steps=[8, 16, 32, 64, 100, 300] if size == 300 else None,
     )
 
 
@@ -116,7 +133,7 @@ def build_model(
     """
     if base_net == "light_l":
         backbone = LightLBackbone()
-        anchors = _anchors()
+        anchors = _anchors(size)
         head = SSDHead(list(backbone.out_channels), anchors.num_anchors_per_location(), num_classes + 1)
         model = SSD(
             backbone,
@@ -227,6 +244,11 @@ def _check_meta(p: Path, meta: Any) -> None:
     size = meta.get("input_size")
     if isinstance(size, bool) or not isinstance(size, int) or not 64 <= size <= 2048:
         raise InputError(f"{p}: checkpoint meta 'input_size' is {size!r}, not an image side of 64 to 2048 pixels")
+    if meta["base_net"] == "light_l" and size not in LIGHT_L_SIZES:
+        raise InputError(
+            f"{p}: checkpoint meta 'input_size' is {size}, but Light_L's source maps need an input of "
+            f"{LIGHT_L_SIZES.start} to {LIGHT_L_SIZES.stop - 1} pixels (its last map must be 1x1)"
+        )
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[SSD, dict[str, Any], dict[str, Any]]:
