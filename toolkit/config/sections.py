@@ -332,7 +332,7 @@ class ComputeConfig:
         max=3,
     )
     queue_frames: int = param(4, "frames each queue between two threads holds", min=1, max=64)
-    detect_batch: int = param(1, "frames detected in one network call when that many are waiting (workers = 2)", min=1, max=64)
+    detect_batch: int = param(1, "frames detected in one network call when that many are waiting (workers 2 or 3)", min=1, max=64)
     detector_threads: int = param(
         0, "threads of the detector's runtime (torch or ONNX Runtime intra-op); 0 = auto", min=0, max=1024
     )
