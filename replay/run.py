@@ -225,7 +225,7 @@ def replay(
                 if checkpoint_every and pipe.emitted % checkpoint_every == 0:
                     checkpoint(jl)
             if progress is not None:
-                progress(reading.frames, total)
+                progress(frame.index + 1, total)  # frames read up to this one (the reading thread may be ahead)
         for res in pipe.drain():
             jl.write(json.dumps(frame_record(res, classes)) + "\n")
         frames = reading.frames
