@@ -41,6 +41,14 @@ from toolkit.cli.options import (
     help="Base learning rate (the paper: 0.001).",
 )
 @click.option("--warmup-iters", default=500, show_default=True, type=click.IntRange(min=0), help="Linear warm-up iterations.")
+@click.option(
+    "--input-size",
+    "size",
+    default=300,
+    show_default=True,
+    type=click.IntRange(min=32),
+    help="Network input side in pixels (SSD300: 300; Light_L takes 268-331, smaller is faster).",
+)
 @device_option()
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="Data-loading processes.")
 @click.option("--seed", default=0, show_default=True, type=int)
@@ -59,6 +67,7 @@ def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
       semmap train --data data/sim --out runs/train/sim --resume
       semmap train --data data/sim --base-net vgg16 --epochs 30 --out runs/train/vgg
       semmap train --data data/sim --data data/hard --init-weights best.pt --epochs 6 --out runs/train/hard
+      semmap train --data data/sim --init-weights best.pt --input-size 268 --epochs 3 --out runs/train/s268
     """
     from training.train import TrainSpec
     from training.train import train as run

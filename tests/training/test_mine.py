@@ -157,6 +157,16 @@ def test_mine_then_fine_tune_on_both_datasets_from_the_cli(session: Path, tmp_pa
     assert max(diffs) < 1e-3
     fresh, _, _ = load_checkpoint(tmp_path / "tuned" / "last.pt")
     assert any(not torch.equal(pa, pb) for pa, pb in zip(a.parameters(), fresh.parameters(), strict=True))
+    # Light_L's layers do not depend on the input side: a 300 px model fine-tunes at 268 px, and the
+    # new checkpoint says both sizes.
+    r = run(cli, [*cmd, "--input-size", "268", "--out", str(tmp_path / "small")])
+    assert r.exit_code == 0, r.output
+    small, meta, _ = load_checkpoint(tmp_path / "small" / "last.pt")
+    assert meta["input_size"] == 268 and meta["init_weights"]["input_size"] == 300
+    assert small.transform.min_size == (268,)
+    r = run(cli, [*cmd, "--input-size", "250", "--out", str(tmp_path / "tiny")])
+    assert r.exit_code == 2 and "--input-size 250" in r.output and "268 to 331" in r.output
+    assert not (tmp_path / "tiny").exists()
     # Only the mined set: it has no val split to validate on.
     r = run(cli, [*base, "--data", str(tmp_path / "hard"), "--out", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "no val split" in r.output

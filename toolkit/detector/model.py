@@ -102,10 +102,9 @@ def _light_l_last_map(size: int) -> int:
     return f - 4  # two 3x3 valid convolutions: 3, then 1
 
 
+_ONE_BY_ONE = [s for s in range(64, 2049) if _light_l_last_map(s) == 1]
 #: Input sides at which Light_L's last source map is 1x1 (300 is SSD300's).
-LIGHT_L_SIZES = range(
-    min(s for s in range(64, 2049) if _light_l_last_map(s) == 1), max(s for s in range(64, 2049) if _light_l_last_map(s) == 1) + 1
-)
+LIGHT_L_SIZES = range(_ONE_BY_ONE[0], _ONE_BY_ONE[-1] + 1)
 
 
 def _anchors(size: int = 300) -> DefaultBoxGenerator:
