@@ -43,7 +43,7 @@ __all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_fr
 
 STATE_FILE = "state.npz"
 PARTIAL_JSONL = "detections.jsonl.partial"
-STATE_VERSION = 2
+STATE_VERSION = 3
 RSS_EVERY = 100  # frames between the resident-memory samples of run.json's rss_mb_by_frame
 
 
@@ -141,7 +141,8 @@ def replay(
         }
     )
     frames = used = start_index = 0
-    read_s = 0.0
+    read_s = 0.0  # reading before this run (resumed): decoding, pairing, registration
+    sensor_repair_s = 0.0  # the sensor depth's repair in the reader before this run
     span = [0, 0]  # first and last stamp of the used frames
     rss: list[list[float]] = []  # [frames used, resident MiB] every RSS_EVERY frames (this process's; not kept on resume)
     state_path = out / STATE_FILE
@@ -157,6 +158,7 @@ def replay(
                 start_index, used = pipe.next_index, int(st["used"])
                 span = [int(v) for v in st["span"]]
                 read_s = float(st["read_s"])
+                sensor_repair_s = float(st["sensor_repair_s"])
                 offset = int(st["jsonl_offset"])
         except (OSError, EOFError, ValueError, KeyError, TypeError, IndexError, zipfile.BadZipFile) as err:
             why = " ".join(str(err).split())[:100]
@@ -171,6 +173,12 @@ def replay(
         partial.write_bytes(b"")
         state_path.unlink(missing_ok=True)
 
+    def net_read() -> float:
+        """This run's reading seconds without the sensor depth's repair and the waits for the
+        registering thread, with registration (which that thread does) counted in."""
+        threaded = it.register_ahead > 0
+        return reading.seconds - it.wait_s - it.repair_s + (it.register_s if threaded else 0.0)
+
     def checkpoint(jl: Any) -> None:
         jl.flush()
         arrays = {
@@ -178,7 +186,8 @@ def replay(
             "key": np.array(key),
             "used": np.int64(used - pipe.pending),
             "span": np.array(span, np.int64),
-            "read_s": np.float64(read_s + reading.seconds),
+            "read_s": np.float64(read_s + net_read()),
+            "sensor_repair_s": np.float64(sensor_repair_s + it.repair_s),
             "jsonl_offset": np.int64(partial.stat().st_size),
         }
         with atomic_output(state_path) as tmp, tmp.open("wb") as f:
@@ -229,7 +238,8 @@ def replay(
         for res in pipe.drain():
             jl.write(json.dumps(frame_record(res, classes)) + "\n")
         frames = reading.frames
-        read_s += reading.seconds
+        read_s += net_read()
+        sensor_repair_s += it.repair_s
         stats = it.stats
     if used == 0:
         left_out = f"; messages left out: {counts(stats.skipped)}" if stats.skipped else ""
@@ -253,12 +263,11 @@ def replay(
         )
         atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
         files.append("evaluation.json")
-    # Depth repaired while it was read (before registration) counts as repair, not reading.
-    # "read" is decoding, pairing and registration; in a thread of its own (workers 3) registration
-    # is not inside the reading thread's time, but the waits for it are.
-    threaded = it.register_ahead > 0
-    timings = {**pipe.timings, "read": read_s - it.wait_s - it.repair_s + (it.register_s if threaded else 0.0)}
-    timings["repair"] += it.repair_s
+    # Depth repaired while it was read (before registration) counts as repair, not reading (a
+    # resumed run adds the earlier runs' figures; the frames it reads again before the resume point
+    # add their repair, not their reading).
+    timings = {**pipe.timings, "read": read_s}
+    timings["repair"] += sensor_repair_s
     run: dict[str, Any] = {
         "semmap": __version__,
         "session": str(Path(session).resolve()),

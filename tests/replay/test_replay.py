@@ -248,6 +248,9 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
     assert not (tmp_path / "cut" / "state.npz").exists()
     run = json.loads((tmp_path / "cut" / "run.json").read_text())
     assert run["resumed_at_frame"] == 60
+    # The stage times add the earlier run's (saved in the state) to this run's, reading net of repair.
+    ms = run["timings_ms_per_frame"]
+    assert ms["read"] >= 0 and ms["repair"] > 0
     other = PipelineConfig(mgp=dataclasses.replace(cfg.mgp, score_decay=0.5))
     with pytest.raises(KilledError):
         replay(sim, tmp_path / "c2", cfg, TruthDetector(truth), classes, limit=100, checkpoint_every=20, progress=kill_at_70)
