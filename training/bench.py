@@ -51,11 +51,7 @@ def bench_detect(
         torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (540, 960, 3), dtype=np.uint8) for _ in range(batch)]
-    res: dict[str, Any] = {
-        "input": "960x540 RGB uint8 frames (resized to 300x300)",
-        "weights": str(weights) if weights else "random",
-        "models": {},
-    }
+    res: dict[str, Any] = {"weights": str(weights) if weights else "random", "models": {}}
     with tempfile.TemporaryDirectory(prefix="semmap-bench-detect-") as tmp:
         # The Detector works on a copy in the temp folder, so its ONNX export lands there too.
         path = Path(tmp) / "model.pt"
@@ -67,7 +63,9 @@ def bench_detect(
             meta = {"classes": ["c1", "c2", "c3", "c4", "c5", "c6"], "input_size": 300, "base_net": "light_l"}
             save_checkpoint(path, light, meta)
         n_cls = len(meta["classes"])
-        entry: dict[str, Any] = model_stats(light)
+        size = int(meta["input_size"])
+        res["input"] = f"960x540 RGB uint8 frames (resized to {size}x{size})"
+        entry: dict[str, Any] = {"input_size": size, **model_stats(light, size)}
         for runtime in ("torch", "onnxruntime"):
             det = Detector(path, "cpu", 0.5, runtime)
             entry[f"semmap_{runtime}_cpu_batch1_fps"] = round(_fps_det(det, frames, 1, min_s), 2)

@@ -189,3 +189,19 @@ def test_confusion_counts() -> None:
     assert m[2, 0] == 1  # a false positive of class 1 on background
     assert m[1, 2] == 1  # the class-2 object was missed
     assert m.sum() == 3
+
+
+def test_bench_detect_times_a_checkpoint_at_its_own_input_size(tmp_path: Path) -> None:
+    from toolkit.detector import build_model, save_checkpoint
+    from training.bench import bench_detect
+
+    meta = {"classes": ["sofa", "chair", "desk", "cabinet", "bed", "tv"], "input_size": 268, "base_net": "light_l"}
+    save_checkpoint(tmp_path / "s268.pt", build_model(6, "light_l", 268), meta)
+    small = bench_detect(tmp_path / "s268.pt", batch=1, min_s=0.01, vgg=False)
+    full = bench_detect(None, batch=1, min_s=0.01, vgg=False)
+    a, b = small["models"]["light_l"], full["models"]["light_l"]
+    assert a["input_size"] == 268 and b["input_size"] == 300
+    assert "268x268" in small["input"] and "300x300" in full["input"]
+    # Convolution work scales with the input's area (the last maps are 1x1 at both sizes).
+    assert a["gflops"] / b["gflops"] == pytest.approx((268 / 300) ** 2, rel=0.03)
+    assert a["semmap_onnxruntime_cpu_batch1_fps"] > 0
