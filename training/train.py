@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from toolkit.detector import IMAGE_MEAN, IMAGE_STD, build_model, load_checkpoint, save_checkpoint
-from toolkit.detector.model import LIGHT_L_SIZES
+from toolkit.detector.model import LIGHT_L_SIZE_RULE, LIGHT_L_SIZES
 from toolkit.devices import resolve_device
 from toolkit.errors import InputError, SemmapError, UsageError
 from toolkit.files import atomic_write_text
@@ -155,8 +155,8 @@ def _init_from(model: Any, spec: TrainSpec, classes: list[str]) -> dict[str, Any
         raise UsageError(f"{p}: --init-weights classes {list(src_meta['classes'])} differ from the dataset's {classes}")
     # Light_L's layers do not depend on the input side (only its default boxes do), so a Light_L
     # checkpoint can be fine-tuned at another size in LIGHT_L_SIZES; VGG16's SSD300 cannot.
-    same_size = int(src_meta["input_size"]) == spec.size or spec.base_net == "light_l"
-    if src_meta["base_net"] != spec.base_net or not same_size:
+    size_ok = int(src_meta["input_size"]) == spec.size or spec.base_net == "light_l"
+    if src_meta["base_net"] != spec.base_net or not size_ok:
         raise UsageError(
             f"{p}: --init-weights is a {src_meta['base_net']} model at {src_meta['input_size']} px, "
             f"not {spec.base_net} at {spec.size}"
@@ -174,10 +174,7 @@ def _init_from(model: Any, spec: TrainSpec, classes: list[str]) -> dict[str, Any
 
 def _check_size(spec: TrainSpec) -> None:
     if spec.base_net == "light_l" and spec.size not in LIGHT_L_SIZES:
-        raise UsageError(
-            f"--input-size {spec.size}: Light_L's source maps need an input of {LIGHT_L_SIZES.start} "
-            f"to {LIGHT_L_SIZES.stop - 1} pixels (its last map must be 1x1)"
-        )
+        raise UsageError(f"--input-size {spec.size}: {LIGHT_L_SIZE_RULE}")
     if spec.base_net == "vgg16" and spec.size != 300:
         raise UsageError(f"--input-size {spec.size}: the VGG16 baseline is SSD300 and takes 300 pixels only")
 

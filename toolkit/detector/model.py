@@ -105,6 +105,10 @@ def _light_l_last_map(size: int) -> int:
 _ONE_BY_ONE = [s for s in range(64, 2049) if _light_l_last_map(s) == 1]
 #: Input sides at which Light_L's last source map is 1x1 (300 is SSD300's).
 LIGHT_L_SIZES = range(_ONE_BY_ONE[0], _ONE_BY_ONE[-1] + 1)
+#: Why another input side is refused (one wording for checkpoints and ``semmap train --input-size``).
+LIGHT_L_SIZE_RULE = (
+    f"Light_L's source maps need an input of {LIGHT_L_SIZES.start} to {LIGHT_L_SIZES.stop - 1} pixels (its last map must be 1x1)"
+)
 
 
 def _anchors(size: int = 300) -> DefaultBoxGenerator:
@@ -244,10 +248,7 @@ def _check_meta(p: Path, meta: Any) -> None:
     if isinstance(size, bool) or not isinstance(size, int) or not 64 <= size <= 2048:
         raise InputError(f"{p}: checkpoint meta 'input_size' is {size!r}, not an image side of 64 to 2048 pixels")
     if meta["base_net"] == "light_l" and size not in LIGHT_L_SIZES:
-        raise InputError(
-            f"{p}: checkpoint meta 'input_size' is {size}, but Light_L's source maps need an input of "
-            f"{LIGHT_L_SIZES.start} to {LIGHT_L_SIZES.stop - 1} pixels (its last map must be 1x1)"
-        )
+        raise InputError(f"{p}: checkpoint meta 'input_size' is {size}, but {LIGHT_L_SIZE_RULE}")
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[SSD, dict[str, Any], dict[str, Any]]:
