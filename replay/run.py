@@ -205,9 +205,11 @@ def replay(
             if frame is None:
                 return
             reading.frames += 1
+            # Counted for the frames read again before the resume point too: their repair and
+            # waits are in the iterator's figures, which net_read() takes out of these seconds.
+            reading.seconds += time.perf_counter() - t
             if frame.index < start_index:
                 continue
-            reading.seconds += time.perf_counter() - t
             if frame.grid is None:
                 source.stats.drop("no /map yet")
             elif frame.T_map_cam is not None:
@@ -265,7 +267,7 @@ def replay(
         files.append("evaluation.json")
     # Depth repaired while it was read (before registration) counts as repair, not reading (a
     # resumed run adds the earlier runs' figures; the frames it reads again before the resume point
-    # add their repair, not their reading).
+    # count in both, since this run did that work).
     timings = {**pipe.timings, "read": read_s}
     timings["repair"] += sensor_repair_s
     run: dict[str, Any] = {
