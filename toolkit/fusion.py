@@ -68,26 +68,45 @@ def geometric_classes(grid: OccupancyGrid, near_m: float) -> NDArray[np.uint8]:
 
 
 def visible_cells(
-    grid: OccupancyGrid, cam_xy: tuple[float, float], heading: float, hfov: float, max_range: float
+    grid: OccupancyGrid, cam_xy: tuple[float, float], heading: float, hfov: float, max_range: float, *, backend: str = "numba"
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """``(rows, cols)`` of the grid cells a camera at ``cam_xy`` looking along ``heading`` (radians in
-    the map) sees: rays across ``hfov`` stop at the first obstacle cell (which is itself visible)."""
+    the map) sees: rays across ``hfov`` stop at the first obstacle cell (which is itself visible).
+
+    ``backend``: ``numba`` walks each ray only as far as it goes (:func:`toolkit._map_kernel.cast_rays`);
+    ``numpy`` computes every sample of every ray and masks (the reference; the same cells)."""
     res = grid.resolution_m
     n_rays = max(8, math.ceil(hfov * max_range / res))
     n_steps = max(2, math.ceil(max_range / (0.5 * res)))
     ang = heading + np.linspace(-hfov / 2, hfov / 2, n_rays)
-    s = (np.arange(1, n_steps + 1) * 0.5 * res)[None, :]
-    xs = cam_xy[0] + np.cos(ang)[:, None] * s  # (rays, steps) world x, m
-    ys = cam_xy[1] + np.sin(ang)[:, None] * s
-    cr = grid.world_to_cell(np.stack([xs.ravel(), ys.ravel()], 1))
-    cols, rows = cr[:, 0].reshape(xs.shape), cr[:, 1].reshape(xs.shape)
-    inside = (cols >= 0) & (cols < grid.width) & (rows >= 0) & (rows < grid.height)
-    occ = np.zeros(cols.shape, bool)
-    occ[inside] = grid.data[rows[inside], cols[inside]] >= OCCUPIED
-    # Everything after the first obstacle (or after leaving the grid) along a ray is hidden.
-    blocked: NDArray[np.int64] = np.cumsum(occ | ~inside, axis=1) - (occ & inside)
-    seen = inside & (blocked == 0)
-    r, c = rows[seen], cols[seen]
+    dist = np.arange(1, n_steps + 1) * 0.5 * res
+    if backend == "numba":
+        from toolkit._map_kernel import cast_rays
+
+        ox, oy, yaw = grid.origin_xy_yaw
+        r: NDArray[np.int64] = np.empty(n_rays * n_steps, np.int64)
+        c: NDArray[np.int64] = np.empty(n_rays * n_steps, np.int64)
+        data = grid.data
+        n = cast_rays(
+            np.cos(ang), np.sin(ang), dist, float(cam_xy[0]), float(cam_xy[1]), float(ox), float(oy),
+            float(np.cos(yaw)), float(np.sin(yaw)), float(res), data, OCCUPIED, r, c,
+        )  # fmt: skip
+        r, c = r[:n], c[:n]
+    elif backend == "numpy":
+        s = dist[None, :]
+        xs = cam_xy[0] + np.cos(ang)[:, None] * s  # (rays, steps) world x, m
+        ys = cam_xy[1] + np.sin(ang)[:, None] * s
+        cr = grid.world_to_cell(np.stack([xs.ravel(), ys.ravel()], 1))
+        cols, rows = cr[:, 0].reshape(xs.shape), cr[:, 1].reshape(xs.shape)
+        inside = (cols >= 0) & (cols < grid.width) & (rows >= 0) & (rows < grid.height)
+        occ = np.zeros(cols.shape, bool)
+        occ[inside] = grid.data[rows[inside], cols[inside]] >= OCCUPIED
+        # Everything after the first obstacle (or after leaving the grid) along a ray is hidden.
+        blocked: NDArray[np.int64] = np.cumsum(occ | ~inside, axis=1) - (occ & inside)
+        seen = inside & (blocked == 0)
+        r, c = rows[seen], cols[seen]
+    else:
+        raise ValueError(f"visible_cells backend {backend!r}: choose numba or numpy")
     if r.size == 0:
         return r, c
     # De-duplicate on a local window around the view (cheaper than sorting all samples).

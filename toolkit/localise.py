@@ -185,7 +185,13 @@ def segment_object(
 
 
 def footprint_cells(
-    points_map: NDArray[np.float64], cam_xy: tuple[float, float], depth_m: float, grid: OccupancyGrid, occupied: int = 65
+    points_map: NDArray[np.float64],
+    cam_xy: tuple[float, float],
+    depth_m: float,
+    grid: OccupancyGrid,
+    occupied: int = 65,
+    *,
+    backend: str = "numba",
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """The grid cells an object occupies, from its segmented depth points (``(N, 3)`` map frame), as
     linear indices (``row * width + col``): ``(surface, behind)``.
@@ -198,7 +204,10 @@ def footprint_cells(
     nearest point (5th percentile along the normal), without crossing a wall: a ray that has left
     the occupied cells it started in (the object's own face in the laser map) stops at the next
     occupied cell (``occupied`` percent or more). Only the visible face is measured; the rest of the
-    footprint is the class's typical depth, which views from other sides carve back with their misses."""
+    footprint is the class's typical depth, which views from other sides carve back with their misses.
+
+    ``backend``: ``numba`` walks each point's ray only as far as it goes (:func:`toolkit._map_kernel.march`);
+    ``numpy`` computes every sample and masks (the reference; the same cells)."""
     empty = np.zeros(0, np.int64)
     if len(points_map) == 0:
         return empty, empty
@@ -219,21 +228,36 @@ def footprint_cells(
     step = 0.5 * grid.resolution_m
     n_steps = int(np.ceil(max(0.0, r_end - float(r.min())) / step)) + 1
     t = np.arange(n_steps) * step  # (S,) metres beyond each point
-    reach = np.maximum(r_end - r, 0.0)[:, None]  # (N, 1)
-    pts = xy[:, None, :] + n[None, None, :] * t[None, :, None]  # (N, S, 2)
-    cr = grid.world_to_cell(pts.reshape(-1, 2)).reshape(len(r), n_steps, 2)
-    inside = grid.contains(cr.reshape(-1, 2)).reshape(len(r), n_steps)
-    occ = np.zeros(inside.shape, bool)
-    occ[inside] = grid.data[cr[..., 1][inside], cr[..., 0][inside]] >= occupied
-    # A ray may start in occupied cells (the object's face); once it has left them, the next
-    # occupied cell is something else (the wall behind): it stops there, as at the grid's edge.
-    left = np.cumsum(~occ, axis=1) > 0
-    wall = occ & left
-    stop = np.cumsum(wall | ~inside, axis=1) > 0
-    keep = inside & ~stop & (t[None, :] <= reach)
-    lin = cr[..., 1] * grid.width + cr[..., 0]
-    surface = np.unique(lin[:, 0][inside[:, 0]])
-    behind = np.setdiff1d(np.unique(lin[keep]), surface)
+    reach = np.maximum(r_end - r, 0.0)
+    if backend == "numba":
+        from toolkit._map_kernel import march
+
+        ox, oy, yaw = grid.origin_xy_yaw
+        first = np.empty(len(xy), np.int64)
+        kept = np.empty(len(xy) * n_steps, np.int64)
+        k = march(
+            np.ascontiguousarray(xy), float(n[0]), float(n[1]), t, reach, float(ox), float(oy),
+            float(np.cos(yaw)), float(np.sin(yaw)), float(grid.resolution_m), grid.data, occupied, first, kept,
+        )  # fmt: skip
+        surface = np.unique(first[first >= 0])
+        behind = np.setdiff1d(np.unique(kept[:k]), surface)
+    elif backend == "numpy":
+        pts = xy[:, None, :] + n[None, None, :] * t[None, :, None]  # (N, S, 2)
+        cr = grid.world_to_cell(pts.reshape(-1, 2)).reshape(len(r), n_steps, 2)
+        inside = grid.contains(cr.reshape(-1, 2)).reshape(len(r), n_steps)
+        occ = np.zeros(inside.shape, bool)
+        occ[inside] = grid.data[cr[..., 1][inside], cr[..., 0][inside]] >= occupied
+        # A ray may start in occupied cells (the object's face); once it has left them, the next
+        # occupied cell is something else (the wall behind): it stops there, as at the grid's edge.
+        left = np.cumsum(~occ, axis=1) > 0
+        wall = occ & left
+        stop = np.cumsum(wall | ~inside, axis=1) > 0
+        keep = inside & ~stop & (t[None, :] <= reach[:, None])
+        lin = cr[..., 1] * grid.width + cr[..., 0]
+        surface = np.unique(lin[:, 0][inside[:, 0]])
+        behind = np.setdiff1d(np.unique(lin[keep]), surface)
+    else:
+        raise ValueError(f"footprint_cells backend {backend!r}: choose numba or numpy")
     return surface, behind
 
 

@@ -110,6 +110,44 @@ def test_move_layers_round_trips_through_a_yawed_grid() -> None:
     assert near.max() == 5.0
 
 
+def _cluttered(rng: np.random.Generator, yaw: float, size: int = 120) -> OccupancyGrid:
+    """A grid of free, unknown and occupied cells (walls and blobs), seen through a cropped view."""
+    data = rng.choice(np.array([0, -1, 100], np.int8), size=(size, size), p=[0.8, 0.1, 0.1])
+    data[:, size // 2] = 100
+    data[size // 3, :] = 100
+    data[rng.integers(0, size, 40), rng.integers(0, size, 40)] = 0  # gaps in the walls
+    full = OccupancyGrid(data, 0.05, (-1.3, 0.7, yaw))
+    return full.crop(5, 9, size - 3, size - 11)  # a view: non-contiguous cells, moved origin
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, -2.1])
+def test_the_kernels_cast_and_march_the_same_cells_as_the_numpy_reference(yaw: float) -> None:
+    rng = np.random.default_rng(7)
+    g = _cluttered(rng, yaw)
+    seen = marched = 0
+    for _ in range(25):
+        cam = tuple(g.cell_to_world(np.array([[rng.integers(-20, g.width + 20), rng.integers(-20, g.height + 20)]]))[0])
+        heading, hfov, reach = rng.uniform(-math.pi, math.pi), rng.uniform(0.3, 2.0), rng.uniform(0.5, 6.0)
+        a = visible_cells(g, cam, heading, hfov, reach)
+        b = visible_cells(g, cam, heading, hfov, reach, backend="numpy")
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+        seen += len(a[0])
+        centre = g.cell_to_world(np.array([[rng.integers(0, g.width), rng.integers(0, g.height)]]))[0]
+        along = rng.uniform(-0.6, 0.6, 200)
+        ang = rng.uniform(0, math.pi)
+        pts = np.stack([centre[0] + along * math.cos(ang), centre[1] + along * math.sin(ang), np.full(200, 0.4)], 1) + rng.normal(
+            0, 0.01, (200, 3)
+        )
+        depth = float(rng.uniform(0.1, 2.5))
+        surf_a, behind_a = footprint_cells(pts, cam, depth, g)
+        surf_b, behind_b = footprint_cells(pts, cam, depth, g, backend="numpy")
+        assert np.array_equal(surf_a, surf_b) and np.array_equal(behind_a, behind_b)
+        marched += len(behind_a)
+    assert seen > 500 and marched > 500  # the comparisons above are not between empty sets
+    with pytest.raises(ValueError, match="backend"):
+        visible_cells(g, (0.5, 1.0), 0.0, 1.2, 4.0, backend="cuda")
+
+
 def test_segment_object_drops_floor_and_the_wall_behind() -> None:
     T = _camera(0.0, 0.0, 0.0)
     rng = np.random.default_rng(0)
