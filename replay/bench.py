@@ -143,6 +143,8 @@ def bench_replay(
                 "threads": run["threads"],
                 "frames": res.used,
                 "seconds": run["seconds"],
+                "setup_seconds": run["setup_seconds"],
+                "outputs_seconds": run["outputs_seconds"],
                 "frames_per_s": round(res.used / run["seconds"], 2),
                 "session_seconds": run["session_seconds"],
                 "x_real_time": run["x_real_time"],

@@ -31,7 +31,7 @@ from toolkit.errors import InputError, SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text, claim_output_dir, read_marker
 from toolkit.pipeline import FrameDetector, ReplayPipeline
 from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, set_numba_threads, thread_budget
-from toolkit.provenance import git_commit, path_checksum, peak_rss_mb, rss_mb
+from toolkit.provenance import BackgroundChecksum, git_commit, path_checksum, peak_rss_mb, rss_mb
 from toolkit.records import Frame
 from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
@@ -197,6 +197,8 @@ def replay(
     apply_thread_budget(budget, torch_detector=getattr(detector, "runtime", None) == "torch")
     reading = _Reading()  # counted where the session is read (a thread when pipelined)
 
+    t_frames = [0.0, 0.0]  # when the first usable frame came out of the reader, and when the last reached the map
+
     def usable(source: FrameIterator) -> Iterator[Frame]:
         frames_in = iter(source)
         while True:
@@ -213,8 +215,10 @@ def replay(
             if frame.grid is None:
                 source.stats.drop("no /map yet")
             elif frame.T_map_cam is not None:
+                t_frames[0] = t_frames[0] or time.perf_counter()
                 yield frame
 
+    checksum = BackgroundChecksum(session)  # read beside the replay; needed only for run.json
     with open_session(session) as s, partial.open("a") as jl:
         it = FrameIterator(
             s,
@@ -239,6 +243,7 @@ def replay(
                 progress(frame.index + 1, total)  # frames read up to this one (the reading thread may be ahead)
         for res in pipe.drain():
             jl.write(json.dumps(frame_record(res, classes)) + "\n")
+        t_frames[1] = time.perf_counter()
         frames = reading.frames
         read_s += net_read()
         sensor_repair_s += it.repair_s
@@ -285,6 +290,10 @@ def replay(
         "skipped_messages": dict(stats.skipped),
         "read_notes": stats.notes[:20],
         "seconds": round(seconds, 3),
+        # of them: before the first frame (opening the session, TF, camera info) and after the last
+        # (post-processing and the output files)
+        "setup_seconds": round(t_frames[0] - t_start, 3) if t_frames[0] else None,
+        "outputs_seconds": round(t_start + seconds - t_frames[1], 3),
         "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
         "session_seconds": round(session_s, 3),
         "x_real_time": round(session_s / seconds, 3) if seconds > 0 and not resume else None,
@@ -301,7 +310,7 @@ def replay(
         "peak_rss_mb": max([peak_rss_mb(), *(mb for _, mb in rss)]),  # the kernel's peak is updated lazily
         "rss_mb_by_frame": rss,
         "commit": git_commit(),
-        "session_checksum": path_checksum(session),
+        "session_checksum": checksum.result(),
     }
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str) + "\n")
     state_path.unlink(missing_ok=True)

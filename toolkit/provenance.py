@@ -10,6 +10,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import threading
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any
 
 from toolkit.version import __version__
 
-__all__ = ["environment", "git_commit", "path_checksum", "peak_rss_mb", "rss_mb"]
+__all__ = ["BackgroundChecksum", "environment", "git_commit", "path_checksum", "peak_rss_mb", "rss_mb"]
 
 LIBRARIES = ("numpy", "opencv-python-headless", "torch", "torchvision", "onnxruntime", "numba", "open3d", "rosbags", "mcap")
 
@@ -55,6 +56,32 @@ def path_checksum(path: str | os.PathLike[str]) -> str:
             while chunk := fh.read(1 << 20):
                 h.update(chunk)
     return "sha256:" + h.hexdigest()
+
+
+class BackgroundChecksum:
+    """:func:`path_checksum` of a path computed in a daemon thread while the caller works on: hashing
+    releases the GIL, so a replay need not wait for a sweep over a session of several GB at its end.
+    :meth:`result` waits for it and raises what it raised (``OSError``)."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self._value: str | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(path,), name="semmap-checksum", daemon=True)
+        self._thread.start()
+
+    def _run(self, path: str | os.PathLike[str]) -> None:
+        try:
+            self._value = path_checksum(path)
+        except BaseException as err:  # handed to result()
+            self._error = err
+
+    def result(self) -> str:
+        """The checksum (waits for the thread)."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        assert self._value is not None
+        return self._value
 
 
 def peak_rss_mb() -> float:

@@ -334,6 +334,8 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
         assert r["session_seconds"] == pytest.approx(30 / 30.0, rel=0.02)  # 30 frames of a 30 Hz session
         assert r["x_real_time"] == pytest.approx(r["session_seconds"] / r["seconds"], rel=0.01)
         assert set(r["ms_per_frame"]) >= {"read", "repair", "detect", "mgp", "localise", "fusion"}
+        # the replay's seconds hold its setup (session, TF) and its outputs (pictures) besides the frames
+        assert r["setup_seconds"] > 0 and r["outputs_seconds"] > 0 and r["setup_seconds"] + r["outputs_seconds"] < r["seconds"]
     assert rows[3]["ms_per_frame"]["mgp"] < rows[2]["ms_per_frame"]["mgp"] / 10
     g = res["goals"]
     # the pipelined rows' speed goal (the baseline's none), and memory

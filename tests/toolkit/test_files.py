@@ -57,3 +57,18 @@ def test_claiming_an_output_folder(tmp_path: Path) -> None:
     (tmp_path / "file").write_text("x")
     with pytest.raises(UsageError, match="exists and is not a folder"):
         claim_output_dir(tmp_path / "file", "replay")
+
+
+def test_a_background_checksum_equals_the_plain_one_and_hands_on_its_error(tmp_path: Path) -> None:
+    from toolkit.provenance import BackgroundChecksum, path_checksum
+
+    f = tmp_path / "s.bag"
+    f.write_bytes(bytes(range(256)) * 20000)
+    assert BackgroundChecksum(f).result() == path_checksum(f)
+    d = tmp_path / "ros2"
+    d.mkdir()
+    (d / "a.db3").write_bytes(b"x" * 3000)
+    (d / "metadata.yaml").write_text("v: 1\n")
+    assert BackgroundChecksum(d).result() == path_checksum(d) != path_checksum(f)
+    with pytest.raises(OSError):
+        BackgroundChecksum(tmp_path / "missing.bag").result()
