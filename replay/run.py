@@ -330,7 +330,7 @@ class _Reading:
 
 def _threads_record(budget: ThreadBudget, detector: Any) -> dict[str, Any]:
     """The thread budget the run asked for and what each library had while it ran."""
-    rec: dict[str, Any] = {"budget": budget.as_dict(), **library_threads()}
+    rec: dict[str, Any] = {"budget": budget.as_dict(), **library_threads(load_torch=False)}
     if getattr(detector, "runtime", None) == "onnxruntime":
         rec["onnxruntime"] = getattr(detector, "threads", 0) or "default"
     return rec

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -540,3 +542,22 @@ def test_an_error_while_reading_in_the_reading_thread_reaches_the_caller(sim: Pa
         cfg = config_from_dict({"compute": {"workers": workers}, "session": {"color_topic": "/no/such/topic"}})
         with pytest.raises(SyncError, match=r"/no/such/topic|no color"):
             replay(sim, tmp_path / f"w{workers}", cfg, TruthDetector(truth), limit=10)
+
+
+def test_a_replay_with_the_oracle_from_the_cli_does_not_import_torch(sim: Path, tmp_path: Path) -> None:
+    # torch and torchvision take seconds to import; the oracle and the map stages need neither
+    code = (
+        "import sys\n"
+        "from toolkit.cli.main import main\n"
+        f"sys.argv = ['semmap', 'replay', {str(sim)!r}, '--detector', 'truth', '--limit', '12', '--out', {str(tmp_path / 'r')!r}]\n"
+        "try:\n"
+        "    main()\n"
+        "except SystemExit as e:\n"
+        "    assert not e.code, e.code\n"
+        "print('loaded:', sorted(m for m in ('torch', 'torchvision', 'onnxruntime') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "loaded: []" in out.stdout
+    run = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert run["frames_used"] == 12 and run["threads"]["torch"] is None

@@ -4,6 +4,7 @@ thread budget, with its goals and whether each was met, around the benchmark's o
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -42,17 +43,26 @@ class Goal:
         return plain_fields(self, drop=("name",), met=self.met)
 
 
-def thread_budget() -> dict[str, Any]:
-    """How many threads each library may use in this process now, and the CPUs it may run on."""
+def thread_budget(load_torch: bool = True) -> dict[str, Any]:
+    """How many threads each library may use in this process now, and the CPUs it may run on.
+
+    ``load_torch`` false: torch's entries are ``None`` when the process has not imported it (a
+    replay with the ground-truth oracle, which does not need its seconds of import time)."""
     import cv2
     import numba
-    import torch
 
+    if load_torch or "torch" in sys.modules:
+        import torch
+
+        torch_threads: int | None = torch.get_num_threads()
+        torch_interop: int | None = torch.get_num_interop_threads()
+    else:
+        torch_threads = torch_interop = None
     return {
         "usable_cpus": usable_cpus(),
         "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
-        "torch": torch.get_num_threads(),
-        "torch_interop": torch.get_num_interop_threads(),
+        "torch": torch_threads,
+        "torch_interop": torch_interop,
         "opencv": cv2.getNumThreads(),
         "numba": numba.get_num_threads(),
     }
