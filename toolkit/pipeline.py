@@ -97,7 +97,7 @@ def make_detector(
     ``truth_file`` names in the error when it is missing) or ``auto`` (the model when its weights
     exist, else the oracle). ``threads``: ONNX Runtime's intra-op threads (0 = its default; torch's
     pool is process-wide, see :func:`toolkit.pipelined.apply_thread_budget`)."""
-    from toolkit.bundled import BUNDLED_WEIGHTS  # without torch: the oracle needs none
+    from toolkit.detector.constants import BUNDLED_WEIGHTS  # without torch: the oracle needs none
 
     kind = detector_kind(kind, Path(weights or cfg.weights or BUNDLED_WEIGHTS), have_truth=truth is not None)
     if kind == "truth":

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +151,41 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
 
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / "x.onnx")).metadata_props}
     assert json.loads(meta["semmap"])["classes"] == list("abcdef")
+    # The export carries the default boxes, so a later process runs it without torch or the checkpoint.
+    from toolkit.detector import default_boxes
+    from toolkit.detector.inference import read_onnx_export
+
+    export = read_onnx_export(tmp_path / "m.onnx")  # written next to m.pt by the ONNX Runtime detector
+    assert export is not None and export[0]["input_size"] == 300
+    assert np.array_equal(export[1], default_boxes(load_checkpoint(tmp_path / "m.pt")[0], 300).numpy())
+    np.save(tmp_path / "images.npy", np.stack([im[:270, :480] for im in images]))
+    code = (
+        "import sys, numpy as np\n"
+        "from toolkit.detector import Detector\n"
+        f"d = Detector({str(tmp_path / 'm.pt')!r}, 'cpu', 0.0, 'onnxruntime')\n"
+        f"out = d.candidates(list(np.load({str(tmp_path / 'images.npy')!r})))\n"
+        f"np.savez({str(tmp_path / 'fresh.npz')!r}, *[a for c in out for a in c])\n"
+        "print('torch loaded:', 'torch' in sys.modules or 'torchvision' in sys.modules)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "torch loaded: False" in run.stdout
+    got = np.load(tmp_path / "fresh.npz")
+    want = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").candidates([im[:270, :480] for im in images])
+    assert np.array_equal(got["arr_0"], want[0][0]) and np.array_equal(got["arr_4"], want[1][1])
+    # an export without the default boxes (an older semmap's) is written again
+    bare = onnx.load(str(tmp_path / "m.onnx"))
+    keep = [p for p in bare.metadata_props if p.key != "semmap_default_boxes"]
+    del bare.metadata_props[:]
+    bare.metadata_props.extend(keep)
+    onnx.save(bare, str(tmp_path / "m.onnx"))
+    assert read_onnx_export(tmp_path / "m.onnx") is None
+    Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime")
+    assert read_onnx_export(tmp_path / "m.onnx") is not None
+    # and so is one cut short
+    (tmp_path / "m.onnx").write_bytes((tmp_path / "m.onnx").read_bytes()[:5000])
+    assert read_onnx_export(tmp_path / "m.onnx") is None
+    assert len(Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").candidates(images[:1])[0][0]) > 10
 
 
 @pytest.mark.parametrize(("score", "topk"), [(0.01, 200), (0.2, 3)])

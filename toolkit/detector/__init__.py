@@ -12,22 +12,56 @@ and the metadata needed to rebuild and use the model: classes, input size, mean/
 training command, the dataset fingerprint and the semmap version.
 """
 
-from toolkit.detector.inference import Detector, export_onnx, postprocess, preprocess
-from toolkit.detector.model import (
-    BASE_NETS,
-    BUNDLED_WEIGHTS,
-    IMAGE_MEAN,
-    IMAGE_STD,
-    LightLBackbone,
-    SSDCore,
-    build_model,
-    default_boxes,
-    fuse_batchnorm,
-    load_checkpoint,
-    model_stats,
-    save_checkpoint,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from toolkit.detector.constants import BUNDLED_WEIGHTS, IMAGE_MEAN, IMAGE_STD
 from toolkit.records import Detections
+
+if TYPE_CHECKING:
+    from toolkit.detector.inference import Detector, export_onnx, postprocess, preprocess
+    from toolkit.detector.model import (
+        BASE_NETS,
+        LightLBackbone,
+        SSDCore,
+        build_model,
+        default_boxes,
+        fuse_batchnorm,
+        load_checkpoint,
+        model_stats,
+        save_checkpoint,
+    )
+
+# Loaded on first use (PEP 562): torch and torchvision take seconds to import, and a detector that
+# runs an exported network with ONNX Runtime needs neither.
+_LAZY = {
+    **dict.fromkeys(("Detector", "export_onnx", "postprocess", "preprocess"), "toolkit.detector.inference"),
+    **dict.fromkeys(
+        (
+            "BASE_NETS",
+            "LightLBackbone",
+            "SSDCore",
+            "build_model",
+            "default_boxes",
+            "fuse_batchnorm",
+            "load_checkpoint",
+            "model_stats",
+            "save_checkpoint",
+        ),
+        "toolkit.detector.model",
+    ),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "BASE_NETS",

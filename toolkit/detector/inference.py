@@ -3,28 +3,31 @@
 
 from __future__ import annotations
 
+import base64
+import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from toolkit.config import DetectorConfig
-from toolkit.detector.model import (
-    BUNDLED_WEIGHTS,
-    IMAGE_MEAN,
-    IMAGE_STD,
-    SSDCore,
-    default_boxes,
-    fuse_batchnorm,
-    load_checkpoint,
-)
+from toolkit.detector.constants import BUNDLED_WEIGHTS, IMAGE_MEAN, IMAGE_STD
 from toolkit.devices import resolve_device
 from toolkit.errors import UsageError
 from toolkit.geometry import nms
 from toolkit.records import Detections, Frame
 
-__all__ = ["Detector", "export_onnx", "postprocess", "preprocess"]
+if TYPE_CHECKING:
+    import torch
+
+# torch, torchvision and the model are imported where they are used: a Detector that runs a fresh
+# ONNX export with ONNX Runtime needs none of them (their import takes seconds).
+
+ONNX_META_KEY = "semmap"  # the export's metadata entry: classes, input size, base net, mean, std
+ONNX_BOXES_KEY = "semmap_default_boxes"  # its default boxes: base64 float32, (N, 4) XYXY in input pixels
+
+__all__ = ["Detector", "export_onnx", "postprocess", "postprocess_arrays", "preprocess", "read_onnx_export"]
 
 
 def preprocess(images: list[np.ndarray], size: int, mean: list[float], std: list[float]) -> np.ndarray:
@@ -58,27 +61,31 @@ def _decode(rel: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     return np.stack([pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw, pcy + 0.5 * ph], 1)
 
 
-def postprocess(
-    cls_logits: torch.Tensor | np.ndarray,
-    bbox_regression: torch.Tensor | np.ndarray,
-    anchors: torch.Tensor | np.ndarray,
+Candidates = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""One image's boxes after NMS: ``(N, 4) float32`` XYXY pixels, ``(N,) int64`` 1-based labels, ``(N,) float32`` scores."""
+
+
+def postprocess_arrays(
+    cls_logits: np.ndarray,
+    bbox_regression: np.ndarray,
+    anchors: np.ndarray,
     sizes: list[tuple[int, int]],
     input_size: int,
     score_thresh: float = 0.01,
     nms_thresh: float = 0.45,
     topk: int = 200,
     max_det: int = 200,
-) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """torchvision SSD's post-processing: softmax, per-class threshold and top-k, decode, batched NMS;
-    boxes scaled from the network input to each image's ``(height, width)``.
+) -> list[Candidates]:
+    """torchvision SSD's post-processing in numpy: softmax, per-class threshold and top-k, decode,
+    batched NMS; boxes scaled from the network input to each image's ``(height, width)``.
 
-    Done in numpy (single-threaded, no torch thread pool to wake, which matters beside ONNX
-    Runtime's threads), and only the (anchor, class) pairs above the threshold are decoded: a few
-    dozen of 8,732 x classes. The test suite checks it against torchvision's ``postprocess_detections``."""
+    Single-threaded, no torch thread pool to wake (which matters beside ONNX Runtime's threads),
+    and only the (anchor, class) pairs above the threshold are decoded: a few dozen of 8,732 x
+    classes. The test suite checks it against torchvision's ``postprocess_detections``."""
     logits_all = np.asarray(cls_logits, np.float32)
     regs_all = np.asarray(bbox_regression, np.float32)
     anc = np.asarray(anchors, np.float32)
-    out = []
+    out: list[Candidates] = []
     for regs, logits, (h, w) in zip(regs_all, logits_all, sizes, strict=True):
         e = np.exp(logits - logits.max(1, keepdims=True))
         fg = (e / e.sum(1, keepdims=True))[:, 1:]
@@ -95,26 +102,65 @@ def postprocess(
         lab = (c_idx + 1).astype(np.int64)
         keep = nms(boxes, sc, nms_thresh, lab)[:max_det]
         scale = np.array([w / input_size, h / input_size, w / input_size, h / input_size], np.float32)
-        out.append(
-            (
-                torch.from_numpy((boxes[keep] * scale).astype(np.float32)),
-                torch.from_numpy(lab[keep]),
-                torch.from_numpy(sc[keep].astype(np.float32)),
-            )
-        )
+        out.append(((boxes[keep] * scale).astype(np.float32), lab[keep], sc[keep].astype(np.float32)))
     return out
 
 
+def postprocess(
+    cls_logits: torch.Tensor | np.ndarray,
+    bbox_regression: torch.Tensor | np.ndarray,
+    anchors: torch.Tensor | np.ndarray,
+    sizes: list[tuple[int, int]],
+    input_size: int,
+    score_thresh: float = 0.01,
+    nms_thresh: float = 0.45,
+    topk: int = 200,
+    max_det: int = 200,
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """:func:`postprocess_arrays` with torch tensors out, as torchvision's ``postprocess_detections``."""
+    import torch
+
+    arrays = postprocess_arrays(
+        np.asarray(cls_logits), np.asarray(bbox_regression), np.asarray(anchors), sizes, input_size,
+        score_thresh, nms_thresh, topk, max_det,
+    )  # fmt: skip
+    return [(torch.from_numpy(b), torch.from_numpy(lab), torch.from_numpy(sc)) for b, lab, sc in arrays]
+
+
+def read_onnx_export(path: Path) -> tuple[dict[str, Any], np.ndarray] | None:
+    """The metadata and default boxes an :func:`export_onnx` file carries, or ``None`` when it lacks
+    them (written by a semmap before exports carried their default boxes, or not by semmap) or
+    cannot be read (cut short): the caller then writes it again from the checkpoint."""
+    import onnx
+
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+        props = {p.key: p.value for p in proto.metadata_props}
+        if ONNX_META_KEY not in props or ONNX_BOXES_KEY not in props:
+            return None
+        info = json.loads(props[ONNX_META_KEY])
+        boxes = np.frombuffer(base64.b64decode(props[ONNX_BOXES_KEY]), "<f4").reshape(-1, 4).astype(np.float32)
+        if not isinstance(info, dict) or not {"classes", "input_size"} <= set(info):
+            return None
+    except Exception:  # protobuf's DecodeError, a bad JSON or base64 entry: a damaged cache file
+        return None
+    return info, boxes
+
+
 def export_onnx(weights: str | Path, out: str | Path, opset: int = 18) -> Path:
-    """Write the network of a checkpoint (:class:`SSDCore`, dynamic batch) as ONNX, with its metadata."""
-    import json
+    """Write the network of a checkpoint (:class:`SSDCore`, dynamic batch) as ONNX, with its metadata
+    and its default boxes (so that running it needs neither torch nor the checkpoint)."""
+    import onnx
+    import torch
+
+    from toolkit.detector.model import SSDCore, default_boxes, fuse_batchnorm, load_checkpoint
+    from toolkit.files import atomic_output
 
     model, meta, _ = load_checkpoint(weights)
     core = fuse_batchnorm(SSDCore(model).eval())
     size = int(meta["input_size"])
     x = torch.zeros(2, 3, size, size)
-    from toolkit.files import atomic_output
-
+    boxes = default_boxes(model, size).numpy().astype("<f4")
     target = Path(out)
     with atomic_output(target) as tmp:
         torch.onnx.export(
@@ -127,13 +173,12 @@ def export_onnx(weights: str | Path, out: str | Path, opset: int = 18) -> Path:
             opset_version=opset,
             dynamo=False,
         )
-        import onnx
-
         proto = onnx.load(str(tmp))
-        entry = proto.metadata_props.add()
         info = {"classes": meta["classes"], "input_size": size, "base_net": meta["base_net"]}
         info.update(mean=meta.get("mean", IMAGE_MEAN), std=meta.get("std", IMAGE_STD))
-        entry.key, entry.value = "semmap", json.dumps(info)
+        for key, value in ((ONNX_META_KEY, json.dumps(info)), (ONNX_BOXES_KEY, base64.b64encode(boxes.tobytes()).decode())):
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
         onnx.save(proto, str(tmp))
     return target
 
@@ -156,40 +201,59 @@ class Detector:
         max_detections: int = 200,
         threads: int = 0,
     ) -> None:
-        dev = resolve_device(device, "detector device")
         path = Path(weights) if weights else BUNDLED_WEIGHTS
         if weights is None and not path.exists():
             raise UsageError(f"the bundled detector weights ({path}) are not in this checkout; pass --weights")
-        model, meta, _ = load_checkpoint(path, "cpu")
-        self.meta = meta
         self.weights_path = path
+        self.score_threshold = score_threshold
+        self.nms_iou, self.max_detections = nms_iou, max_detections
+        self.runtime = runtime
+        self.threads = 0
+        if runtime == "onnxruntime":
+            self._load_onnx(path, device, threads)
+        elif runtime == "torch":
+            import torch
+
+            from toolkit.detector.model import SSDCore, default_boxes, fuse_batchnorm, load_checkpoint
+
+            self.device: Any = torch.device(resolve_device(device, "detector device"))
+            model, meta, _ = load_checkpoint(path, "cpu")
+            self._describe(meta)
+            self.anchors = default_boxes(model, self.size).numpy()
+            core = fuse_batchnorm(SSDCore(model).eval())
+            self.core = core.to(self.device).to(memory_format=torch.channels_last)
+        else:
+            raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
+
+    def _describe(self, meta: dict[str, Any]) -> None:
+        self.meta = meta
         self.classes: list[str] = list(meta["classes"])
         self.size = int(meta["input_size"])
         self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
-        self.score_threshold = score_threshold
-        self.nms_iou, self.max_detections = nms_iou, max_detections
-        self.anchors = default_boxes(model, self.size).numpy()
-        self.runtime = runtime
-        self.threads = 0
-        self.device = torch.device(dev)
-        if runtime == "torch":
-            core = fuse_batchnorm(SSDCore(model).eval())
-            self.core = core.to(self.device).to(memory_format=torch.channels_last)
-        elif runtime == "onnxruntime":
-            import onnxruntime as ort
 
-            onnx_path = path.with_suffix(".onnx")
-            if not onnx_path.exists() or onnx_path.stat().st_mtime < path.stat().st_mtime:
-                export_onnx(path, onnx_path)
-            opts = ort.SessionOptions()
-            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            # ORT threads spin-wait after a run and then starve the torch ops of the post-processing.
-            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-            opts.intra_op_num_threads = threads
-            self.threads = threads
-            self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
-        else:
-            raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
+    def _load_onnx(self, path: Path, device: str, threads: int) -> None:
+        """ONNX Runtime on ``<weights>.onnx``, exported first (with torch) when it is missing, older
+        than the checkpoint or lacks its default boxes; a fresh export is all it reads."""
+        import onnxruntime as ort
+
+        # ONNX Runtime runs on the CPU here; a CUDA device is still checked (it says what the config asked)
+        self.device = "cpu" if device in ("auto", "cpu") else resolve_device(device, "detector device")
+        onnx_path = path.with_suffix(".onnx")
+        fresh = onnx_path.exists() and onnx_path.stat().st_mtime >= path.stat().st_mtime
+        export = read_onnx_export(onnx_path) if fresh else None
+        if export is None:
+            export_onnx(path, onnx_path)
+            export = read_onnx_export(onnx_path)
+            assert export is not None
+        info, self.anchors = export
+        self._describe(info)
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # ORT threads spin-wait after a run and then starve the other stages' threads.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts.intra_op_num_threads = threads
+        self.threads = threads
+        self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
 
     @classmethod
     def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None, threads: int = 0) -> Detector:
@@ -197,20 +261,34 @@ class Detector:
         ONNX Runtime's intra-op threads (0 = its default)."""
         return cls(weights or cfg.weights, cfg.device, cfg.score_threshold, cfg.runtime, cfg.nms_iou, cfg.max_detections, threads)
 
-    @torch.inference_mode()
-    def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """Candidates after NMS (score > ``min_score``), boxes in image pixels, labels 1-based.
+    def candidates(self, images: list[np.ndarray], min_score: float = 0.01) -> list[Candidates]:
+        """Candidates after NMS (score > ``min_score``) as numpy arrays: boxes in image pixels, labels
+        1-based, scores.
 
         Dropping candidates below a threshold before NMS keeps the same boxes above it (a box only
         suppresses lower-scored ones), so :meth:`__call__` filters first and saves the NMS work."""
         x = preprocess(images, self.size, self.mean, self.std)
         if self.runtime == "torch":
-            t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
-            logits, regs = (o.float().cpu().numpy() for o in self.core(t))
+            import torch
+
+            with torch.inference_mode():
+                t = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
+                logits, regs = (o.float().cpu().numpy() for o in self.core(t))
         else:
             logits, regs = self.session.run(None, {"images": x})
         sizes = [im.shape[:2] for im in images]
-        return postprocess(logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections)
+        return postprocess_arrays(
+            logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections
+        )
+
+    def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """:meth:`candidates` as torch tensors."""
+        import torch
+
+        return [
+            (torch.from_numpy(b), torch.from_numpy(lab), torch.from_numpy(sc))
+            for b, lab, sc in self.candidates(images, min_score)
+        ]
 
     def detect(self, frame: Frame) -> Detections:
         """The boxes of one frame's color image (the :class:`toolkit.pipeline.FrameDetector` protocol)."""
@@ -224,13 +302,14 @@ class Detector:
         """Detections at or above the score threshold (labels index :attr:`classes`)."""
         out = []
         names = tuple(self.classes)
-        for b, lab, s in self.raw(images, max(0.01, float(np.nextafter(np.float32(self.score_threshold), np.float32(-1.0))))):
+        low = max(0.01, float(np.nextafter(np.float32(self.score_threshold), np.float32(-1.0))))
+        for b, lab, s in self.candidates(images, low):
             keep = s >= self.score_threshold
             out.append(
                 Detections(
-                    b[keep].numpy().astype(np.float32),
-                    lab[keep].numpy().astype(np.int64) - 1,
-                    s[keep].numpy().astype(np.float32),
+                    b[keep].astype(np.float32),
+                    lab[keep].astype(np.int64) - 1,
+                    s[keep].astype(np.float32),
                     np.zeros(int(keep.sum()), bool),
                     names,
                 )

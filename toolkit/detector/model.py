@@ -14,7 +14,7 @@ from torch import nn
 from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
 from torchvision.models.detection.ssd import SSD, SSDHead
 
-from toolkit.bundled import BUNDLED_WEIGHTS
+from toolkit.detector.constants import BUNDLED_WEIGHTS, IMAGE_MEAN, IMAGE_STD
 from toolkit.errors import InputError, UsageError
 from toolkit.version import __version__
 
@@ -36,8 +36,6 @@ __all__ = [
 ]
 
 BASE_NETS = ("light_l", "vgg16")
-IMAGE_MEAN = [0.485, 0.456, 0.406]
-IMAGE_STD = [0.229, 0.224, 0.225]
 #: :func:`weights_checksum` of the bundled model (written before checkpoints stored their own)
 BUNDLED_WEIGHTS_SHA256 = "bc84f196f3301cd31c62cdb0b71a1b873ff5314aa231e6ecd150876aabac8529"
 CHECKPOINT_FORMAT = 1

@@ -1,0 +1,15 @@
+"""What the detector package says without torch: where the bundled model lives and the image
+normalisation checkpoints default to. A replay with the ground-truth oracle, or a detector that runs
+an ONNX export, reads these without importing torch (seconds)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["BUNDLED_WEIGHTS", "IMAGE_MEAN", "IMAGE_STD"]
+
+BUNDLED_WEIGHTS = Path(__file__).resolve().parents[1] / "data" / "light_l_sim.pt"
+"""The Light_L checkpoint shipped with semmap (trained on simulated views)."""
+IMAGE_MEAN = [0.485, 0.456, 0.406]
+IMAGE_STD = [0.229, 0.224, 0.225]
+"""ImageNet's per-channel mean and standard deviation (RGB, 0..1): a checkpoint's default normalisation."""
