@@ -105,23 +105,14 @@ def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: Occupan
     extent = (ox, ox + grid.width * res, oy, oy + grid.height * res)
     shade = np.where(grid.data < 0, 0.7, np.where(grid.data >= 65, 0.0, 1.0))
     lab = fusion.labelled()
-    for name, with_rects in (("semantic_map_raw.png", False), ("semantic_map.png", True)):
-        fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8))
+    # One figure for both pictures: the grid, axes and legend are drawn and laid out once, and only
+    # the layer on top changes (half the time of two figures).
+    fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8))
+    try:
         # Everything is drawn in the grid's own frame (cells as they lie from its origin) and, on a
         # map whose origin has a yaw, turned about the origin into the map frame.
         rot = Affine2D().rotate_around(ox, oy, yaw) + ax.transData if yaw else ax.transData
         ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest", transform=rot)
-        if with_rects:
-            for o in smap.objects:
-                c = palette(classes.index(o.label) % 10)
-                x0, y0 = ox + o.x * res, oy + o.y * res
-                ax.add_patch(Rectangle((x0, y0), o.w * res, o.h * res, fc=(*c[:3], 0.45), ec=c, lw=2, transform=rot))
-                ax.text(x0, y0 + o.h * res, str(o.id), fontsize=7, color="black", va="bottom", transform=rot)
-        else:
-            rgba = np.zeros((*grid.data.shape, 4))
-            for k in range(len(classes)):
-                rgba[lab[k]] = (*palette(k % 10)[:3], 1.0)
-            ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest", transform=rot)
         if yaw:
             corners = grid.cell_to_world(np.array([[0, 0], [grid.width, 0], [grid.width, grid.height], [0, grid.height]]) - 0.5)
             ax.set_xlim(corners[:, 0].min(), corners[:, 0].max())
@@ -133,10 +124,24 @@ def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: Occupan
             bbox_to_anchor=(1, 1),
             fontsize=8,
         )
-        ax.set_title("semantic map" if with_rects else "labelled cells before post-processing")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
+        ax.set_title("labelled cells before post-processing")
         fig.tight_layout()
-        with atomic_output(out / name) as tmp:
+        rgba = np.zeros((*grid.data.shape, 4))
+        for k in range(len(classes)):
+            rgba[lab[k]] = (*palette(k % 10)[:3], 1.0)
+        cells = ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest", transform=rot)
+        with atomic_output(out / "semantic_map_raw.png") as tmp:
             fig.savefig(tmp, dpi=90, format="png")
+        cells.remove()
+        for o in smap.objects:
+            c = palette(classes.index(o.label) % 10)
+            x0, y0 = ox + o.x * res, oy + o.y * res
+            ax.add_patch(Rectangle((x0, y0), o.w * res, o.h * res, fc=(*c[:3], 0.45), ec=c, lw=2, transform=rot))
+            ax.text(x0, y0 + o.h * res, str(o.id), fontsize=7, color="black", va="bottom", transform=rot)
+        ax.set_title("semantic map")
+        with atomic_output(out / "semantic_map.png") as tmp:
+            fig.savefig(tmp, dpi=90, format="png")
+    finally:
         plt.close(fig)
