@@ -218,100 +218,102 @@ def replay(
                 t_frames[0] = t_frames[0] or time.perf_counter()
                 yield frame
 
-    checksum = BackgroundChecksum(session)  # read beside the replay; needed only for run.json
-    with open_session(session) as s, partial.open("a") as jl:
-        it = FrameIterator(
-            s,
-            cfg,
-            require_pose=True,
-            limit=limit,
-            repair=True,
-            register_ahead=cfg.compute.queue_frames if budget.workers >= 3 else 0,
-            thread_setup=lambda: set_numba_threads(budget.repair),
-        )
-        total = limit or 0
-        for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
-            used += 1
-            if used % RSS_EVERY == 0:
-                rss.append([used, rss_mb()])
-            span = [span[0] or frame.stamp_ns, frame.stamp_ns]
-            for res in results:
+    # The session is hashed beside the replay (needed only for run.json); a failed replay stops it.
+    with BackgroundChecksum(session) as checksum:
+        with open_session(session) as s, partial.open("a") as jl:
+            it = FrameIterator(
+                s,
+                cfg,
+                require_pose=True,
+                limit=limit,
+                repair=True,
+                register_ahead=cfg.compute.queue_frames if budget.workers >= 3 else 0,
+                thread_setup=lambda: set_numba_threads(budget.repair),
+            )
+            total = limit or 0
+            for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
+                used += 1
+                if used % RSS_EVERY == 0:
+                    rss.append([used, rss_mb()])
+                span = [span[0] or frame.stamp_ns, frame.stamp_ns]
+                for res in results:
+                    jl.write(json.dumps(frame_record(res, classes)) + "\n")
+                    if checkpoint_every and pipe.emitted % checkpoint_every == 0:
+                        checkpoint(jl)
+                if progress is not None:
+                    progress(frame.index + 1, total)  # frames read up to this one (the reading thread may be ahead)
+            for res in pipe.drain():
                 jl.write(json.dumps(frame_record(res, classes)) + "\n")
-                if checkpoint_every and pipe.emitted % checkpoint_every == 0:
-                    checkpoint(jl)
-            if progress is not None:
-                progress(frame.index + 1, total)  # frames read up to this one (the reading thread may be ahead)
-        for res in pipe.drain():
-            jl.write(json.dumps(frame_record(res, classes)) + "\n")
-        t_frames[1] = time.perf_counter()
-        frames = reading.frames
-        read_s += net_read()
-        sensor_repair_s += it.repair_s
-        stats = it.stats
-    if used == 0:
-        left_out = f"; messages left out: {counts(stats.skipped)}" if stats.skipped else ""
-        first = f" (first: {stats.notes[0]})" if stats.notes else ""
-        raise SyncError(
-            f"{session}: no usable frame (color+depth pair with a pose and a /map); read {frames}, "
-            f"dropped {counts(stats.dropped) or 'none'}{left_out}{first}"
-        )
-    partial.replace(out / "detections.jsonl")
-    smap = pipe.finish()
-    grid = pipe.builder.grid
-    assert grid is not None
-    files = write_outputs(out, smap, pipe.builder.fusion, grid, classes)
-    seconds = time.perf_counter() - t_start
-    # The session's duration from the used frames' stamps (one frame period added for the last one).
-    session_s = (span[1] - span[0]) / 1e9 * used / (used - 1) if used > 1 else 0.0
-    evaluation = None
-    if truth is not None:
-        evaluation = evaluate_map(
-            smap, truth, frame_eval_from(out / "detections.jsonl", classes), max_range_m=cfg.fusion.max_range_m
-        )
-        atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
-        files.append("evaluation.json")
-    # Depth repaired while it was read (before registration) counts as repair, not reading (a
-    # resumed run adds the earlier runs' figures; the frames it reads again before the resume point
-    # count in both, since this run did that work).
-    timings = {**pipe.timings, "read": read_s}
-    timings["repair"] += sensor_repair_s
-    run: dict[str, Any] = {
-        "semmap": __version__,
-        "session": str(Path(session).resolve()),
-        "detector": _detector_record(detector),
-        "truth_file": str(Path(truth_file).resolve()) if truth_file else None,
-        "limit": limit,
-        "config": config_to_dict(cfg),
-        "config_hash": config_hash(cfg),
-        "frames_read": frames,
-        "frames_used": used,
-        "resumed_at_frame": start_index if resume else None,
-        "dropped": dict(stats.dropped),
-        "skipped_messages": dict(stats.skipped),
-        "read_notes": stats.notes[:20],
-        "seconds": round(seconds, 3),
-        # of them: before the first frame (opening the session, TF, camera info) and after the last
-        # (post-processing and the output files)
-        "setup_seconds": round(t_frames[0] - t_start, 3) if t_frames[0] else None,
-        "outputs_seconds": round(t_start + seconds - t_frames[1], 3),
-        "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
-        "session_seconds": round(session_s, 3),
-        "x_real_time": round(session_s / seconds, 3) if seconds > 0 and not resume else None,
-        "mgp": asdict(cfg.mgp) if pipe.direction is not None else None,
-        "mgp_stats": pipe.mgp_stats(),
-        "objects": len(smap.objects),
-        "instances": pipe.builder.instances,
-        "threads": _threads_record(budget, detector),
-        "device": {
-            "detector": str(getattr(detector, "device", "?")),
-            "runtime": getattr(detector, "runtime", None),
-            "repair": f"{cfg.repair.backend} on {cfg.repair.device}",
-        },
-        "peak_rss_mb": max([peak_rss_mb(), *(mb for _, mb in rss)]),  # the kernel's peak is updated lazily
-        "rss_mb_by_frame": rss,
-        "commit": git_commit(),
-        "session_checksum": checksum.result(),
-    }
+            t_frames[1] = time.perf_counter()
+            frames = reading.frames
+            read_s += net_read()
+            sensor_repair_s += it.repair_s
+            stats = it.stats
+        if used == 0:
+            left_out = f"; messages left out: {counts(stats.skipped)}" if stats.skipped else ""
+            first = f" (first: {stats.notes[0]})" if stats.notes else ""
+            raise SyncError(
+                f"{session}: no usable frame (color+depth pair with a pose and a /map); read {frames}, "
+                f"dropped {counts(stats.dropped) or 'none'}{left_out}{first}"
+            )
+        partial.replace(out / "detections.jsonl")
+        smap = pipe.finish()
+        grid = pipe.builder.grid
+        assert grid is not None
+        files = write_outputs(out, smap, pipe.builder.fusion, grid, classes)
+        seconds = time.perf_counter() - t_start
+        # The session's duration from the used frames' stamps (one frame period added for the last one).
+        session_s = (span[1] - span[0]) / 1e9 * used / (used - 1) if used > 1 else 0.0
+        evaluation = None
+        if truth is not None:
+            evaluation = evaluate_map(
+                smap, truth, frame_eval_from(out / "detections.jsonl", classes), max_range_m=cfg.fusion.max_range_m
+            )
+            atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
+            files.append("evaluation.json")
+        # Depth repaired while it was read (before registration) counts as repair, not reading (a
+        # resumed run adds the earlier runs' figures; the frames it reads again before the resume point
+        # count in both, since this run did that work).
+        timings = {**pipe.timings, "read": read_s}
+        timings["repair"] += sensor_repair_s
+        run: dict[str, Any] = {
+            "semmap": __version__,
+            "session": str(Path(session).resolve()),
+            "detector": _detector_record(detector),
+            "truth_file": str(Path(truth_file).resolve()) if truth_file else None,
+            "limit": limit,
+            "config": config_to_dict(cfg),
+            "config_hash": config_hash(cfg),
+            "frames_read": frames,
+            "frames_used": used,
+            "resumed_at_frame": start_index if resume else None,
+            "dropped": dict(stats.dropped),
+            "skipped_messages": dict(stats.skipped),
+            "read_notes": stats.notes[:20],
+            "seconds": round(seconds, 3),
+            # of them: before the first frame (opening the session, TF, camera info; on --resume also
+            # reading the frames before the resume point again) and after the last (post-processing,
+            # the output files)
+            "setup_seconds": round(t_frames[0] - t_start, 3) if t_frames[0] else None,
+            "outputs_seconds": round(t_start + seconds - t_frames[1], 3),
+            "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},
+            "session_seconds": round(session_s, 3),
+            "x_real_time": round(session_s / seconds, 3) if seconds > 0 and not resume else None,
+            "mgp": asdict(cfg.mgp) if pipe.direction is not None else None,
+            "mgp_stats": pipe.mgp_stats(),
+            "objects": len(smap.objects),
+            "instances": pipe.builder.instances,
+            "threads": _threads_record(budget, detector),
+            "device": {
+                "detector": str(getattr(detector, "device", "?")),
+                "runtime": getattr(detector, "runtime", None),
+                "repair": f"{cfg.repair.backend} on {cfg.repair.device}",
+            },
+            "peak_rss_mb": max([peak_rss_mb(), *(mb for _, mb in rss)]),  # the kernel's peak is updated lazily
+            "rss_mb_by_frame": rss,
+            "commit": git_commit(),
+            "session_checksum": checksum.result(),
+        }
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str) + "\n")
     state_path.unlink(missing_ok=True)
     files += ["run.json", "detections.jsonl"]

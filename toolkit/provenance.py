@@ -43,9 +43,9 @@ def git_commit() -> str | None:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def path_checksum(path: str | os.PathLike[str]) -> str:
+def path_checksum(path: str | os.PathLike[str], stop: threading.Event | None = None) -> str:
     """``sha256:<hex>`` of a file, or of a folder's files (relative names and contents, in name order),
-    as a ROS 2 bag is a folder."""
+    as a ROS 2 bag is a folder. ``stop``: when set, the sweep ends early and returns ``""``."""
     p = Path(path)
     h = hashlib.sha256()
     files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
@@ -54,6 +54,8 @@ def path_checksum(path: str | os.PathLike[str]) -> str:
             h.update(str(f.relative_to(p)).encode() + b"\0")
         with f.open("rb") as fh:
             while chunk := fh.read(1 << 20):
+                if stop is not None and stop.is_set():
+                    return ""
                 h.update(chunk)
     return "sha256:" + h.hexdigest()
 
@@ -61,26 +63,44 @@ def path_checksum(path: str | os.PathLike[str]) -> str:
 class BackgroundChecksum:
     """:func:`path_checksum` of a path computed in a daemon thread while the caller works on: hashing
     releases the GIL, so a replay need not wait for a sweep over a session of several GB at its end.
-    :meth:`result` waits for it and raises what it raised (``OSError``)."""
+    :meth:`result` waits for it and raises what it raised (``OSError``); :meth:`cancel` stops it (a
+    replay that failed needs no checksum). Usable as a context manager that cancels on leaving."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self._value: str | None = None
         self._error: BaseException | None = None
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(path,), name="semmap-checksum", daemon=True)
         self._thread.start()
 
     def _run(self, path: str | os.PathLike[str]) -> None:
         try:
-            self._value = path_checksum(path)
+            self._value = path_checksum(path, self._stop)
         except BaseException as err:  # handed to result()
             self._error = err
 
+    def cancel(self) -> None:
+        """Stop the sweep at its next chunk (a no-op once it is done)."""
+        self._stop.set()
+
+    def __enter__(self) -> BackgroundChecksum:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cancel()
+
     def result(self) -> str:
-        """The checksum (waits for the thread)."""
+        """The checksum (waits for the thread).
+
+        Raises:
+            OSError: the path could not be read.
+            RuntimeError: the sweep was cancelled before it finished.
+        """
         self._thread.join()
         if self._error is not None:
             raise self._error
-        assert self._value is not None
+        if not self._value:
+            raise RuntimeError("the checksum was cancelled")
         return self._value
 
 

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from toolkit.cli.main import cli
 from toolkit.detector import build_model, load_checkpoint, model_stats, save_checkpoint
-from toolkit.errors import InputError
+from toolkit.errors import InputError, UsageError
 
 
 def test_light_l_has_the_papers_size_and_ssd300_maps() -> None:
@@ -165,11 +165,11 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
         f"d = Detector({str(tmp_path / 'm.pt')!r}, 'cpu', 0.0, 'onnxruntime')\n"
         f"out = d.candidates(list(np.load({str(tmp_path / 'images.npy')!r})))\n"
         f"np.savez({str(tmp_path / 'fresh.npz')!r}, *[a for c in out for a in c])\n"
-        "print('torch loaded:', 'torch' in sys.modules or 'torchvision' in sys.modules)\n"
+        "print('loaded:', sorted(m for m in ('torch', 'torchvision', 'onnx') if m in sys.modules))\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert "torch loaded: False" in run.stdout
+    assert "loaded: []" in run.stdout  # nor the onnx package (over a second): the session's metadata is read
     got = np.load(tmp_path / "fresh.npz")
     want = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").candidates([im[:270, :480] for im in images])
     assert np.array_equal(got["arr_0"], want[0][0]) and np.array_equal(got["arr_4"], want[1][1])
@@ -186,6 +186,13 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
     (tmp_path / "m.onnx").write_bytes((tmp_path / "m.onnx").read_bytes()[:5000])
     assert read_onnx_export(tmp_path / "m.onnx") is None
     assert len(Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").candidates(images[:1])[0][0]) > 10
+    # an export left without its checkpoint is not run: the checkpoint is what was asked for
+    (tmp_path / "gone.onnx").write_bytes((tmp_path / "m.onnx").read_bytes())
+    with pytest.raises(UsageError, match="no such checkpoint"):
+        Detector(tmp_path / "gone.pt", "cpu", 0.0, "onnxruntime")
+    with pytest.raises(UsageError, match="not a device"):
+        Detector(tmp_path / "m.pt", "gpu", 0.0, "onnxruntime")
+    assert Detector(tmp_path / "m.pt", "auto", 0.0, "onnxruntime").device == "cpu"
 
 
 @pytest.mark.parametrize(("score", "topk"), [(0.01, 200), (0.2, 3)])

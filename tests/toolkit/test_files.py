@@ -72,3 +72,18 @@ def test_a_background_checksum_equals_the_plain_one_and_hands_on_its_error(tmp_p
     assert BackgroundChecksum(d).result() == path_checksum(d) != path_checksum(f)
     with pytest.raises(OSError):
         BackgroundChecksum(tmp_path / "missing.bag").result()
+    # A replay that failed stops the sweep at its next megabyte: a pipe holds the reader until the
+    # cancel has happened, so the test does not race the thread.
+    pipe = tmp_path / "slow.bag"
+    os.mkfifo(pipe)
+    with BackgroundChecksum(pipe) as ck:
+        pass  # leaving the block cancels
+    stopped_early = False
+    try:
+        with pipe.open("wb") as w:
+            w.write(b"\0" * (3 << 20))
+    except BrokenPipeError:
+        stopped_early = True  # the reader stopped after its first megabyte and closed the pipe
+    with pytest.raises(RuntimeError, match="cancelled"):
+        ck.result()
+    assert stopped_early

@@ -127,29 +127,37 @@ def postprocess(
     return [(torch.from_numpy(b), torch.from_numpy(lab), torch.from_numpy(sc)) for b, lab, sc in arrays]
 
 
-def read_onnx_export(path: Path) -> tuple[dict[str, Any], np.ndarray] | None:
-    """The metadata and default boxes an :func:`export_onnx` file carries, or ``None`` when it lacks
-    them (written by a semmap before exports carried their default boxes, or not by semmap) or
-    cannot be read (cut short): the caller then writes it again from the checkpoint."""
-    import onnx
-
+def _export_info(props: dict[str, str]) -> tuple[dict[str, Any], np.ndarray] | None:
+    """The metadata and default boxes in an export's metadata entries, or ``None`` when they are
+    missing (an export of a semmap before exports carried their default boxes) or damaged."""
+    if ONNX_META_KEY not in props or ONNX_BOXES_KEY not in props:
+        return None
     try:
-        proto = onnx.load(str(path), load_external_data=False)
-        props = {p.key: p.value for p in proto.metadata_props}
-        if ONNX_META_KEY not in props or ONNX_BOXES_KEY not in props:
-            return None
         info = json.loads(props[ONNX_META_KEY])
         boxes = np.frombuffer(base64.b64decode(props[ONNX_BOXES_KEY]), "<f4").reshape(-1, 4).astype(np.float32)
-        if not isinstance(info, dict) or not {"classes", "input_size"} <= set(info):
-            return None
-    except Exception:  # protobuf's DecodeError, a bad JSON or base64 entry: a damaged cache file
+    except ValueError:  # bad JSON, bad base64 (binascii.Error is a ValueError), a length not of whole boxes
+        return None
+    if not isinstance(info, dict) or not {"classes", "input_size"} <= set(info):
         return None
     return info, boxes
 
 
+def read_onnx_export(path: Path) -> tuple[dict[str, Any], np.ndarray] | None:
+    """The metadata and default boxes an :func:`export_onnx` file carries, or ``None`` when it lacks
+    them (written by a semmap before exports carried their default boxes, or not by semmap) or
+    cannot be read (cut short)."""
+    import onnx
+
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception:  # protobuf's DecodeError on a file cut short, OSError
+        return None
+    return _export_info({p.key: p.value for p in proto.metadata_props})
+
+
 def export_onnx(weights: str | Path, out: str | Path, opset: int = 18) -> Path:
     """Write the network of a checkpoint (:class:`SSDCore`, dynamic batch) as ONNX, with its metadata
-    and its default boxes (so that running it needs neither torch nor the checkpoint)."""
+    and its default boxes (so that running it with ONNX Runtime needs neither torch nor torchvision)."""
     import onnx
     import torch
 
@@ -187,8 +195,9 @@ class Detector:
     """A loaded model for inference on RGB ``uint8`` images of any size.
 
     ``runtime = torch`` runs :class:`SSDCore` in torch (channels-last); ``onnxruntime`` runs its ONNX
-    export (written next to the checkpoint as ``<weights>.onnx`` when missing). Pre- and
-    post-processing are shared, so the two differ only by the network's arithmetic.
+    export on the CPU (written next to the checkpoint as ``<weights>.onnx`` when missing, older than
+    the checkpoint, damaged or without its default boxes; a fresh export loads without torch). Pre-
+    and post-processing are shared, so the two differ only by the network's arithmetic.
     """
 
     def __init__(
@@ -233,27 +242,45 @@ class Detector:
 
     def _load_onnx(self, path: Path, device: str, threads: int) -> None:
         """ONNX Runtime on ``<weights>.onnx``, exported first (with torch) when it is missing, older
-        than the checkpoint or lacks its default boxes; a fresh export is all it reads."""
+        than the checkpoint, damaged or without its default boxes; otherwise the export's own
+        metadata is all it reads (no torch, no ``onnx`` package).
+
+        Raises:
+            UsageError: no such checkpoint, or not a device name.
+        """
         import onnxruntime as ort
 
-        # ONNX Runtime runs on the CPU here; a CUDA device is still checked (it says what the config asked)
-        self.device = "cpu" if device in ("auto", "cpu") else resolve_device(device, "detector device")
-        onnx_path = path.with_suffix(".onnx")
-        fresh = onnx_path.exists() and onnx_path.stat().st_mtime >= path.stat().st_mtime
-        export = read_onnx_export(onnx_path) if fresh else None
-        if export is None:
-            export_onnx(path, onnx_path)
-            export = read_onnx_export(onnx_path)
-            assert export is not None
-        info, self.anchors = export
-        self._describe(info)
+        if not path.exists():
+            raise UsageError(f"{path}: no such checkpoint")
+        if device not in ("auto", "cpu") and not device.startswith("cuda"):
+            raise UsageError(f"detector device {device!r}: not a device (auto, cpu, cuda or cuda:N)")
+        self.device = "cpu"  # whatever was asked: this runtime's session runs on the CPU provider
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # ORT threads spin-wait after a run and then starve the other stages' threads.
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.intra_op_num_threads = threads
         self.threads = threads
-        self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        onnx_path = path.with_suffix(".onnx")
+
+        def load() -> tuple[Any, tuple[dict[str, Any], np.ndarray] | None]:
+            session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+            return session, _export_info(dict(session.get_modelmeta().custom_metadata_map))
+
+        session, export = None, None
+        if onnx_path.exists() and onnx_path.stat().st_mtime >= path.stat().st_mtime:
+            try:
+                session, export = load()
+            except Exception:  # ONNX Runtime's InvalidProtobuf/Fail on a damaged file: written again below
+                session = None
+        if session is None or export is None:
+            export_onnx(path, onnx_path)
+            session, export = load()
+            if export is None:
+                raise UsageError(f"{onnx_path}: the export lacks semmap's metadata")
+        self.session = session
+        info, self.anchors = export
+        self._describe(info)
 
     @classmethod
     def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None, threads: int = 0) -> Detector:
