@@ -34,8 +34,7 @@ def _read(p: Path) -> np.ndarray:
 def _run(det: Detector, paths: list[Path]) -> list[Raw]:
     res = []
     for start in range(0, len(paths), 8):
-        for b, lab, s in det.raw([_read(p) for p in paths[start : start + 8]]):
-            res.append((b.numpy(), lab.numpy(), s.numpy()))
+        res.extend(det.candidates([_read(p) for p in paths[start : start + 8]]))
     return res
 
 

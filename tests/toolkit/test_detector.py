@@ -123,27 +123,27 @@ def test_onnx_runtime_matches_torch_and_export_cli(tmp_path: Path) -> None:
     save_checkpoint(tmp_path / "m.pt", model, {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"})
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (270, 480, 3), dtype=np.uint8), rng.integers(0, 256, (424, 512, 3), dtype=np.uint8)]
-    a = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch").raw(images)
-    b = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").raw(images)
+    a = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch").candidates(images)
+    b = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime").candidates(images)
     for (ba, la, sa), (bb, lb, sb) in zip(a, b, strict=True):
         assert len(ba) > 10  # random weights still give candidates above 0.01
-        assert torch.equal(la, lb)
-        assert (ba - bb).abs().max() < 1e-3
-        assert (sa - sb).abs().max() < 1e-4
+        assert np.array_equal(la, lb)
+        assert np.abs(ba - bb).max() < 1e-3
+        assert np.abs(sa - sb).max() < 1e-4
     # Filtering candidates at the score threshold before NMS keeps exactly the boxes above it (the
     # model with unscaled random weights has unsaturated scores).
     save_checkpoint(
         tmp_path / "u.pt", build_model(6, "light_l"), {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"}
     )
-    a = Detector(tmp_path / "u.pt", "cpu", 0.0, "torch").raw(images)
-    thr = min(float(sa.median()) for _, _, sa in a)
+    a = Detector(tmp_path / "u.pt", "cpu", 0.0, "torch").candidates(images)
+    thr = min(float(np.median(sa)) for _, _, sa in a)
     assert thr < 0.99
     fast = Detector(tmp_path / "u.pt", "cpu", thr, "torch")(images)
     for (ba, la, sa), d in zip(a, fast, strict=True):
         keep = sa >= thr
         assert 0 < len(d) == int(keep.sum())
-        assert np.allclose(d.boxes_xyxy, ba[keep].numpy(), atol=1e-4) and np.array_equal(d.labels, la[keep].numpy() - 1)
-    few = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch", nms_iou=0.3, max_detections=5).raw(images)
+        assert np.allclose(d.boxes_xyxy, ba[keep], atol=1e-4) and np.array_equal(d.labels, la[keep] - 1)
+    few = Detector(tmp_path / "m.pt", "cpu", 0.0, "torch", nms_iou=0.3, max_detections=5).candidates(images)
     assert all(len(bx) == 5 for bx, _, _ in few)
     r = CliRunner().invoke(cli, ["export", "--weights", str(tmp_path / "m.pt"), "--out", str(tmp_path / "x.onnx")])
     assert r.exit_code == 0, r.output
@@ -208,15 +208,16 @@ def test_postprocess_agrees_with_torchvision_ssd(score: float, topk: int) -> Non
     regs = torch.randn(2, 8732, 4)
     anchors = default_boxes(model, 300)
     ref = model.postprocess_detections({"cls_logits": logits, "bbox_regression": regs}, [anchors, anchors], [(300, 300)] * 2)
-    ours = postprocess(logits, regs, anchors, [(300, 300)] * 2, 300, score, 0.45, topk, 50)
+    ours = postprocess(logits.numpy(), regs.numpy(), anchors.numpy(), [(300, 300)] * 2, 300, score, 0.45, topk, 50)
 
-    def rows(scores: torch.Tensor, labels: torch.Tensor, boxes: torch.Tensor) -> np.ndarray:
-        a = torch.cat([scores[:, None], labels[:, None].float(), boxes], 1).numpy().round(3)
+    def rows(scores: np.ndarray, labels: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        a = np.concatenate([scores[:, None], labels[:, None].astype(np.float32), boxes], 1).round(3)
         return a[np.lexsort(a.T[::-1])]  # order-free: equal scores may come in either order
 
     for r, (b, lab, sc) in zip(ref, ours, strict=True):
         assert len(b) == len(r["boxes"]) > 5
-        assert np.allclose(rows(r["scores"], r["labels"], r["boxes"]), rows(sc, lab, b), atol=2e-3)
+        want = rows(r["scores"].numpy(), r["labels"].numpy(), r["boxes"].numpy())
+        assert np.allclose(want, rows(sc, lab, b), atol=2e-3)
 
 
 def test_batchnorm_folding_keeps_the_outputs() -> None:

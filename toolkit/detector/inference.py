@@ -7,7 +7,7 @@ import base64
 import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -18,16 +18,13 @@ from toolkit.errors import UsageError
 from toolkit.geometry import nms
 from toolkit.records import Detections, Frame
 
-if TYPE_CHECKING:
-    import torch
-
 # torch, torchvision and the model are imported where they are used: a Detector that runs a fresh
 # ONNX export with ONNX Runtime needs none of them (their import takes seconds).
 
 ONNX_META_KEY = "semmap"  # the export's metadata entry: classes, input size, base net, mean, std
 ONNX_BOXES_KEY = "semmap_default_boxes"  # its default boxes: base64 float32, (N, 4) XYXY in input pixels
 
-__all__ = ["Detector", "export_onnx", "postprocess", "postprocess_arrays", "preprocess", "read_onnx_export"]
+__all__ = ["Detector", "export_onnx", "postprocess", "preprocess", "read_onnx_export"]
 
 
 def preprocess(images: list[np.ndarray], size: int, mean: list[float], std: list[float]) -> np.ndarray:
@@ -65,7 +62,7 @@ Candidates = tuple[np.ndarray, np.ndarray, np.ndarray]
 """One image's boxes after NMS: ``(N, 4) float32`` XYXY pixels, ``(N,) int64`` 1-based labels, ``(N,) float32`` scores."""
 
 
-def postprocess_arrays(
+def postprocess(
     cls_logits: np.ndarray,
     bbox_regression: np.ndarray,
     anchors: np.ndarray,
@@ -104,27 +101,6 @@ def postprocess_arrays(
         scale = np.array([w / input_size, h / input_size, w / input_size, h / input_size], np.float32)
         out.append(((boxes[keep] * scale).astype(np.float32), lab[keep], sc[keep].astype(np.float32)))
     return out
-
-
-def postprocess(
-    cls_logits: torch.Tensor | np.ndarray,
-    bbox_regression: torch.Tensor | np.ndarray,
-    anchors: torch.Tensor | np.ndarray,
-    sizes: list[tuple[int, int]],
-    input_size: int,
-    score_thresh: float = 0.01,
-    nms_thresh: float = 0.45,
-    topk: int = 200,
-    max_det: int = 200,
-) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """:func:`postprocess_arrays` with torch tensors out, as torchvision's ``postprocess_detections``."""
-    import torch
-
-    arrays = postprocess_arrays(
-        np.asarray(cls_logits), np.asarray(bbox_regression), np.asarray(anchors), sizes, input_size,
-        score_thresh, nms_thresh, topk, max_det,
-    )  # fmt: skip
-    return [(torch.from_numpy(b), torch.from_numpy(lab), torch.from_numpy(sc)) for b, lab, sc in arrays]
 
 
 def _export_info(props: dict[str, str]) -> tuple[dict[str, Any], np.ndarray] | None:
@@ -304,18 +280,7 @@ class Detector:
         else:
             logits, regs = self.session.run(None, {"images": x})
         sizes = [im.shape[:2] for im in images]
-        return postprocess_arrays(
-            logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections
-        )
-
-    def raw(self, images: list[np.ndarray], min_score: float = 0.01) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """:meth:`candidates` as torch tensors."""
-        import torch
-
-        return [
-            (torch.from_numpy(b), torch.from_numpy(lab), torch.from_numpy(sc))
-            for b, lab, sc in self.candidates(images, min_score)
-        ]
+        return postprocess(logits, regs, self.anchors, sizes, self.size, min_score, self.nms_iou, max_det=self.max_detections)
 
     def detect(self, frame: Frame) -> Detections:
         """The boxes of one frame's color image (the :class:`toolkit.pipeline.FrameDetector` protocol)."""
