@@ -31,6 +31,7 @@ windows of all invalid pixels of a batch ``(N, H, W)`` at once on CPU or CUDA.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -183,12 +184,23 @@ def _numba_kernel() -> Any:
     return _repair_kernel.fill
 
 
+@functools.lru_cache(maxsize=8)
 def _range_lut(sigma: float, steps_per_sigma: int = 2000, extent: float = 9.0) -> tuple[NDArray[np.float32], float]:
     """``exp(-d^2 / 2 sigma^2)`` tabulated at ``sigma / steps_per_sigma`` steps out to ``extent`` sigmas
-    and a 0 after it (the kernel's weight for every larger difference)."""
+    and a 0 after it (the kernel's weight for every larger difference). Cached (read-only): making
+    the 18,000 entries costs about 0.3 ms, 5 % of a frame's repair."""
     q = np.arange(int(extent * steps_per_sigma) + 1, dtype=np.float64) / steps_per_sigma
     # The last entry, 0, takes every |d| beyond the table (see the kernel).
-    return np.append(np.exp(-0.5 * q * q), 0.0).astype(np.float32), steps_per_sigma / sigma
+    lut = np.append(np.exp(-0.5 * q * q), 0.0).astype(np.float32)
+    lut.flags.writeable = False
+    return lut, steps_per_sigma / sigma
+
+
+@functools.lru_cache(maxsize=8)
+def _spatial_kernel_cached(window_px: int, sigma_px: float) -> NDArray[np.float32]:
+    ws = spatial_kernel(window_px, sigma_px)
+    ws.flags.writeable = False
+    return ws
 
 
 _MODES = {"none": 0, "median": 1, "guide": 2}
@@ -196,7 +208,7 @@ _MODES = {"none": 0, "median": 1, "guide": 2}
 
 def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> Depth:
     kernel = _numba_kernel()
-    ws = spatial_kernel(cfg.window_px, cfg.sigma_space_px)
+    ws = _spatial_kernel_cached(cfg.window_px, cfg.sigma_space_px)
     g = np.ascontiguousarray(guide, dtype=np.float32) if guide is not None else np.zeros((1, 1), np.float32)
     lut, lut_scale = _range_lut(_sigma_r(cfg))
     src = np.ascontiguousarray(depth, dtype=np.float32)
