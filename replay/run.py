@@ -35,7 +35,7 @@ from toolkit.provenance import BackgroundChecksum, git_commit, path_checksum, pe
 from toolkit.records import Frame
 from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
-from toolkit.session.sync import FrameIterator
+from toolkit.session.sync import FrameIterator, ResumePoint
 from toolkit.sim.oracle import TruthDetector, detectable, in_frame_truth
 from toolkit.version import __version__
 
@@ -43,7 +43,7 @@ __all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_fr
 
 STATE_FILE = "state.npz"
 PARTIAL_JSONL = "detections.jsonl.partial"
-STATE_VERSION = 3
+STATE_VERSION = 4
 RSS_EVERY = 100  # frames between the resident-memory samples of run.json's rss_mb_by_frame
 
 
@@ -141,6 +141,8 @@ def replay(
         }
     )
     frames = used = start_index = 0
+    resume_at: ResumePoint | None = None  # where the reader picks the session up again
+    no_map_before = 0  # frames before the resume point dropped for coming before the first /map
     read_s = 0.0  # reading before this run (resumed): decoding, pairing, registration
     sensor_repair_s = 0.0  # the sensor depth's repair in the reader before this run
     span = [0, 0]  # first and last stamp of the used frames
@@ -160,6 +162,13 @@ def replay(
                 read_s = float(st["read_s"])
                 sensor_repair_s = float(st["sensor_repair_s"])
                 offset = int(st["jsonl_offset"])
+                text = str(st["sync_resume"])
+                resume_at = ResumePoint.from_json(text) if text else None
+                no_map_before = int(st["no_map_before"])
+                if (resume_at.index if resume_at else 0) != start_index:
+                    raise ValueError(
+                        f"the reader resumes at frame {resume_at.index if resume_at else 0}, the map at {start_index}"
+                    )
         except (OSError, EOFError, ValueError, KeyError, TypeError, IndexError, zipfile.BadZipFile) as err:
             why = " ".join(str(err).split())[:100]
             raise InputError(
@@ -181,8 +190,11 @@ def replay(
 
     def checkpoint(jl: Any) -> None:
         jl.flush()
+        at = it.resume_point(pipe.next_index)
         arrays = {
             **pipe.state(),
+            "sync_resume": np.array(at.to_json() if at is not None else ""),
+            "no_map_before": np.int64(no_map_before + sum(1 for i in no_map if i < pipe.next_index)),
             "key": np.array(key),
             "used": np.int64(used - pipe.pending),
             "span": np.array(span, np.int64),
@@ -198,6 +210,7 @@ def replay(
     reading = _Reading()  # counted where the session is read (a thread when pipelined)
 
     t_frames = [0.0, 0.0]  # when the first usable frame came out of the reader, and when the last reached the map
+    no_map: list[int] = []  # this run's frames dropped for coming before the first /map
 
     def usable(source: FrameIterator) -> Iterator[Frame]:
         frames_in = iter(source)
@@ -207,13 +220,12 @@ def replay(
             if frame is None:
                 return
             reading.frames += 1
-            # Counted for the frames read again before the resume point too: their repair and
-            # waits are in the iterator's figures, which net_read() takes out of these seconds.
             reading.seconds += time.perf_counter() - t
-            if frame.index < start_index:
+            if frame.index < start_index:  # not after a resume: the reader skips those frames undecoded
                 continue
             if frame.grid is None:
                 source.stats.drop("no /map yet")
+                no_map.append(frame.index)
             elif frame.T_map_cam is not None:
                 t_frames[0] = t_frames[0] or time.perf_counter()
                 yield frame
@@ -229,7 +241,10 @@ def replay(
                 repair=True,
                 register_ahead=cfg.compute.queue_frames if budget.workers >= 3 else 0,
                 thread_setup=lambda: set_numba_threads(budget.repair),
+                resume=resume_at,
             )
+            if no_map_before:
+                it.stats.dropped["no /map yet"] += no_map_before
             total = limit or 0
             for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
                 used += 1
@@ -245,7 +260,7 @@ def replay(
             for res in pipe.drain():
                 jl.write(json.dumps(frame_record(res, classes)) + "\n")
             t_frames[1] = time.perf_counter()
-            frames = reading.frames
+            frames = it.stats.frames  # with the frames before the resume point, which this run did not read
             read_s += net_read()
             sensor_repair_s += it.repair_s
             stats = it.stats
@@ -272,8 +287,7 @@ def replay(
             atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
             files.append("evaluation.json")
         # Depth repaired while it was read (before registration) counts as repair, not reading (a
-        # resumed run adds the earlier runs' figures; the frames it reads again before the resume point
-        # count in both, since this run did that work).
+        # resumed run adds the earlier runs' figures to its own).
         timings = {**pipe.timings, "read": read_s}
         timings["repair"] += sensor_repair_s
         run: dict[str, Any] = {
@@ -292,8 +306,8 @@ def replay(
             "read_notes": stats.notes[:20],
             "seconds": round(seconds, 3),
             # of them: before the first frame (opening the session, TF, camera info; on --resume also
-            # reading the frames before the resume point again) and after the last (post-processing,
-            # the output files)
+            # pairing the messages before the resume point, which are not decoded) and after the last
+            # (post-processing, the output files)
             "setup_seconds": round(t_frames[0] - t_start, 3) if t_frames[0] else None,
             "outputs_seconds": round(t_start + seconds - t_frames[1], 3),
             "timings_ms_per_frame": {k: round(v * 1000 / max(used, 1), 3) for k, v in timings.items()},

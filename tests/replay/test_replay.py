@@ -19,6 +19,7 @@ from replay.run import TruthDetector, evaluate_map, replay
 from toolkit.config import PipelineConfig, config_from_dict
 from toolkit.errors import SyncError
 from toolkit.semantic_map import MapObject, SemanticMap
+from toolkit.session import open_session
 from toolkit.sim.session import KinectRig, SimSpec, simulate_session, truth_path
 
 
@@ -250,6 +251,13 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
     assert not (tmp_path / "cut" / "state.npz").exists()
     run = json.loads((tmp_path / "cut" / "run.json").read_text())
     assert run["resumed_at_frame"] == 60
+    # The reader skipped the 60 frames before undecoded, and still counts them as the full run does.
+    whole = json.loads((tmp_path / "full" / "run.json").read_text())
+    assert (run["frames_read"], run["dropped"], run["skipped_messages"]) == (
+        whole["frames_read"],
+        whole["dropped"],
+        whole["skipped_messages"],
+    )
     # The stage times add the earlier run's (saved in the state) to this run's, reading net of repair.
     ms = run["timings_ms_per_frame"]
     assert ms["read"] >= 0 and ms["repair"] > 0
@@ -268,6 +276,55 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "c2" / "run.json").read_text())["resumed_at_frame"] == 60
     assert (tmp_path / "c2" / "semantic_map.txt").read_text() == (tmp_path / "full" / "semantic_map.txt").read_text()
+
+
+def test_a_resumed_replay_counts_the_frames_it_skipped_as_the_whole_run_does(
+    make_session: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Frames before the first /map and a color image that does not decode, both before the resume
+    point: the resumed run, which does not decode those frames again, reports the same drops."""
+    from toolkit.errors import DecodeError
+    from toolkit.session import decode as dec
+    from toolkit.session.sync import FrameIterator
+
+    path = make_session("ros1", frames=40, map_from_frame=5)
+    with open_session(path) as s:
+        stamps = [f.stamp_ns for f in FrameIterator(s, require_pose=False)]
+    real = FrameIterator._color
+    decoded: list[int] = []
+
+    def flaky(self: FrameIterator, msg: Any, obj: Any) -> Any:
+        stamp = dec.header_stamp_ns(obj)
+        decoded.append(stamp)
+        if stamp == stamps[12]:
+            raise DecodeError(f"{msg.topic}: not a JPEG", "broken")
+        return real(self, msg, obj)
+
+    monkeypatch.setattr(FrameIterator, "_color", flaky)
+    oracle = TruthDetector({"classes": ["chair"], "frames": []})
+    full = replay(path, tmp_path / "full", PipelineConfig(), oracle, ("chair",), checkpoint_every=10)
+
+    class KilledError(Exception):
+        pass
+
+    def kill_at_30(done: int, _total: int) -> None:
+        if done == 30:
+            raise KilledError
+
+    with pytest.raises(KilledError):
+        replay(path, tmp_path / "cut", PipelineConfig(), oracle, ("chair",), checkpoint_every=10, progress=kill_at_30)
+    decoded.clear()
+    again = replay(path, tmp_path / "cut", PipelineConfig(), oracle, ("chair",), checkpoint_every=10, resume=True)
+    a = json.loads((tmp_path / "full" / "run.json").read_text())
+    b = json.loads((tmp_path / "cut" / "run.json").read_text())
+    assert a["dropped"]["no /map yet"] >= 3 and a["dropped"]["color broken"] == 1
+    assert a["dropped"] == b["dropped"] and a["read_notes"] == b["read_notes"]
+    assert (again.frames, again.used) == (full.frames, full.used) and full.frames == 39
+    assert full.used == 39 - a["dropped"]["no /map yet"]
+    assert b["resumed_at_frame"] > 12 and any("not a JPEG" in n for n in b["read_notes"])
+    # Only the frames from the resume point on were decoded again.
+    assert stamps.index(min(decoded)) > 12 and len(decoded) < 40 - 12
+    assert (tmp_path / "cut" / "detections.jsonl").read_text() == (tmp_path / "full" / "detections.jsonl").read_text()
 
 
 def _propagated_by_phase(run_dir: Path) -> dict[int, int]:

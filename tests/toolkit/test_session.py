@@ -258,6 +258,60 @@ def test_an_error_in_the_registering_thread_reaches_the_iterating_one(
     assert got == [0, 1, 2] and all(name.startswith("semmap-register") for name in calls)
 
 
+@pytest.mark.parametrize("ahead", [0, 2])
+def test_a_resumed_iterator_skips_the_earlier_pairs_undecoded_and_counts_what_they_dropped(
+    make_session: Callable[..., Path], monkeypatch: pytest.MonkeyPatch, ahead: int
+) -> None:
+    from toolkit.errors import DecodeError
+    from toolkit.session import decode as dec
+    from toolkit.session.sync import ResumePoint
+
+    path = make_session("ros1", frames=10)
+    with open_session(path) as s:
+        stamps = [f.stamp_ns for f in FrameIterator(s)]
+    broken = {stamps[2]}  # the third color image does not decode: no frame, a drop and its note
+    real = FrameIterator._color
+    decoded: list[FrameIterator] = []
+
+    def flaky(self: FrameIterator, msg: Any, obj: Any) -> Any:
+        decoded.append(self)
+        if dec.header_stamp_ns(obj) in broken:
+            raise DecodeError(f"{msg.topic}: not a JPEG", "broken")
+        return real(self, msg, obj)
+
+    monkeypatch.setattr(FrameIterator, "_color", flaky)
+    with open_session(path) as s:
+        full_it = FrameIterator(s, repair=True, register_ahead=ahead)
+        full = list(full_it)
+        first = FrameIterator(s, repair=True, register_ahead=ahead)
+        head = [f for _, f in zip(range(5), first, strict=False)]
+        at = first.resume_point(5)
+        assert at is not None and first.resume_point(0) is None
+        with pytest.raises(ValueError, match="not been read"):
+            first.resume_point(9)
+        at = ResumePoint.from_json(at.to_json())  # as saved in a replay's state
+        second = FrameIterator(s, repair=True, register_ahead=ahead, resume=at)
+        rest = list(second)
+        third = FrameIterator(s, repair=True, register_ahead=ahead, resume=second.resume_point(7))
+        last = list(third)
+    assert len(full) == 9 and full_it.stats.dropped["color broken"] == 1
+    assert [f.index for f in head] == [0, 1, 2, 3, 4] and [f.index for f in rest] == [5, 6, 7, 8]
+    assert [f.index for f in last] == [7, 8]
+    # Pairs 0-5 made frames 0-4 and the drop: the resumed iterator decodes only pairs 6-9.
+    assert at.index == 5 and at.pairs == 6
+    assert sum(d is second for d in decoded) == 4 and sum(d is third for d in decoded) == 2
+    for a, b in zip(full[5:], rest, strict=True):
+        assert (a.index, a.stamp_ns, a.depth_stamp_ns) == (b.index, b.stamp_ns, b.depth_stamp_ns)
+        assert np.array_equal(a.depth_m, b.depth_m) and np.array_equal(a.depth_repaired_m, b.depth_repaired_m)
+        assert np.array_equal(a.color, b.color) and np.array_equal(a.T_map_cam, b.T_map_cam)
+    for it in (second, third):
+        assert it.stats.frames == full_it.stats.frames == 9
+        assert it.stats.dropped == full_it.stats.dropped
+        assert any("not a JPEG" in n for n in it.stats.notes)
+    with pytest.raises(ValueError):
+        ResumePoint.from_json('{"index": 5, "pairs": 2, "late": [], "sizes": {}, "registration": {}}')
+
+
 def test_bad_files_are_refused_with_the_cause(tmp_path: Path, make_session: Callable[..., Path]) -> None:
     with pytest.raises(SessionError, match=r"no such file or folder"):
         open_session(tmp_path / "missing.bag")

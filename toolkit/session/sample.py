@@ -43,6 +43,7 @@ class SampleSpec:
     with_camera_tf: bool = True
     start_ns: int = 1_700_000_000_000_000_000
     header_lag_ns: int = 5_000_000  # receive time = header stamp + lag
+    map_from_frame: int = 0  # the first /map comes with this frame (earlier frames have none)
 
 
 def _K(size: tuple[int, int], hfov_deg: float) -> np.ndarray:
@@ -129,7 +130,7 @@ def write_sample_session(path: str | Path, fmt: str, spec: SampleSpec | None = N
             x, y, yaw = robot_pose(ts)
             R = matrix_from_quat(quat_from_yaw(yaw))
             d_xy = (np.array([x, y, 0]) + R @ (cam_in_base + depth_offset))[:2]
-            if i % int(spec.rate_hz) == 0:
+            if i >= spec.map_from_frame and (i - spec.map_from_frame) % int(spec.rate_hz) == 0:
                 w.write("/map", t + lag, w.occupancy_grid(room_grid(t)))
             # Color: a horizontal gradient with a vertical stripe pattern, RGB.
             cw, ch = spec.color_size

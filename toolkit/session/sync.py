@@ -5,7 +5,9 @@ first CameraInfo of each camera. The second streams the images and the map in lo
 image is paired with the depth image nearest in time within ``time_tolerance_ms`` (each depth used at
 most once), decoded only once paired, registered into the color camera when needed, and given
 ``T_map_cam`` at its stamp. Queues are bounded, so memory stays flat however long the session is.
-Every dropped image is counted with its reason in :class:`SyncStats`.
+Every dropped image is counted with its reason in :class:`SyncStats`. A resumed replay starts the
+second pass at a :class:`ResumePoint`: the pairs before it are made again from the stamps alone and
+not decoded.
 
 Example:
     >>> with open_session("run.bag") as s:                                    # doctest: +SKIP
@@ -17,6 +19,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
@@ -40,7 +43,7 @@ from toolkit.session.register import needs_registration, register_depth, registe
 from toolkit.session.roles import Roles, detect_roles
 from toolkit.session.tf import TFBuffer
 
-__all__ = ["FrameIterator", "SyncStats", "first_info", "load_tf"]
+__all__ = ["FrameIterator", "ResumePoint", "SyncStats", "first_info", "load_tf"]
 
 _QUEUE_MAX = 256
 
@@ -149,6 +152,42 @@ class _Pending:
     grid: OccupancyGrid | None
     depth_stamp_ns: int
     job: Any
+    pair: int = 0
+
+
+@dataclass(frozen=True)
+class ResumePoint:
+    """Where a resumed iteration picks a session up again without decoding what came before.
+
+    Pairing is repeated (it needs only the messages' stamps), but the first ``pairs`` color + depth
+    pairs are neither decoded nor registered: the frames they made are the ones before ``index``.
+    What decoding them decided is carried here so the resumed iterator counts and checks the same:
+    ``late`` holds the drops and notes of those pairs as ``(pair, reason or None, note or None)``,
+    ``sizes`` each stream's image size fixed by the first frame, ``registration`` the depth-to-color
+    transform found on the first pair. Made by :meth:`FrameIterator.resume_point`; plain JSON.
+    """
+
+    index: int
+    pairs: int
+    late: tuple[tuple[int, str | None, str | None], ...] = ()
+    sizes: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    registration: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {"index": self.index, "pairs": self.pairs, "late": self.late, "sizes": self.sizes, "registration": self.registration}
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> ResumePoint:
+        """Raises ``ValueError``, ``KeyError`` or ``TypeError`` on a damaged record."""
+        d = json.loads(text)
+        late = tuple((int(k), None if r is None else str(r), None if n is None else str(n)) for k, r, n in d["late"])
+        sizes = {str(k): tuple(int(v) for v in vs) for k, vs in d["sizes"].items()}
+        reg = dict(d["registration"])
+        if int(d["index"]) < 0 or int(d["pairs"]) < int(d["index"]):
+            raise ValueError(f"resume point of {d['index']} frames after {d['pairs']} pairs")
+        return cls(int(d["index"]), int(d["pairs"]), late, sizes, reg)
 
 
 class FrameIterator:
@@ -168,6 +207,8 @@ class FrameIterator:
             own while the iterating thread reads and decodes the next messages (0: in the iterating
             thread). Frames come out in the same order with the same contents either way.
         thread_setup: run first in that thread (the repair kernel's thread count is per thread).
+        resume: a :class:`ResumePoint` of an earlier iteration of the same session and config: its
+            frames are skipped without being decoded, and the first frame yielded has its ``index``.
 
     Raises:
         SyncError: (when iteration starts) the session has no color or depth topic, or no intrinsics.
@@ -183,8 +224,17 @@ class FrameIterator:
         repair: bool = False,
         register_ahead: int = 0,
         thread_setup: Callable[[], None] | None = None,
+        resume: ResumePoint | None = None,
     ) -> None:
         self.session = session
+        self._resume = resume
+        #: the drops and notes decided while decoding each pair: (pair, reason or None, note or None)
+        self._late: list[tuple[int, str | None, str | None]] = list(resume.late) if resume else []
+        #: the pair each yielded frame came from, from frame index ``self._first_index`` on
+        self._frame_pairs: list[int] = []
+        self._first_index = resume.index if resume else 0
+        self._sizes: dict[str, tuple[int, ...]] = dict(resume.sizes) if resume else {}
+        self._registration: dict[str, Any] = dict(resume.registration) if resume else {}
         self.register_ahead = max(0, register_ahead)
         self._thread_setup = thread_setup
         self.config = config or PipelineConfig()
@@ -201,7 +251,8 @@ class FrameIterator:
         self.roles = detect_roles(session.topics, self.config.session)
         self.tf: TFBuffer | None = None
         self.poses: CameraPoses | None = None
-        self._fallback_note = False
+        self._fallback_note = "extrinsic_note_pair" in self._registration
+        self._sizes_pair: dict[str, int] = dict.fromkeys(self._sizes, -1)
 
     # ------------------------------------------------------------------------------------------ setup
     def _setup(self) -> tuple[CameraIntrinsics, CameraIntrinsics | None]:
@@ -253,18 +304,54 @@ class FrameIterator:
             return dec.decode_compressed_depth(obj, unit, msg.topic)
         return dec.decode_depth(obj, unit, msg.topic)
 
-    def _pose(self, cam_frame: str, stamp_ns: int) -> NDArray[np.float64] | None:
+    def _pose(self, cam_frame: str, stamp_ns: int, pair: int) -> NDArray[np.float64] | None:
         assert self.poses is not None
         hit = self.poses(cam_frame, stamp_ns)
         if hit is None:
             return None
         if self.poses.used_extrinsic and not self._fallback_note:
             s, c = self.config.session, self.config.camera
-            self.stats.notes.append(
-                f"no TF from {s.robot_frame} to {c.frame_id or cam_frame}: used the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw)"
+            self._note(
+                pair,
+                f"no TF from {s.robot_frame} to {c.frame_id or cam_frame}: used the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw)",
             )
             self._fallback_note = True
+            self._registration.setdefault("extrinsic_note_pair", pair)
         return hit[1]
+
+    def _drop(self, pair: int, reason: str, err: Exception | None = None) -> None:
+        """Count a frame dropped while its pair was decoded (remembered for :meth:`resume_point`)."""
+        self._late.append((pair, reason, str(err) if err is not None and self.stats.dropped[reason] == 0 else None))
+        self.stats.drop(reason, err)
+
+    def _note(self, pair: int, note: str) -> None:
+        self._late.append((pair, None, note))
+        self.stats.notes.append(note)
+
+    def resume_point(self, index: int) -> ResumePoint | None:
+        """What a resumed iteration needs to start at frame ``index`` (a frame this iterator
+        yielded, or the one after the last) without decoding the pairs before it; ``None`` at 0.
+
+        Raises:
+            ValueError: ``index`` beyond the frames yielded so far, or before the first.
+        """
+        if index < self._first_index:
+            raise ValueError(f"frame {index} comes before this iterator's first, {self._first_index}")
+        if index == self._first_index:
+            return self._resume
+        k = index - 1 - self._first_index
+        if k >= len(self._frame_pairs):
+            raise ValueError(f"frame {index - 1} has not been read yet")
+        pairs = self._frame_pairs[k] + 1
+        # Copies first: the reading thread of a pipelined replay may be adding to them.
+        late = tuple(e for e in list(self._late) if e[0] < pairs)
+        sizes = {r: v for r, v in dict(self._sizes).items() if self._sizes_pair.get(r, -1) < pairs}
+        reg: dict[str, Any] = {}
+        if self._registration.get("checked_pair", pairs) < pairs:
+            reg.update({k: self._registration[k] for k in ("checked_pair", "T_color_depth", "depth_from_color")})
+        if self._registration.get("extrinsic_note_pair", pairs) < pairs:
+            reg["extrinsic_note_pair"] = self._registration["extrinsic_note_pair"]
+        return ResumePoint(index, pairs, late, sizes, reg)
 
     def _register(
         self, depth: NDArray[np.float32], depth_cam: CameraIntrinsics, cam: CameraIntrinsics, T: NDArray[np.float64]
@@ -290,37 +377,59 @@ class FrameIterator:
         colors: deque[tuple[int, RawMessage, Any]] = deque()
         depths: deque[tuple[int, RawMessage, Any]] = deque()
         grid: OccupancyGrid | None = None
-        T_color_depth: NDArray[np.float64] | None = None
-        registration_checked = False
+        reg = self._registration
+        T_color_depth: NDArray[np.float64] | None = (
+            np.array(reg["T_color_depth"], np.float64).reshape(4, 4) if reg.get("T_color_depth") is not None else None
+        )
+        registration_checked = "checked_pair" in reg
+        if reg.get("depth_from_color") and depth_cam is None and "color" in self._sizes:
+            h, w = self._sizes["color"][:2]
+            depth_cam = color_cam if (color_cam.width, color_cam.height) == (w, h) else color_cam.scaled(w, h)
         produced = maps = 0
-        sizes: dict[str, tuple[int, ...]] = {}
+        sizes = self._sizes
         last_depth: list[int | None] = [None]
+        # The pairs a resumed iteration skips, and what decoding them decided (see ResumePoint).
+        pair = 0
+        skip = 0
+        if self._resume is not None:
+            skip = self._resume.pairs
+            produced = self.stats.frames = self._resume.index
+            for _, reason, note in self._resume.late:
+                if reason is not None:
+                    self.stats.dropped[reason] += 1
+                if note is not None:
+                    self.stats.notes.append(note)
 
         def emit(c_stamp: int, c_msg: RawMessage, c_obj: Any, d_stamp: int, d_msg: RawMessage, d_obj: Any) -> _Pending | None:
             nonlocal T_color_depth, registration_checked, depth_cam
             try:
                 color = self._color(c_msg, c_obj)
             except DecodeError as err:
-                self.stats.drop(f"color {err.reason}", err)
+                self._drop(pair, f"color {err.reason}", err)
                 return None
             try:
                 depth = self._depth(d_msg, d_obj)
             except DecodeError as err:
-                self.stats.drop(f"depth {err.reason}", err)
+                self._drop(pair, f"depth {err.reason}", err)
                 return None
             for role, arr in (("color", color), ("depth", depth)):  # the first frame fixes each stream's size
                 if min(arr.shape[:2]) < dec.MIN_IMAGE_SIDE:
                     topic = c_msg.topic if role == "color" else d_msg.topic
-                    self.stats.drop(
+                    self._drop(
+                        pair,
                         f"{role} image too small",
                         DecodeError(
                             f"{topic}: an image of {arr.shape[1]}x{arr.shape[0]}, below {dec.MIN_IMAGE_SIDE} px a side: dropped"
                         ),
                     )
                     return None
-                size = sizes.setdefault(role, arr.shape[:2])
+                if role not in sizes:
+                    sizes[role] = arr.shape[:2]
+                    self._sizes_pair[role] = pair
+                size = sizes[role]
                 if arr.shape[:2] != size:
-                    self.stats.drop(
+                    self._drop(
+                        pair,
                         f"{role} size differs from the stream's",
                         DecodeError(
                             f"{c_msg.topic if role == 'color' else d_msg.topic}: an image of {arr.shape[1]}x{arr.shape[0]} "
@@ -340,7 +449,10 @@ class FrameIterator:
                     try:
                         T_color_depth = self.tf.lookup(c_frame, d_frame, c_stamp)
                     except TFError:
-                        self.stats.notes.append(f"no TF between {d_frame} and {c_frame}: depth taken as registered")
+                        self._note(pair, f"no TF between {d_frame} and {c_frame}: depth taken as registered")
+                reg["checked_pair"] = pair
+                reg["T_color_depth"] = T_color_depth.tolist() if T_color_depth is not None else None
+                reg["depth_from_color"] = depth_cam is None
                 if depth_cam is None:
                     if depth.shape != color.shape[:2]:
                         raise SyncError(
@@ -350,9 +462,9 @@ class FrameIterator:
                         )
                     depth_cam = cam
             assert depth_cam is not None
-            pose = self._pose(c_frame, c_stamp)
+            pose = self._pose(c_frame, c_stamp, pair)
             if pose is None and self.require_pose:
-                self.stats.drop("no pose (TF)")
+                self._drop(pair, "no pose (TF)")
                 return None
             job: Future[tuple[NDArray[np.float32], NDArray[np.float32] | None]] | tuple[NDArray[np.float32], None]
             if needs_registration(depth_cam.scaled(depth.shape[1], depth.shape[0]), cam, T_color_depth):
@@ -360,7 +472,7 @@ class FrameIterator:
                 job = _submit(self._register, depth, depth_cam, cam, T)
             else:
                 job = (depth, None)
-            return _Pending(c_msg.topic, c_stamp, color, cam, pose, grid, d_stamp, job)
+            return _Pending(c_msg.topic, c_stamp, color, cam, pose, grid, d_stamp, job, pair)
 
         def finish(item: _Pending) -> Frame | None:
             if isinstance(item.job, Future):
@@ -382,7 +494,7 @@ class FrameIterator:
                     depth_repaired_m=repaired,
                 )
             except RecordError as err:
-                self.stats.drop(err.reason, RecordError(f"{item.topic} at {item.stamp_ns} ns: {err}", err.reason))
+                self._drop(item.pair, err.reason, RecordError(f"{item.topic} at {item.stamp_ns} ns: {err}", err.reason))
                 return None
 
         pool = ThreadPoolExecutor(1, "semmap-register", self._thread_setup) if self.register_ahead else None
@@ -403,9 +515,11 @@ class FrameIterator:
                 frame = finish(head)
                 if frame is not None:
                     self.stats.frames += 1
+                    self._frame_pairs.append(head.pair)
                     yield frame
 
         def resolve(final: bool) -> Iterator[Frame]:
+            nonlocal pair
             # Decide the oldest color once no later depth can be closer to it.
             while colors:
                 c_stamp, c_msg, c_obj = colors[0]
@@ -428,7 +542,11 @@ class FrameIterator:
                     continue
                 d_stamp, d_msg, d_obj = depths[best]
                 del depths[best]
+                if pair < skip:  # made a frame before the resume point, or was dropped there
+                    pair += 1
+                    continue
                 item = emit(c_stamp, c_msg, c_obj, d_stamp, d_msg, d_obj)
+                pair += 1
                 if item is not None:
                     pending.append(item)
                 yield from ready(final=False)
