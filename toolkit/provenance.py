@@ -141,6 +141,28 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def _gpu_name() -> str | None:
+    """The first CUDA GPU's name: torch's when the process has loaded torch, else the NVIDIA
+    driver's (``/proc/driver/nvidia/gpus``), so that recording it costs no torch import (5 s and
+    600 MB); ``None`` without one."""
+    if "torch" in sys.modules:
+        import torch
+
+        try:
+            return str(torch.cuda.get_device_name(0)) if torch.cuda.is_available() else None
+        except RuntimeError:
+            return None
+    for info in sorted(Path("/proc/driver/nvidia/gpus").glob("*/information")):
+        try:
+            for line in info.read_text(errors="replace").splitlines():
+                key, _, value = line.partition(":")
+                if key.strip() == "Model" and value.strip():
+                    return value.strip()
+        except OSError:
+            continue
+    return None
+
+
 def environment() -> dict[str, Any]:
     """The machine and software a result was measured with."""
     libs: dict[str, str | None] = {}
@@ -149,14 +171,6 @@ def environment() -> dict[str, Any]:
             libs[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             libs[name] = None
-    gpu = None
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            gpu = torch.cuda.get_device_name(0)
-    except ImportError:
-        pass
     return {
         "semmap": __version__,
         "commit": git_commit(),
@@ -165,6 +179,6 @@ def environment() -> dict[str, Any]:
         "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
         "usable_cpus": usable_cpus(),
-        "gpu": gpu,
+        "gpu": _gpu_name(),
         "libraries": libs,
     }

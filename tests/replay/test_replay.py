@@ -618,3 +618,14 @@ def test_a_replay_with_the_oracle_from_the_cli_does_not_import_torch(sim: Path, 
     assert "loaded: []" in out.stdout
     run = json.loads((tmp_path / "r" / "run.json").read_text())
     assert run["frames_used"] == 12 and run["threads"]["torch"] is None
+    # nor does its benchmark, whose envelope records the threads and the GPU without torch
+    bench = tmp_path / "bench.json"
+    code = code.replace(
+        f"['semmap', 'replay', {str(sim)!r}, '--detector', 'truth', '--limit', '12', '--out', {str(tmp_path / 'r')!r}]",
+        f"['semmap', 'bench', 'replay', {str(sim)!r}, '--detector', 'truth', '--limit', '12', '--case', '1:forward:0', '--out', {str(bench)!r}]",
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "loaded: []" in out.stdout
+    data = json.loads(bench.read_text())
+    assert data["threads"]["torch"] is None and "gpu" in data["environment"]

@@ -82,7 +82,8 @@ def set_thread_budget(threads: int) -> dict[str, Any]:
 
 def envelope(name: str, results: Mapping[str, Any], goals: Sequence[Goal] = ()) -> dict[str, Any]:
     """The benchmark's figures ``results`` inside the one envelope (see the module doc); ``threads``
-    is the thread budget when it is called, which is the one the benchmark ran under."""
+    is the thread budget when it is called, which is the one the benchmark ran under (torch's
+    entries ``None`` when the benchmark ran without loading torch: it does not load it to say so)."""
     clash = sorted(set(results) & set(ENVELOPE_KEYS))
     if clash:
         raise ValueError(f"benchmark {name}: its results use the envelope's keys {clash}")
@@ -94,7 +95,7 @@ def envelope(name: str, results: Mapping[str, Any], goals: Sequence[Goal] = ()) 
         "semmap": __version__,
         "environment": environment(),
         "load_average": [round(v, 2) for v in load] if load else None,
-        "threads": thread_budget(),
+        "threads": thread_budget(load_torch=False),
         "goals": {g.name: g.as_dict() for g in goals},
         "goals_met": None if not goals or None in met else all(bool(m) for m in met),
         **results,
