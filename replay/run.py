@@ -219,7 +219,6 @@ def replay(
             frame = next(frames_in, None)
             if frame is None:
                 return
-            reading.frames += 1
             reading.seconds += time.perf_counter() - t
             if frame.index < start_index:  # not after a resume: the reader skips those frames undecoded
                 continue
@@ -338,9 +337,8 @@ def replay(
 
 @dataclass
 class _Reading:
-    """Frames read and seconds spent reading the usable ones."""
+    """Seconds spent reading the frames (the reader counts the frames themselves)."""
 
-    frames: int = 0
     seconds: float = 0.0
 
 
