@@ -228,13 +228,9 @@ class FrameIterator:
     ) -> None:
         self.session = session
         self._resume = resume
-        #: the drops and notes decided while decoding each pair: (pair, reason or None, note or None)
-        self._late: list[tuple[int, str | None, str | None]] = list(resume.late) if resume else []
-        #: the pair each yielded frame came from, from frame index ``self._first_index`` on
-        self._frame_pairs: list[int] = []
         self._first_index = resume.index if resume else 0
-        self._sizes: dict[str, tuple[int, ...]] = dict(resume.sizes) if resume else {}
-        self._registration: dict[str, Any] = dict(resume.registration) if resume else {}
+        self._fallback_note = False
+        self._start_pairs()
         self.register_ahead = max(0, register_ahead)
         self._thread_setup = thread_setup
         self.config = config or PipelineConfig()
@@ -251,8 +247,6 @@ class FrameIterator:
         self.roles = detect_roles(session.topics, self.config.session)
         self.tf: TFBuffer | None = None
         self.poses: CameraPoses | None = None
-        self._fallback_note = "extrinsic_note_pair" in self._registration
-        self._sizes_pair: dict[str, int] = dict.fromkeys(self._sizes, -1)
 
     # ------------------------------------------------------------------------------------------ setup
     def _setup(self) -> tuple[CameraIntrinsics, CameraIntrinsics | None]:
@@ -319,6 +313,18 @@ class FrameIterator:
             self._registration.setdefault("extrinsic_note_pair", pair)
         return hit[1]
 
+    def _start_pairs(self) -> None:
+        """The state that decoding the pairs builds up, as it stands at the resume point (or empty)."""
+        rp = self._resume
+        #: the drops and notes decided while decoding each pair: (pair, reason or None, note or None)
+        self._late: list[tuple[int, str | None, str | None]] = list(rp.late) if rp else []
+        #: the pair each yielded frame came from, from frame index ``self._first_index`` on
+        self._frame_pairs: list[int] = []
+        self._sizes: dict[str, tuple[int, ...]] = dict(rp.sizes) if rp else {}
+        self._sizes_pair: dict[str, int] = dict.fromkeys(self._sizes, -1)
+        self._registration: dict[str, Any] = dict(rp.registration) if rp else {}
+        self._fallback_note = "extrinsic_note_pair" in self._registration
+
     def _drop(self, pair: int, reason: str, err: Exception | None = None) -> None:
         """Count a frame dropped while its pair was decoded (remembered for :meth:`resume_point`)."""
         self._late.append((pair, reason, str(err) if err is not None and self.stats.dropped[reason] == 0 else None))
@@ -371,6 +377,7 @@ class FrameIterator:
     # ------------------------------------------------------------------------------------------ iteration
     def __iter__(self) -> Iterator[Frame]:
         color_cam, depth_cam = self._setup()
+        self._start_pairs()
         s, roles = self.config.session, self.roles
         tol = int(s.time_tolerance_ms * 1e6)
         topics = [t for t in (roles.color, roles.depth, roles.map) if t is not None]
