@@ -162,7 +162,7 @@ def replay(
                 read_s = float(st["read_s"])
                 sensor_repair_s = float(st["sensor_repair_s"])
                 offset = int(st["jsonl_offset"])
-                text = str(st["sync_resume"])
+                text = st["sync_resume"].tobytes().decode("utf-8")
                 resume_at = ResumePoint.from_json(text) if text else None
                 no_map_before = int(st["no_map_before"])
                 if (resume_at.index if resume_at else 0) != start_index:
@@ -190,10 +190,14 @@ def replay(
 
     def checkpoint(jl: Any) -> None:
         jl.flush()
+        if limit is not None and pipe.next_index >= limit:
+            # The reader stopped at the limit, part-way through the pairs it had read ahead: the
+            # earlier state resumes to the same counts, this one would not.
+            return
         at = it.resume_point(pipe.next_index)
         arrays = {
             **pipe.state(),
-            "sync_resume": np.array(at.to_json() if at is not None else ""),
+            "sync_resume": np.frombuffer((at.to_json() if at is not None else "").encode("utf-8"), np.uint8),
             "no_map_before": np.int64(no_map_before + sum(1 for i in no_map if i < pipe.next_index)),
             "key": np.array(key),
             "used": np.int64(used - pipe.pending),

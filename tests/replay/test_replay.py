@@ -325,6 +325,28 @@ def test_a_resumed_replay_counts_the_frames_it_skipped_as_the_whole_run_does(
     # Only the frames from the resume point on were decoded again.
     assert stamps.index(min(decoded)) > 12 and len(decoded) < 40 - 12
     assert (tmp_path / "cut" / "detections.jsonl").read_text() == (tmp_path / "full" / "detections.jsonl").read_text()
+    # A run with a limit that fails after its last frame (here in its outputs) resumes from the state
+    # before the limit: the reader had stopped at the limit, so a state there would miss the counts
+    # of what it read after it.
+    import replay.run as run_module
+
+    real_outputs = run_module.write_outputs
+    lim = replay(path, tmp_path / "lim", PipelineConfig(), oracle, ("chair",), limit=30, checkpoint_every=0)
+    used = lim.used  # frames 0-29 less those before the /map
+
+    def failing(*args: Any, **kw: Any) -> Any:
+        raise KilledError
+
+    monkeypatch.setattr(run_module, "write_outputs", failing)
+    with pytest.raises(KilledError):
+        replay(path, tmp_path / "lim2", PipelineConfig(), oracle, ("chair",), limit=30, checkpoint_every=used)
+    assert not (tmp_path / "lim2" / "state.npz").exists()  # the only checkpoint would have been at the limit
+    monkeypatch.setattr(run_module, "write_outputs", real_outputs)
+    again = replay(path, tmp_path / "lim2", PipelineConfig(), oracle, ("chair",), limit=30, checkpoint_every=used, resume=True)
+    assert again.used == lim.used == used
+    c = json.loads((tmp_path / "lim" / "run.json").read_text())
+    d = json.loads((tmp_path / "lim2" / "run.json").read_text())
+    assert (c["dropped"], c["read_notes"], c["frames_read"]) == (d["dropped"], d["read_notes"], d["frames_read"])
 
 
 def _propagated_by_phase(run_dir: Path) -> dict[int, int]:

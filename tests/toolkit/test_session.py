@@ -307,9 +307,12 @@ def test_a_resumed_iterator_skips_the_earlier_pairs_undecoded_and_counts_what_th
     for it in (second, third):
         assert it.stats.frames == full_it.stats.frames == 9
         assert it.stats.dropped == full_it.stats.dropped
-        assert any("not a JPEG" in n for n in it.stats.notes)
+        assert it.stats.notes == full_it.stats.notes and any("not a JPEG" in n for n in it.stats.notes)
     with pytest.raises(ValueError):
         ResumePoint.from_json('{"index": 5, "pairs": 2, "late": [], "sizes": {}, "registration": {}}')
+    with pytest.raises(ValueError, match="4x4"):
+        bad = '{"checked_pair": 0, "T_color_depth": [[1.0]], "depth_from_color": false}'
+        ResumePoint.from_json('{"index": 5, "pairs": 6, "late": [], "sizes": {}, "registration": ' + bad + "}")
 
 
 def test_bad_files_are_refused_with_the_cause(tmp_path: Path, make_session: Callable[..., Path]) -> None:

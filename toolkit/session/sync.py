@@ -187,6 +187,18 @@ class ResumePoint:
         reg = dict(d["registration"])
         if int(d["index"]) < 0 or int(d["pairs"]) < int(d["index"]):
             raise ValueError(f"resume point of {d['index']} frames after {d['pairs']} pairs")
+        if any(len(v) < 2 for v in sizes.values()):
+            raise ValueError(f"image sizes {sizes}")
+        if "checked_pair" in reg:
+            reg["checked_pair"] = int(reg["checked_pair"])
+            reg["depth_from_color"] = bool(reg["depth_from_color"])
+            T = reg["T_color_depth"]
+            if T is not None:
+                m = np.array(T, np.float64)
+                if m.shape != (4, 4) or not np.isfinite(m).all():
+                    raise ValueError("the depth-to-color transform is not a finite 4x4 matrix")
+        if "extrinsic_note_pair" in reg:
+            reg["extrinsic_note_pair"] = int(reg["extrinsic_note_pair"])
         return cls(int(d["index"]), int(d["pairs"]), late, sizes, reg)
 
 
@@ -401,7 +413,13 @@ class FrameIterator:
         if self._resume is not None:
             skip = self._resume.pairs
             produced = self.stats.frames = self._resume.index
-            for _, reason, note in self._resume.late:
+        restore = deque(self._resume.late if self._resume is not None else ())
+
+        def restored(upto: int) -> None:
+            # What decoding the skipped pairs up to ``upto`` decided, counted where the original run
+            # counted it (between the same pairing drops), so the notes come in the same order.
+            while restore and restore[0][0] <= upto:
+                _, reason, note = restore.popleft()
                 if reason is not None:
                     self.stats.dropped[reason] += 1
                 if note is not None:
@@ -550,6 +568,7 @@ class FrameIterator:
                 d_stamp, d_msg, d_obj = depths[best]
                 del depths[best]
                 if pair < skip:  # made a frame before the resume point, or was dropped there
+                    restored(pair if pair + 1 < skip else skip)
                     pair += 1
                     continue
                 item = emit(c_stamp, c_msg, c_obj, d_stamp, d_msg, d_obj)
