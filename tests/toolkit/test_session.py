@@ -310,8 +310,8 @@ def test_a_resumed_iterator_skips_the_earlier_pairs_undecoded_and_counts_what_th
         assert it.stats.notes == full_it.stats.notes and any("not a JPEG" in n for n in it.stats.notes)
     with pytest.raises(ValueError):
         ResumePoint.from_json('{"index": 5, "pairs": 2, "late": [], "sizes": {}, "registration": {}}')
+    bad = '{"checked_pair": 0, "T_color_depth": [[1.0]], "depth_from_color": false}'
     with pytest.raises(ValueError, match="4x4"):
-        bad = '{"checked_pair": 0, "T_color_depth": [[1.0]], "depth_from_color": false}'
         ResumePoint.from_json('{"index": 5, "pairs": 6, "late": [], "sizes": {}, "registration": ' + bad + "}")
 
 
