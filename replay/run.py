@@ -43,7 +43,7 @@ __all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_fr
 
 STATE_FILE = "state.npz"
 PARTIAL_JSONL = "detections.jsonl.partial"
-STATE_VERSION = 4
+STATE_VERSION = 5
 RSS_EVERY = 100  # frames between the resident-memory samples of run.json's rss_mb_by_frame
 
 
@@ -142,7 +142,6 @@ def replay(
     )
     frames = used = start_index = 0
     resume_at: ResumePoint | None = None  # where the reader picks the session up again
-    no_map_before = 0  # frames before the resume point dropped for coming before the first /map
     read_s = 0.0  # reading before this run (resumed): decoding, pairing, registration
     sensor_repair_s = 0.0  # the sensor depth's repair in the reader before this run
     span = [0, 0]  # first and last stamp of the used frames
@@ -164,7 +163,6 @@ def replay(
                 offset = int(st["jsonl_offset"])
                 text = st["sync_resume"].tobytes().decode("utf-8")
                 resume_at = ResumePoint.from_json(text) if text else None
-                no_map_before = int(st["no_map_before"])
                 if (resume_at.index if resume_at else 0) != start_index:
                     raise ValueError(
                         f"the reader resumes at frame {resume_at.index if resume_at else 0}, the map at {start_index}"
@@ -198,7 +196,6 @@ def replay(
         arrays = {
             **pipe.state(),
             "sync_resume": np.frombuffer((at.to_json() if at is not None else "").encode("utf-8"), np.uint8),
-            "no_map_before": np.int64(no_map_before + sum(1 for i in no_map if i < pipe.next_index)),
             "key": np.array(key),
             "used": np.int64(used - pipe.pending),
             "span": np.array(span, np.int64),
@@ -214,7 +211,6 @@ def replay(
     reading = _Reading()  # counted where the session is read (a thread when pipelined)
 
     t_frames = [0.0, 0.0]  # when the first usable frame came out of the reader, and when the last reached the map
-    no_map: list[int] = []  # this run's frames dropped for coming before the first /map
 
     def usable(source: FrameIterator) -> Iterator[Frame]:
         frames_in = iter(source)
@@ -224,11 +220,8 @@ def replay(
             if frame is None:
                 return
             reading.seconds += time.perf_counter() - t
-            if frame.index < start_index:  # not after a resume: the reader skips those frames undecoded
-                continue
             if frame.grid is None:
-                source.stats.drop("no /map yet")
-                no_map.append(frame.index)
+                source.drop_frame(frame, "no /map yet")
             elif frame.T_map_cam is not None:
                 t_frames[0] = t_frames[0] or time.perf_counter()
                 yield frame
@@ -246,8 +239,6 @@ def replay(
                 thread_setup=lambda: set_numba_threads(budget.repair),
                 resume=resume_at,
             )
-            if no_map_before:
-                it.stats.dropped["no /map yet"] += no_map_before
             total = limit or 0
             for frame, results in run_frames(pipe, usable(it), budget, cfg.compute):
                 used += 1

@@ -59,11 +59,13 @@ class SyncStats:
     skipped: Counter[str] = field(default_factory=Counter)
     notes: list[str] = field(default_factory=list)
 
-    def drop(self, reason: str, err: Exception | None = None) -> None:
-        """Count a dropped frame; the first error of each reason is kept as a note."""
+    def drop(self, reason: str, err: Exception | None = None) -> str | None:
+        """Count a dropped frame; the first error of each reason is kept as a note (returned)."""
         self.dropped[reason] += 1
         if err is not None and self.dropped[reason] == 1:
             self.notes.append(str(err))
+            return self.notes[-1]
+        return None
 
     def skip(self, topic: str, err: DecodeError) -> None:
         """Count a message (a map) or part of one (a transform) left out as ``"<topic>: <reason>"``;
@@ -241,7 +243,6 @@ class FrameIterator:
         self.session = session
         self._resume = resume
         self._first_index = resume.index if resume else 0
-        self._fallback_note = False
         self._start_pairs()
         self.register_ahead = max(0, register_ahead)
         self._thread_setup = thread_setup
@@ -315,14 +316,13 @@ class FrameIterator:
         hit = self.poses(cam_frame, stamp_ns)
         if hit is None:
             return None
-        if self.poses.used_extrinsic and not self._fallback_note:
+        if self.poses.used_extrinsic and "extrinsic_note_pair" not in self._registration:
             s, c = self.config.session, self.config.camera
             self._note(
                 pair,
                 f"no TF from {s.robot_frame} to {c.frame_id or cam_frame}: used the configured camera extrinsic (camera.translation_m, camera.rotation_xyzw)",
             )
-            self._fallback_note = True
-            self._registration.setdefault("extrinsic_note_pair", pair)
+            self._registration["extrinsic_note_pair"] = pair
         return hit[1]
 
     def _start_pairs(self) -> None:
@@ -335,12 +335,15 @@ class FrameIterator:
         self._sizes: dict[str, tuple[int, ...]] = dict(rp.sizes) if rp else {}
         self._sizes_pair: dict[str, int] = dict.fromkeys(self._sizes, -1)
         self._registration: dict[str, Any] = dict(rp.registration) if rp else {}
-        self._fallback_note = "extrinsic_note_pair" in self._registration
 
     def _drop(self, pair: int, reason: str, err: Exception | None = None) -> None:
         """Count a frame dropped while its pair was decoded (remembered for :meth:`resume_point`)."""
-        self._late.append((pair, reason, str(err) if err is not None and self.stats.dropped[reason] == 0 else None))
-        self.stats.drop(reason, err)
+        self._late.append((pair, reason, self.stats.drop(reason, err)))
+
+    def drop_frame(self, frame: Frame, reason: str) -> None:
+        """Count a frame this iterator yielded as dropped by its consumer (a replay drops the frames
+        that come before the first ``/map``), so that a :meth:`resume_point` after it carries it too."""
+        self._drop(self._frame_pairs[frame.index - self._first_index], reason)
 
     def _note(self, pair: int, note: str) -> None:
         self._late.append((pair, None, note))
@@ -568,7 +571,7 @@ class FrameIterator:
                 d_stamp, d_msg, d_obj = depths[best]
                 del depths[best]
                 if pair < skip:  # made a frame before the resume point, or was dropped there
-                    restored(pair if pair + 1 < skip else skip)
+                    restored(pair)
                     pair += 1
                     continue
                 item = emit(c_stamp, c_msg, c_obj, d_stamp, d_msg, d_obj)
