@@ -207,6 +207,20 @@ def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
     assert nomodel.exit_code == 2 and "no such checkpoint" in nomodel.output
 
 
+class _KilledError(Exception):
+    """A replay killed part-way (raised from its progress callback)."""
+
+
+def _kill_at(frame: int) -> Any:
+    """A progress callback that kills the replay when it reaches ``frame``."""
+
+    def progress(done: int, _total: int) -> None:
+        if done == frame:
+            raise _KilledError
+
+    return progress
+
+
 @pytest.mark.parametrize("direction", ["forward", "both"])
 def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path, direction: str) -> None:
     truth = json.loads(truth_path(sim).read_text())
@@ -219,14 +233,7 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
     )
     full = replay(sim, tmp_path / "full", cfg, TruthDetector(truth), classes, truth=truth, limit=100, checkpoint_every=20)
 
-    class KilledError(Exception):
-        pass
-
-    def kill_at_70(done: int, _total: int) -> None:
-        if done == 70:
-            raise KilledError
-
-    with pytest.raises(KilledError):
+    with pytest.raises(_KilledError):
         replay(
             sim,
             tmp_path / "cut",
@@ -236,7 +243,7 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
             truth=truth,
             limit=100,
             checkpoint_every=20,
-            progress=kill_at_70,
+            progress=_kill_at(70),
         )
     assert (tmp_path / "cut" / "state.npz").exists()
     assert not (tmp_path / "cut" / "semantic_map.txt").exists()
@@ -262,8 +269,8 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
     ms = run["timings_ms_per_frame"]
     assert ms["read"] >= 0 and ms["repair"] > 0
     other = PipelineConfig(mgp=dataclasses.replace(cfg.mgp, score_decay=0.5))
-    with pytest.raises(KilledError):
-        replay(sim, tmp_path / "c2", cfg, TruthDetector(truth), classes, limit=100, checkpoint_every=20, progress=kill_at_70)
+    with pytest.raises(_KilledError):
+        replay(sim, tmp_path / "c2", cfg, TruthDetector(truth), classes, limit=100, checkpoint_every=20, progress=_kill_at(70))
     with pytest.raises(Exception, match="another session, config or options"):
         replay(sim, tmp_path / "c2", other, TruthDetector(truth), classes, limit=100, checkpoint_every=20, resume=True)
     from click.testing import CliRunner
@@ -304,15 +311,8 @@ def test_a_resumed_replay_counts_the_frames_it_skipped_as_the_whole_run_does(
     oracle = TruthDetector({"classes": ["chair"], "frames": []})
     full = replay(path, tmp_path / "full", PipelineConfig(), oracle, ("chair",), checkpoint_every=10)
 
-    class KilledError(Exception):
-        pass
-
-    def kill_at_30(done: int, _total: int) -> None:
-        if done == 30:
-            raise KilledError
-
-    with pytest.raises(KilledError):
-        replay(path, tmp_path / "cut", PipelineConfig(), oracle, ("chair",), checkpoint_every=10, progress=kill_at_30)
+    with pytest.raises(_KilledError):
+        replay(path, tmp_path / "cut", PipelineConfig(), oracle, ("chair",), checkpoint_every=10, progress=_kill_at(30))
     decoded.clear()
     again = replay(path, tmp_path / "cut", PipelineConfig(), oracle, ("chair",), checkpoint_every=10, resume=True)
     a = json.loads((tmp_path / "full" / "run.json").read_text())
@@ -335,10 +335,10 @@ def test_a_resumed_replay_counts_the_frames_it_skipped_as_the_whole_run_does(
     used = lim.used  # frames 0-29 less those before the /map
 
     def failing(*args: Any, **kw: Any) -> Any:
-        raise KilledError
+        raise _KilledError
 
     monkeypatch.setattr(run_module, "write_outputs", failing)
-    with pytest.raises(KilledError):
+    with pytest.raises(_KilledError):
         replay(path, tmp_path / "lim2", PipelineConfig(), oracle, ("chair",), limit=30, checkpoint_every=used)
     assert not (tmp_path / "lim2" / "state.npz").exists()  # the only checkpoint would have been at the limit
     monkeypatch.setattr(run_module, "write_outputs", real_outputs)
