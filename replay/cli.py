@@ -35,6 +35,13 @@ from toolkit.config import load_config
 @weights_option("Detector checkpoint (default: config, then the bundled model).", exists=False)
 @detector_kind_option()
 @path_option("--truth", "Ground truth (default: <SESSION>.truth.json when present).", dest="truth_file", exists=True)
+@path_option(
+    "--detections",
+    "Give the boxes an earlier replay of this session recorded (its run folder or detections.jsonl) instead of "
+    "running a detector: the session is mapped again with this config in the time of the mapping stages.",
+    kind="any",
+    exists=True,
+)
 @device_option(None)
 @click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
 @click.option(
@@ -72,6 +79,7 @@ def replay(session: str, config_path: str | None, mgp_direction: str | None, wor
       semmap replay run.bag --out runs/replay/lab --detect-every 3
       semmap replay sim.bag --detector truth
       semmap replay sim.bag --detect-every 3 --mgp both
+      semmap replay sim.bag --detections runs/replay/sim --config other.yaml --out runs/replay/sim-b
     """
     from replay.cli_run import ReplayRequest, run_replay
 

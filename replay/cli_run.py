@@ -27,6 +27,7 @@ class ReplayRequest:
     weights: str | None = None
     detector_kind: str = "auto"
     truth_file: str | None = None
+    detections: str | None = None
     device: str | None = None
     detect_every: int | None = None
     no_mgp: bool = False
@@ -45,7 +46,9 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
     src = Path(session)
     tf = Path(req.truth_file) if req.truth_file else truth_path(src)
     truth = load_truth(tf) if tf.exists() else None
-    det, _ = make_detector(req.detector_kind, cfg.detector, req.weights, truth, tf, thread_budget(cfg.compute).detector)
+    det, _ = make_detector(
+        req.detector_kind, cfg.detector, req.weights, truth, tf, thread_budget(cfg.compute).detector, recorded=req.detections
+    )
     classes = tuple(det.classes)
     if truth is not None and list(truth["classes"]) != list(classes):
         raise UsageError(f"{tf}: classes {truth['classes']} differ from the detector's {list(classes)}")

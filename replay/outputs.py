@@ -32,10 +32,15 @@ def _r(values: Any, nd: int) -> list[float]:
     return [round(float(v), nd) for v in values]
 
 
+def _f32(v: Any) -> float:
+    """``v`` as the shortest decimal that reads back as the same float32."""
+    return float(np.format_float_positional(np.float32(v), unique=True, trim="-"))
+
+
 def frame_record(res: FrameResult, classes: tuple[str, ...]) -> dict[str, Any]:
     """The ``detections.jsonl`` line of one frame: every box that reached the map with what it became
     (its point in the camera and map frames, cell, footprint size, instance, or why it was skipped),
-    and the detector's own boxes (``fresh``)."""
+    and the detector's own boxes (``fresh``, exact)."""
     boxes = []
     for b, o in zip(res.boxes.boxes_xyxy, res.observations.observations, strict=True):
         rec: dict[str, Any] = {
@@ -51,8 +56,10 @@ def frame_record(res: FrameResult, classes: tuple[str, ...]) -> dict[str, Any]:
         else:
             rec["skipped"] = o.skipped
         boxes.append(rec)
+    # The detector's own boxes keep every bit of their float32 values (9 significant digits), so that
+    # replaying them (``semmap replay --detections``) gives the same map.
     fresh = [
-        {"box": _r(b, 1), "label": classes[int(lab)], "score": round(float(sc), 4)}
+        {"box": [_f32(v) for v in b], "label": classes[int(lab)], "score": _f32(sc)}
         for b, lab, sc in zip(res.fresh.boxes_xyxy, res.fresh.labels, res.fresh.scores, strict=True)
     ]
     return {"index": res.index, "stamp_ns": res.stamp_ns, "boxes": boxes, "fresh": fresh}

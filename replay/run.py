@@ -32,6 +32,7 @@ from toolkit.files import atomic_output, atomic_write_text, claim_output_dir, re
 from toolkit.pipeline import FrameDetector, ReplayPipeline
 from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, set_numba_threads, thread_budget
 from toolkit.provenance import BackgroundChecksum, git_commit, path_checksum, peak_rss_mb, rss_mb
+from toolkit.recorded import RecordedDetector
 from toolkit.records import Frame
 from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
@@ -288,6 +289,7 @@ def replay(
             "semmap": __version__,
             "session": str(Path(session).resolve()),
             "detector": _detector_record(detector),
+            "classes": list(classes),
             "truth_file": str(Path(truth_file).resolve()) if truth_file else None,
             "limit": limit,
             "config": config_to_dict(cfg),
@@ -346,9 +348,12 @@ def _threads_record(budget: ThreadBudget, detector: Any) -> dict[str, Any]:
 
 
 def _detector_record(detector: Any) -> dict[str, Any]:
-    """What detected: the oracle, or a model with its weights file and checksum."""
+    """What detected: the oracle, recorded boxes (:meth:`toolkit.recorded.RecordedDetector.record`),
+    or a model with its weights file and checksum."""
     if isinstance(detector, TruthDetector):
         return {"kind": "truth"}
+    if isinstance(detector, RecordedDetector):
+        return detector.record()
     weights = getattr(detector, "weights_path", None)
     if weights is None:
         return {"kind": type(detector).__name__}

@@ -89,6 +89,7 @@ def make_detector(
     truth: Mapping[str, Any] | None = None,
     truth_file: str | os.PathLike[str] | None = None,
     threads: int = 0,
+    recorded: str | os.PathLike[str] | None = None,
 ) -> tuple[FrameDetector, str]:
     """The detector a command asked for, and a name for it in reports.
 
@@ -96,8 +97,19 @@ def make_detector(
     model), ``truth`` (the simulated session's ground-truth oracle; needs ``truth``, which
     ``truth_file`` names in the error when it is missing) or ``auto`` (the model when its weights
     exist, else the oracle). ``threads``: ONNX Runtime's intra-op threads (0 = its default; torch's
-    pool is process-wide, see :func:`toolkit.pipelined.apply_thread_budget`)."""
+    pool is process-wide, see :func:`toolkit.pipelined.apply_thread_budget`). ``recorded``: an earlier
+    replay's run folder or ``detections.jsonl``, whose boxes are given again instead of running any
+    detector (:class:`toolkit.recorded.RecordedDetector`; ``kind`` must then be ``model`` or ``auto``
+    and no ``weights`` be given)."""
     from toolkit.detector.constants import BUNDLED_WEIGHTS  # without torch: the oracle needs none
+
+    if recorded is not None:
+        if kind == "truth" or weights is not None:
+            raise UsageError("--detections replays recorded boxes: it takes neither --detector truth nor --weights")
+        from toolkit.recorded import RecordedDetector
+
+        rec = RecordedDetector(recorded, truth["classes"] if truth is not None else None, cfg.detect_every)
+        return rec, f"recorded boxes ({rec.path})"
 
     kind = detector_kind(kind, Path(weights or cfg.weights or BUNDLED_WEIGHTS), have_truth=truth is not None)
     if kind == "truth":

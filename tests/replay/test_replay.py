@@ -651,3 +651,96 @@ def test_a_replay_with_the_oracle_from_the_cli_does_not_import_torch(sim: Path, 
     assert "loaded: []" in out.stdout
     data = json.loads(bench.read_text())
     assert data["threads"]["torch"] is None and "gpu" in data["environment"]
+
+
+class _JitteredOracle(TruthDetector):
+    """The oracle with boxes moved by fractions of a pixel and scores below 1, different per box:
+    float32 values that no rounding of ``detections.jsonl`` would keep."""
+
+    def detect(self, frame: Any) -> Any:
+        d = super().detect(frame)
+        k = np.arange(len(d.scores), dtype=np.float32)
+        shift = np.float32(0.0371) * (k[:, None] + 1) + np.float32(frame.index % 7) * np.float32(0.01113)
+        scores = np.float32(0.61) + np.float32(0.0377) * ((k + frame.index) % 10)
+        return dataclasses.replace(d, boxes_xyxy=(d.boxes_xyxy + shift).astype(np.float32), scores=scores.astype(np.float32))
+
+
+def test_replaying_recorded_boxes_builds_the_map_the_detector_built(sim: Path, tmp_path: Path) -> None:
+    from toolkit.recorded import RecordedDetector
+
+    truth = json.loads(truth_path(sim).read_text())
+    classes = tuple(truth["classes"])
+    cfg = config_from_dict({"mgp": {"direction": "both"}})
+    first = replay(sim, tmp_path / "first", cfg, _JitteredOracle(truth), limit=120)
+    assert len(first.semantic_map.objects) > 0
+    run = json.loads((tmp_path / "first" / "run.json").read_text())
+    assert run["classes"] == list(classes)
+    rec = RecordedDetector(tmp_path / "first")  # the run folder; classes from its run.json
+    assert len(rec) == 120 and rec.classes == classes
+    again = replay(sim, tmp_path / "again", cfg, rec, limit=120)
+    assert again.semantic_map == first.semantic_map
+    for name in ("detections.jsonl", "layers.npz"):
+        assert (tmp_path / "again" / name).read_bytes() == (tmp_path / "first" / name).read_bytes(), name
+    rj = json.loads((tmp_path / "again" / "run.json").read_text())
+    assert rj["detector"]["kind"] == "recorded" and rj["detector"]["recorded_detect_every"] == 1
+    assert rj["detector"]["source"] == {"kind": "truth"}  # what run.json said had detected
+    assert rj["detector"]["detections"] == str((tmp_path / "first" / "detections.jsonl").resolve())
+    # A record of every frame serves a replay detecting every third frame: the same map as detecting so.
+    cfg3 = config_from_dict({"mgp": {"direction": "both"}, "detector": {"detect_every": 3}})
+    direct = replay(sim, tmp_path / "direct3", cfg3, _JitteredOracle(truth), limit=120)
+    served = replay(
+        sim, tmp_path / "served3", cfg3, RecordedDetector(tmp_path / "first" / "detections.jsonl", detect_every=3), limit=120
+    )
+    assert served.semantic_map == direct.semantic_map and served.semantic_map != first.semantic_map
+    assert (tmp_path / "served3" / "layers.npz").read_bytes() == (tmp_path / "direct3" / "layers.npz").read_bytes()
+
+
+def test_recorded_boxes_that_cannot_serve_a_replay_are_refused_by_name(sim: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from toolkit.cli.main import cli
+    from toolkit.errors import UsageError
+    from toolkit.recorded import RecordedDetector
+
+    truth = json.loads(truth_path(sim).read_text())
+    every3 = config_from_dict({"detector": {"detect_every": 3}})
+    replay(sim, tmp_path / "r3", every3, TruthDetector(truth), limit=30)
+    with pytest.raises(UsageError, match=r"ran every 3 frames, so it cannot serve detecting every 2"):
+        RecordedDetector(tmp_path / "r3", detect_every=2)
+    assert len(RecordedDetector(tmp_path / "r3", detect_every=6)) == 10
+    # a record shorter than the replay: the first frame it lacks stops the replay, naming the file
+    with pytest.raises(UsageError, match=r"r3/detections.jsonl: no recorded detections for frame 30 "):
+        replay(sim, tmp_path / "longer", every3, RecordedDetector(tmp_path / "r3", detect_every=3), limit=60)
+    # an older run.json without the class names needs them from elsewhere
+    run_file = tmp_path / "r3" / "run.json"
+    run = json.loads(run_file.read_text())
+    del run["classes"]
+    run_file.write_text(json.dumps(run))
+    with pytest.raises(UsageError, match=r"run.json does not list the classes"):
+        RecordedDetector(tmp_path / "r3", detect_every=3)
+    assert RecordedDetector(tmp_path / "r3", truth["classes"], detect_every=3).classes == tuple(truth["classes"])
+    with pytest.raises(UsageError, match=r"no .*detections.jsonl"):
+        RecordedDetector(tmp_path, detect_every=3)
+    cli_run = CliRunner().invoke
+    both = cli_run(
+        cli, ["replay", str(sim), "--detections", str(tmp_path / "r3"), "--detector", "truth", "--out", str(tmp_path / "x")]
+    )
+    assert both.exit_code == 2 and "takes neither --detector truth nor --weights" in both.output
+    ok = cli_run(
+        cli,
+        [
+            "replay",
+            str(sim),
+            "--detections",
+            str(tmp_path / "r3"),
+            "--detect-every",
+            "3",
+            "--limit",
+            "30",
+            "--out",
+            str(tmp_path / "c"),
+        ],
+    )
+    assert ok.exit_code == 0, ok.output
+    assert json.loads((tmp_path / "c" / "run.json").read_text())["detector"]["kind"] == "recorded"
+    assert (tmp_path / "c" / "semantic_map.json").read_bytes() == (tmp_path / "r3" / "semantic_map.json").read_bytes()

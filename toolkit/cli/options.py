@@ -52,9 +52,10 @@ def path_option(
     required: bool = False,
     default: str | None = None,
 ) -> Decorator:
-    """A file (``kind="file"``) or folder (``kind="dir"``) option; ``exists`` makes Click refuse a missing path."""
+    """A file (``kind="file"``), folder (``kind="dir"``) or either (``kind="any"``) option; ``exists``
+    makes Click refuse a missing path."""
     decls = (name, dest) if dest else (name,)
-    ptype = click.Path(exists=exists, dir_okay=kind != "file", file_okay=kind == "file")
+    ptype = click.Path(exists=exists, dir_okay=kind != "file", file_okay=kind != "dir")
     shown = default is not None
     return click.option(*decls, default=default, required=required, show_default=shown, type=ptype, help=help)
 
