@@ -143,3 +143,29 @@ def test_library_outside_cli_never_imports_click() -> None:
         if "cli" in f.relative_to(ROOT).parts:
             continue
         assert "click" not in _imports(f), f"{f.relative_to(ROOT)} imports click"
+
+
+def test_running_one_command_imports_its_own_package_only() -> None:
+    """``semmap replay`` loads the replay package, not annotate, training or reports (importing them
+    all took about half a second of every command); ``--help`` and a misspelt command still see all."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from toolkit.cli.main import main\n"
+        "sys.argv = ['semmap', 'replay', '--help']\n"
+        "try:\n"
+        "    main()\n"
+        "except SystemExit as e:\n"
+        "    assert not e.code, e.code\n"
+        "print('loaded:', sorted(m for m in ('annotate', 'training', 'reports', 'replay') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "loaded: ['replay']" in out.stdout
+    run = CliRunner().invoke
+    listed = run(cli, ["--help"])
+    assert listed.exit_code == 0 and all(name in listed.output for name in ("annotate", "train", "replay", "report"))
+    typo = run(cli, ["replai"])
+    assert typo.exit_code == 2 and "replay" in typo.output

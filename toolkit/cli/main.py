@@ -39,21 +39,26 @@ class PluginGroup(click.Group):
         self.entry_point_group = entry_point_group
         self._loaded = False
 
-    def _load(self) -> None:
+    def _load(self, name: str | None = None) -> None:
+        """Import the entry points' commands: all of them, or only those called ``name`` (running one
+        command imports its package alone: the others take about a second to import)."""
         if self._loaded or not self.entry_point_group:
             return
-        self._loaded = True
         for ep in entry_points(group=self.entry_point_group):
-            if ep.name not in self.commands:
+            if ep.name not in self.commands and (name is None or ep.name == name):
                 cmd = ep.load()
                 self.add_command(cmd, ep.name)
+        self._loaded = name is None
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         self._load()
         return sorted(self.commands)
 
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
-        self._load()
+        if cmd_name not in self.commands:
+            self._load(cmd_name)
+        if cmd_name not in self.commands:  # not a command: all of them, for click's "did you mean"
+            self._load()
         return self.commands.get(cmd_name)
 
 
