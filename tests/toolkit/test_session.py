@@ -46,6 +46,24 @@ def test_every_format_reads_back_with_roles_sync_and_pose(make_session: Callable
     assert f.grid is not None and f.grid.data.max() == 100
 
 
+@pytest.mark.parametrize("fmt", ["ros1", "mcap"])
+def test_the_type_store_holds_the_topics_types_and_what_they_are_built_of(make_session: Callable[..., Path], fmt: str) -> None:
+    """Opening a session registers the types of its topics and every type their fields use (through
+    arrays and sequences too), not the whole default store; every message still decodes."""
+    path = make_session(fmt, frames=3)
+    with open_session(path) as s:
+        assert s._store is not None
+        have = set(s._store.fielddefs)
+        used = {t.msgtype for t in s.topics.values()}
+        assert used <= have and all(t.decodable for t in s.topics.values())
+        built_of = {"std_msgs/msg/Header", "geometry_msgs/msg/TransformStamped", "geometry_msgs/msg/Quaternion"}
+        assert built_of <= have  # Header via Image; the TF types through TFMessage's sequence
+        assert "nav_msgs/msg/MapMetaData" in have and "geometry_msgs/msg/Pose" in have  # via OccupancyGrid
+        assert "sensor_msgs/msg/Joy" not in have and len(have) < 40
+        for msg in s.messages():
+            s.decode(msg)
+
+
 def _wall_error(frame) -> float:
     """Largest error of the registered depth against the analytic wall, over valid pixels."""
     K, T = frame.K, frame.T_map_cam

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -300,6 +301,24 @@ def _ros2_files(folder: Path, notes: list[str]) -> tuple[list[Path], str | None,
     return files, mode, tmp
 
 
+def _closure(names: set[str], defs: dict[str, Any]) -> dict[str, Any]:
+    """The definitions of ``names`` and of every type their fields use, from ``defs`` (rosbags'
+    ``{name: (constants, [(field, (nodetype, description)), ...])}``); names ``defs`` lacks are left out."""
+    out: dict[str, Any] = {}
+    todo = [n for n in names if n in defs]
+    while todo:
+        name = todo.pop()
+        if name in out:
+            continue
+        out[name] = defs[name]
+        for _field, (kind, desc) in defs[name][1]:
+            if kind == Nodetype.ARRAY or kind == Nodetype.SEQUENCE:
+                kind, desc = desc[0]
+            if kind == Nodetype.NAME and desc in defs and desc not in out:
+                todo.append(desc)
+    return out
+
+
 def _build_store(session: Session, merged: dict[str, SourceTopic]) -> None:
     """Give every topic a decoder: embedded definitions first, the default store for the rest."""
     ros1 = any(t.serialization == "ros1" for t in merged.values())
@@ -316,7 +335,9 @@ def _build_store(session: Session, merged: dict[str, SourceTopic]) -> None:
     store = get_typestore(Stores.EMPTY)
     merged_defs = {k: v for k, v in base.fielddefs.items() if k not in typs}
     merged_defs.update(typs)
-    store.register(merged_defs)
+    # Only the topics' types and what they are built of: registering a type generates its Python
+    # class, and the whole default store (164 ROS1 types) took most of a session's opening.
+    store.register(_closure({t.msgtype for t in merged.values()}, merged_defs))
     session._store = store
     for name, t in sorted(merged.items()):
         problem = None
