@@ -64,6 +64,31 @@ def test_the_type_store_holds_the_topics_types_and_what_they_are_built_of(make_s
             s.decode(msg)
 
 
+def test_a_topic_carrying_two_types_decodes_both(tmp_path: Path) -> None:
+    """A ROS1 bag with two connections of different types on one topic: the store holds the
+    topic's listed type, and the other connection's type is registered when its message comes."""
+    from rosbags.rosbag1 import Writer
+
+    from toolkit.session.typestore import ros1_store
+
+    st = ros1_store()
+    path = tmp_path / "two.bag"
+    with Writer(path) as w:
+        a = w.add_connection("/x", "std_msgs/msg/String", typestore=st)
+        b = w.add_connection("/x", "geometry_msgs/msg/PointStamped", typestore=st)
+        w.write(a, 1, st.serialize_ros1(st.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
+        point = st.types["geometry_msgs/msg/PointStamped"](
+            header=st.types["std_msgs/msg/Header"](
+                seq=0, stamp=st.types["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="map"
+            ),
+            point=st.types["geometry_msgs/msg/Point"](x=1.0, y=2.0, z=3.0),
+        )
+        w.write(b, 2, st.serialize_ros1(point, "geometry_msgs/msg/PointStamped"))
+    with open_session(path) as s:
+        got = [s.decode(m) for m in s.messages()]
+    assert got[0].data == "hi" and (got[1].point.x, got[1].header.frame_id) == (1.0, "map")
+
+
 def _wall_error(frame) -> float:
     """Largest error of the registered depth against the analytic wall, over valid pixels."""
     K, T = frame.K, frame.T_map_cam

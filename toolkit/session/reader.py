@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import tempfile
+import threading
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -171,6 +172,8 @@ class Session:
     topics: dict[str, TopicInfo] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     _store: Typestore | None = None
+    _defs: dict[str, Any] = field(default_factory=dict)  # every definition known (the file's, then the default store's)
+    _register_lock: threading.Lock = field(default_factory=threading.Lock)
     _tmp: Any = None
     _message_compression: bool = False
 
@@ -220,6 +223,13 @@ class Session:
         if not info.decodable:
             raise DecodeError(f"{self.path}: topic {msg.topic!r} ({info.msgtype}) cannot be decoded: {info.problem}")
         assert self._store is not None
+        if msg.msgtype not in self._store.fielddefs and msg.msgtype in self._defs:
+            # A connection of another type than its topic's first (two types on one topic, or a
+            # topic that changes type between the files of a bag): its types are registered now.
+            with self._register_lock:
+                if msg.msgtype not in self._store.fielddefs:
+                    need = _closure({msg.msgtype}, self._defs)
+                    self._store.register({k: v for k, v in need.items() if k not in self._store.fielddefs})
         data = bytes(msg.data) if isinstance(msg.data, memoryview) else msg.data
         deserialize = self._store.deserialize_ros1 if info.serialization == "ros1" else self._store.deserialize_cdr
         try:
@@ -339,6 +349,7 @@ def _build_store(session: Session, merged: dict[str, SourceTopic]) -> None:
     # class, and the whole default store (164 ROS1 types) took most of a session's opening.
     store.register(_closure({t.msgtype for t in merged.values()}, merged_defs))
     session._store = store
+    session._defs = merged_defs
     for name, t in sorted(merged.items()):
         problem = None
         if t.serialization not in ("ros1", "cdr"):
