@@ -44,7 +44,7 @@ __all__ = ["ReplayResult", "TruthDetector", "detectable", "evaluate_map", "in_fr
 
 STATE_FILE = "state.npz"
 PARTIAL_JSONL = "detections.jsonl.partial"
-STATE_VERSION = 5
+STATE_VERSION = 6
 RSS_EVERY = 100  # frames between the resident-memory samples of run.json's rss_mb_by_frame
 
 
@@ -122,9 +122,11 @@ def replay(
 
     Raises:
         SyncError: the session has no usable frame (no color/depth pair with a pose and a map).
-        UsageError: ``resume`` with a state saved by another session, config or options; ``classes``
+        UsageError: ``resume`` with a state saved by another session, config, detector or options; ``classes``
             other than the detector's.
     """
+    if isinstance(detector, RecordedDetector):
+        detector.check(session, out, cfg.detector.detect_every)
     out = claim_output_dir(out, "replay", str(Path(session).resolve()), force=force, recognise=recognise_run_dir)
     t_start = time.perf_counter()
     if classes is not None and tuple(classes) != tuple(detector.classes):
@@ -139,6 +141,7 @@ def replay(
             "mgp": pipe.direction,
             "limit": limit,
             "state": STATE_VERSION,
+            "detector": _detector_record(detector),  # a run goes on with the detector it began with
         }
     )
     frames = used = start_index = 0
@@ -154,7 +157,7 @@ def replay(
             with np.load(state_path, allow_pickle=False) as st:
                 if str(st["key"]) != key:
                     raise UsageError(
-                        f"{state_path}: saved by a run of another session, config or options; start without --resume"
+                        f"{state_path}: saved by a run of another session, config, detector or options; start without --resume"
                     )
                 pipe.restore(st)
                 start_index, used = pipe.next_index, int(st["used"])

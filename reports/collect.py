@@ -195,7 +195,11 @@ class ReplayRun:
 
     @property
     def detector(self) -> str:
-        """``truth`` for the ground-truth oracle, else ``model``."""
+        """``truth`` for the ground-truth oracle, ``recorded`` for boxes an earlier run recorded
+        (``semmap replay --detections``), else ``model``."""
+        rec = self.run.data.get("detector")
+        if isinstance(rec, dict) and rec.get("kind") == "recorded":
+            return "recorded"
         dev = (self.run.data.get("device") or {}).get("detector")
         return "truth" if dev == "truth" else "model"
 

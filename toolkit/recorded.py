@@ -81,22 +81,56 @@ class RecordedDetector:
         self.recorded_every = int(number(det.get("detect_every", 1), f"{run_file}: config.detector.detect_every", integer=True))
         if self.recorded_every < 1:
             raise InputError(f"{run_file}: config.detector.detect_every {self.recorded_every} is not a positive integer")
+        self._check_every(detect_every)
+        source = run.get("detector")
+        self.source: dict[str, Any] = source if isinstance(source, dict) else {}
+        self.run_file = run_file
+        session, checksum = run.get("session"), run.get("session_checksum")
+        self.session = str(session) if isinstance(session, str) else None
+        self.session_checksum = str(checksum) if isinstance(checksum, str) else None
+        self.checksum = path_checksum(self.path)
+        self._by_stamp: dict[int, tuple[int, Detections]] = {}
+        for r in read_detections_jsonl(self.path, self.classes):
+            stamp = int(r["stamp_ns"])
+            index = int(number(r.get("index"), f"{self.path}: the frame of stamp {stamp}: index", integer=True))
+            if index % self.recorded_every:
+                continue
+            if stamp in self._by_stamp:
+                raise InputError(
+                    f"{self.path}: frames {self._by_stamp[stamp][0]} and {index} have the same color stamp {stamp}, "
+                    "so their boxes cannot be told apart by stamp"
+                )
+            self._by_stamp[stamp] = (index, self._detections(r["fresh"]))
+        if not self._by_stamp:
+            raise InputError(f"{self.path}: no frame the recorded detector ran on")
+
+    def _check_every(self, detect_every: int) -> None:
         if detect_every % self.recorded_every:
             raise UsageError(
                 f"--detections {self.path}: its detector ran every {self.recorded_every} frames, so it cannot serve "
                 f"detecting every {detect_every} (use a multiple of {self.recorded_every})"
             )
-        source = run.get("detector")
-        self.source: dict[str, Any] = source if isinstance(source, dict) else {}
-        self.checksum = path_checksum(self.path)
-        self._by_stamp: dict[int, tuple[int, Detections]] = {}
-        for r in read_detections_jsonl(self.path, self.classes):
-            index = int(number(r.get("index"), f"{self.path}: frame {r['stamp_ns']}: index", integer=True))
-            if index % self.recorded_every:
-                continue
-            self._by_stamp[int(r["stamp_ns"])] = (index, self._detections(r["fresh"]))
-        if not self._by_stamp:
-            raise InputError(f"{self.path}: no frame the recorded detector ran on")
+
+    def check(self, session: str | os.PathLike[str], out: str | os.PathLike[str], detect_every: int) -> None:
+        """Refuse a replay the record cannot serve: of another session (another path whose checksum
+        differs from the recorded one), into the record's own run folder (it would replace the
+        boxes it reads), or detecting on frames the recorded detector skipped.
+
+        Raises:
+            UsageError: naming the record and the reason.
+        """
+        self._check_every(detect_every)
+        if Path(out).resolve() == self.path.parent.resolve():
+            raise UsageError(
+                f"--out {out} is the run the recorded boxes come from (replaying into it would replace them); give another --out"
+            )
+        if self.session is not None and Path(self.session).resolve() == Path(session).resolve():
+            return
+        if self.session_checksum is None or path_checksum(session) != self.session_checksum:
+            raise UsageError(
+                f"--detections {self.path}: recorded from {self.session or 'an unnamed session'}, not {session} "
+                "(the boxes of another session would be put on this one's frames)"
+            )
 
     def _detections(self, items: list[dict[str, Any]]) -> Detections:
         return Detections(

@@ -61,6 +61,11 @@ def session_name(r: ReplayRun) -> str:
 def detector_name(r: ReplayRun) -> str:
     if r.detector == "truth":
         return "ground-truth oracle"
+    if r.detector == "recorded":
+        rec = r.run.data.get("detector") or {}
+        src = rec.get("source") if isinstance(rec.get("source"), dict) else {}
+        made = "the ground-truth oracle" if src.get("kind") == "truth" else f"Light_L ({src.get('runtime', '?')})"
+        return f"boxes recorded by {made} in {Path(str(rec.get('detections', '?'))).parent.name}"
     dev = r.run.data.get("device") or {}
     return f"Light_L ({dev.get('runtime', '?')}, {dev.get('detector', '?')})"
 

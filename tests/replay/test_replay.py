@@ -271,8 +271,14 @@ def test_an_interrupted_replay_resumes_to_the_same_map(sim: Path, tmp_path: Path
     other = PipelineConfig(mgp=dataclasses.replace(cfg.mgp, score_decay=0.5))
     with pytest.raises(_KilledError):
         replay(sim, tmp_path / "c2", cfg, TruthDetector(truth), classes, limit=100, checkpoint_every=20, progress=_kill_at(70))
-    with pytest.raises(Exception, match="another session, config or options"):
+    with pytest.raises(Exception, match="another session, config, detector or options"):
         replay(sim, tmp_path / "c2", other, TruthDetector(truth), classes, limit=100, checkpoint_every=20, resume=True)
+    # Nor does a run go on with another detector (here the boxes the first run recorded).
+    from toolkit.recorded import RecordedDetector
+
+    rec = RecordedDetector(tmp_path / "full", classes, cfg.detector.detect_every)
+    with pytest.raises(Exception, match="another session, config, detector or options"):
+        replay(sim, tmp_path / "c2", cfg, rec, classes, limit=100, checkpoint_every=20, resume=True)
     from click.testing import CliRunner
 
     from toolkit.cli.main import cli
@@ -699,7 +705,7 @@ def test_recorded_boxes_that_cannot_serve_a_replay_are_refused_by_name(sim: Path
     from click.testing import CliRunner
 
     from toolkit.cli.main import cli
-    from toolkit.errors import UsageError
+    from toolkit.errors import InputError, UsageError
     from toolkit.recorded import RecordedDetector
 
     truth = json.loads(truth_path(sim).read_text())
@@ -721,6 +727,39 @@ def test_recorded_boxes_that_cannot_serve_a_replay_are_refused_by_name(sim: Path
     assert RecordedDetector(tmp_path / "r3", truth["classes"], detect_every=3).classes == tuple(truth["classes"])
     with pytest.raises(UsageError, match=r"no .*detections.jsonl"):
         RecordedDetector(tmp_path, detect_every=3)
+    rec = RecordedDetector(tmp_path / "r3", truth["classes"], detect_every=3)
+    # Into the record's own folder: the replay would replace the boxes it reads.
+    with pytest.raises(UsageError, match=r"is the run the recorded boxes come from"):
+        replay(sim, tmp_path / "r3", every3, rec, limit=30)
+    # A library caller that built the record for another rate is stopped before any output.
+    with pytest.raises(UsageError, match=r"ran every 3 frames, so it cannot serve detecting every 2"):
+        replay(sim, tmp_path / "x2", config_from_dict({"detector": {"detect_every": 2}}), rec, limit=30)
+    # The same bag under another path is the same session (its checksum is the recorded one) ...
+    import shutil
+
+    same = tmp_path / "copy" / sim.name
+    same.parent.mkdir()
+    shutil.copy(sim, same)
+    shutil.copy(truth_path(sim), truth_path(same))
+    moved = replay(same, tmp_path / "moved", every3, rec, limit=30)
+    assert moved.semantic_map.objects
+    # ... another file is not, and nothing is written for it.
+    other = tmp_path / "other" / sim.name
+    other.parent.mkdir()
+    other.write_bytes(sim.read_bytes() + b"\0")
+    with pytest.raises(UsageError, match=r"recorded from .*s.bag, not .*other/s.bag"):
+        replay(other, tmp_path / "o", every3, rec, limit=30)
+    assert not (tmp_path / "o").exists()
+    # Two frames of one color stamp cannot be told apart by stamp.
+    dup = tmp_path / "dup"
+    dup.mkdir()
+    shutil.copy(tmp_path / "r3" / "run.json", dup / "run.json")
+    lines = (tmp_path / "r3" / "detections.jsonl").read_text().splitlines()
+    twin = json.loads(lines[3])
+    twin["index"] = 99
+    (dup / "detections.jsonl").write_text("\n".join([*lines, json.dumps(twin)]) + "\n")
+    with pytest.raises(InputError, match=r"frames 3 and 99 have the same color stamp"):
+        RecordedDetector(dup, truth["classes"], detect_every=3)
     cli_run = CliRunner().invoke
     both = cli_run(
         cli, ["replay", str(sim), "--detections", str(tmp_path / "r3"), "--detector", "truth", "--out", str(tmp_path / "x")]

@@ -406,3 +406,34 @@ def test_a_report_never_writes_into_a_folder_of_other_files_without_force(paper:
     r = run("report", "paper", "--out", str(tmp_path / "other"), "--quick")
     assert r.exit_code == 2 and (tmp_path / "other" / "notes.txt").read_text() == "mine"
     assert not (tmp_path / "other" / "work").exists()
+
+
+def test_runs_of_recorded_boxes_are_named_for_what_recorded_them(tmp_path: Path) -> None:
+    from reports.collect import ReplayRun, Source
+    from reports.sections.context import detector_name
+
+    def run(data: dict[str, Any]) -> ReplayRun:
+        return ReplayRun(
+            tmp_path, "r", Source("S1", tmp_path / "run.json", "json", data, "replay record", "run"), None, None, None, None, None
+        )
+
+    oracle_rec = run(
+        {
+            "detector": {"kind": "recorded", "detections": "/x/lab_e1/detections.jsonl", "source": {"kind": "truth"}},
+            "device": {"detector": "recorded"},
+        }
+    )
+    model_rec = run(
+        {
+            "detector": {
+                "kind": "recorded",
+                "detections": "/x/a/detections.jsonl",
+                "source": {"kind": "model", "runtime": "onnxruntime"},
+            }
+        }
+    )
+    model = run({"detector": {"kind": "model"}, "device": {"detector": "cpu", "runtime": "torch"}})
+    assert (oracle_rec.detector, model_rec.detector, model.detector) == ("recorded", "recorded", "model")
+    assert detector_name(oracle_rec) == "boxes recorded by the ground-truth oracle in lab_e1"
+    assert detector_name(model_rec) == "boxes recorded by Light_L (onnxruntime) in a"
+    assert detector_name(model) == "Light_L (torch, cpu)"
