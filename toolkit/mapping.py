@@ -56,9 +56,10 @@ __all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "ob
 
 # Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
 # sums of squares (metres), parent (union-find: instances that turned out to be one object), and the
-# frames the detector ran on with the instance's cells in view (looked at).
-_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED = range(10)
-_COLUMNS = 10
+# frames the detector ran on with the instance's cells in view (looked at), and the sum of its fresh
+# detections' scores.
+_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED, _SCORE = range(11)
+_COLUMNS = 11
 
 
 @dataclass(frozen=True)
@@ -273,7 +274,7 @@ class MapBuilder:
             hits.append((k, surface, bool(pr), 1.0))
             if behind.size:
                 hits.append((k, behind, bool(pr), mc.behind_weight))
-            inst = self._associate(k, cells, frame.index, xy, bool(pr))
+            inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc))
             if not pr:
                 detected.append(inst)
             obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, int(cells.size), inst))
@@ -350,7 +351,9 @@ class MapBuilder:
                 return out
             out = nxt
 
-    def _associate(self, label: int, cells: NDArray[np.int64], index: int, cam_xy: tuple[float, float], propagated: bool) -> int:
+    def _associate(
+        self, label: int, cells: NDArray[np.int64], index: int, cam_xy: tuple[float, float], propagated: bool, score: float = 0.0
+    ) -> int:
         owner = self._owner[label].reshape(-1)
         ids = owner[cells]
         taken = ids[ids > 0].astype(np.int64) - 1
@@ -377,6 +380,7 @@ class MapBuilder:
             row[_SYY] += cam_xy[1] ** 2
         if not propagated:
             row[_DETECTED] += 1
+            row[_SCORE] += score
         free = cells[ids == 0]
         owner[free] = inst + 1
         return inst
@@ -410,7 +414,7 @@ class MapBuilder:
     def _union(self, keep: int, other: int) -> None:
         """Fold instance ``other``'s counts into ``keep`` (frames observed by both count twice)."""
         a, b = self._inst[keep], self._inst[other]
-        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED):
+        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED, _SCORE):
             a[col] += b[col]
             b[col] = 0.0
         b[_PARENT] = keep
@@ -425,11 +429,12 @@ class MapBuilder:
         t = self._inst[roots]
         n = float(t[:, _FRAMES].sum())
         detected, looked, held = int(t[:, _DETECTED].sum()), int(t[:, _LOOKED].sum()), tuple(int(r) for r in roots)
+        scores = float(t[:, _SCORE].sum())
         if n <= 0:
-            return ObjectSupport(0, detected, 0.0, held, looked)
+            return ObjectSupport(0, detected, 0.0, held, looked, scores)
         mx, my = t[:, _SX].sum() / n, t[:, _SY].sum() / n
         var = t[:, _SXX].sum() / n - mx**2 + t[:, _SYY].sum() / n - my**2
-        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked)
+        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked, scores)
 
     def _emit(self, label: int, region: NDArray[np.bool_]) -> ObjectSupport | None:
         s = self.support(label, region)
@@ -439,6 +444,7 @@ class MapBuilder:
             and s.viewpoint_spread_m >= m.min_viewpoint_spread_m
             and s.detected >= m.min_detected
             and s.detection_rate >= m.min_detection_rate
+            and s.mean_score >= m.min_mean_score
         ):
             return s
         return None
@@ -481,4 +487,6 @@ class MapBuilder:
         inst = np.asarray(st["instances"], np.float64)
         self._n_inst = len(inst)
         self._inst = np.zeros((max(16, len(inst)), _COLUMNS), np.float64)
-        self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = inst  # states written before _LOOKED have 9 columns
+        self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = (
+            inst  # states written before _LOOKED / _SCORE have 9 / 10 columns
+        )

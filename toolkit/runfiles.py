@@ -101,6 +101,8 @@ def read_semantic_map(path: str | Path) -> dict[str, Any]:
                 number(o[key], f"{where}.{key}", integer=True)
         if "viewpoint_spread_m" in o:
             number(o["viewpoint_spread_m"], f"{where}.viewpoint_spread_m")
+        if "mean_score" in o:
+            number(o["mean_score"], f"{where}.mean_score")
     return data
 
 

@@ -36,6 +36,7 @@ class ObjectSupport:
         instances: the object instances (ids) it holds.
         looked: frames the detector ran on with the object in view (its cells seen in the depth
             image, or detected).
+        score_sum: the scores of the fresh detections, summed.
     """
 
     frames: int
@@ -43,6 +44,12 @@ class ObjectSupport:
     viewpoint_spread_m: float
     instances: tuple[int, ...]
     looked: int = 0
+    score_sum: float = 0.0
+
+    @property
+    def mean_score(self) -> float:
+        """Mean score of the fresh detections (0 without any)."""
+        return self.score_sum / self.detected if self.detected > 0 else 0.0
 
     @property
     def detection_rate(self) -> float:
@@ -125,6 +132,7 @@ class SemanticMap:
                                 "detections": o.support.detected,
                                 "viewpoint_spread_m": round(o.support.viewpoint_spread_m, 3),
                                 "looked_at": o.support.looked,
+                                "mean_score": round(o.support.mean_score, 4),
                             }
                             if o.support is not None
                             else {}
@@ -156,6 +164,7 @@ class SemanticMap:
                         float(o.get("viewpoint_spread_m", 0.0)),
                         (),
                         int(o.get("looked_at", 0)),
+                        float(o.get("mean_score", 0.0)) * int(o.get("detections", 0)),
                     )
                 objects.append(
                     MapObject(

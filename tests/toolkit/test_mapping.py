@@ -246,6 +246,25 @@ def test_a_box_only_propagated_or_seen_in_few_frames_is_not_an_object() -> None:
     assert carried.support(0, carried.fusion.labelled()[0]).detected == 2
 
 
+def test_an_object_of_weakly_scored_detections_is_not_emitted_under_a_mean_score_rule() -> None:
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+
+    def build(cfg: PipelineConfig, score: float) -> MapBuilder:
+        b = MapBuilder(CLASSES, cfg)
+        for i in range(12):
+            frame, dets = _frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid)
+            b.observe(frame, dataclasses.replace(dets, scores=np.array([score - 0.01 * (i % 3)], np.float32)))
+        return b
+
+    weak = build(_cfg(min_mean_score=0.6), 0.6)  # scores 0.60, 0.59, 0.58: mean 0.59
+    assert weak.finish().objects == ()
+    assert weak.support(0, weak.fusion.labelled()[0]).mean_score == pytest.approx(0.59, abs=1e-6)
+    assert len(build(_cfg(min_mean_score=0.6), 0.62).finish().objects) == 1  # mean 0.61
+    assert len(build(_cfg(), 0.6).finish().objects) == 1  # the rule is off by default
+    o = build(_cfg(), 0.6).finish().objects[0]
+    assert o.support is not None and o.support.mean_score == pytest.approx(0.59, abs=1e-6)
+
+
 def _seen_then_missed(cfg: PipelineConfig, missed: int, *, detector_ran: bool = True, complete: bool = True) -> MapBuilder:
     """A sofa detected in 12 frames, then ``missed`` frames with it in view and no box."""
     grid = _grid(0.0, (-1.0, -1.0), size=160)

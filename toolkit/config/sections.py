@@ -273,6 +273,9 @@ class MappingConfig:
         "... and it was detected in at least this share of the frames the detector ran on with the object in view "
         "(a false object is detected now and then, a true one most times it is seen; 0 = off)",
     )
+    min_mean_score: float = share(
+        0.0, "... and its fresh detections scored at least this on average (a confusion is often weakly scored; 0 = off)"
+    )
     one_object_per_instance: bool = param(
         True, "a region that holds an instance of a larger region of its class, with few cells, is a fragment of it and goes"
     )
