@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -631,30 +629,16 @@ def test_an_error_while_reading_in_the_reading_thread_reaches_the_caller(sim: Pa
 
 def test_a_replay_with_the_oracle_from_the_cli_does_not_import_torch(sim: Path, tmp_path: Path) -> None:
     # torch and torchvision take seconds to import; the oracle and the map stages need neither
-    code = (
-        "import sys\n"
-        "from toolkit.cli.main import main\n"
-        f"sys.argv = ['semmap', 'replay', {str(sim)!r}, '--detector', 'truth', '--limit', '12', '--out', {str(tmp_path / 'r')!r}]\n"
-        "try:\n"
-        "    main()\n"
-        "except SystemExit as e:\n"
-        "    assert not e.code, e.code\n"
-        "print('loaded:', sorted(m for m in ('torch', 'torchvision', 'onnxruntime') if m in sys.modules))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "loaded: []" in out.stdout
+    from fresh_process import semmap_imports
+
+    heavy = ("torch", "torchvision", "onnxruntime")
+    assert semmap_imports(["replay", str(sim), "--detector", "truth", "--limit", "12", "--out", str(tmp_path / "r")], heavy) == []
     run = json.loads((tmp_path / "r" / "run.json").read_text())
     assert run["frames_used"] == 12 and run["threads"]["torch"] is None
     # nor does its benchmark, whose envelope records the threads and the GPU without torch
     bench = tmp_path / "bench.json"
-    code = code.replace(
-        f"['semmap', 'replay', {str(sim)!r}, '--detector', 'truth', '--limit', '12', '--out', {str(tmp_path / 'r')!r}]",
-        f"['semmap', 'bench', 'replay', {str(sim)!r}, '--detector', 'truth', '--limit', '12', '--case', '1:forward:0', '--out', {str(bench)!r}]",
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "loaded: []" in out.stdout
+    argv = ["bench", "replay", str(sim), "--detector", "truth", "--limit", "12", "--case", "1:forward:0", "--out", str(bench)]
+    assert semmap_imports(argv, heavy) == []
     data = json.loads(bench.read_text())
     assert data["threads"]["torch"] is None and "gpu" in data["environment"]
 

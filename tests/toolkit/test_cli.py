@@ -148,22 +148,9 @@ def test_library_outside_cli_never_imports_click() -> None:
 def test_running_one_command_imports_its_own_package_only() -> None:
     """``semmap replay`` loads the replay package, not annotate, training or reports (importing them
     all took about half a second of every command); ``--help`` and a misspelt command still see all."""
-    import subprocess
-    import sys
+    from fresh_process import semmap_imports
 
-    code = (
-        "import sys\n"
-        "from toolkit.cli.main import main\n"
-        "sys.argv = ['semmap', 'replay', '--help']\n"
-        "try:\n"
-        "    main()\n"
-        "except SystemExit as e:\n"
-        "    assert not e.code, e.code\n"
-        "print('loaded:', sorted(m for m in ('annotate', 'training', 'reports', 'replay') if m in sys.modules))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "loaded: ['replay']" in out.stdout
+    assert semmap_imports(["replay", "--help"], ("annotate", "training", "reports", "replay"), timeout=120) == ["replay"]
     run = CliRunner().invoke
     listed = run(cli, ["--help"])
     assert listed.exit_code == 0 and all(name in listed.output for name in ("annotate", "train", "replay", "report"))
