@@ -1,5 +1,6 @@
-"""Clean-ups of a finished semantic map: fragments of a better-seen object of the same class, and
-detector confusions inside a much better-seen object of another class."""
+"""Clean-ups of a finished semantic map: fragments of a better-seen object of the same class,
+detector confusions inside a much better-seen object of another class, and objects that stand on
+nothing they could stand on."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 from toolkit.geometry import iou_matrix
 from toolkit.semantic_map import MapObject, SemanticMap
 
-__all__ = ["without_confusions", "without_fragments"]
+__all__ = ["without_confusions", "without_fragments", "without_unsupported"]
 
 
 def without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
@@ -59,4 +60,31 @@ def without_confusions(smap: SemanticMap, support_share: float, overlap: float, 
     if not gone:
         return smap
     kept = [o for o in smap.objects if o.id not in gone]
+    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
+
+
+def without_unsupported(smap: SemanticMap, stands_on: dict[str, set[str]], overlap: float, min_score: float) -> SemanticMap:
+    """An object of a class that stands on others (``stands_on``: a tv on a desk or a cabinet) whose
+    rectangle lies less than ``overlap`` inside the rectangle of every map object it could stand on
+    stays only when its fresh detections scored at least ``min_score`` on average: the detector
+    calls a chair's back or a dark picture a tv now and then, weakly, while a tv on a wall or on a
+    stand the map missed is found as surely as on a desk. ``min_score`` 0 keeps all. Ids are
+    renumbered in order."""
+    if min_score <= 0 or not stands_on:
+        return smap
+    objs = smap.objects
+    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
+    inside = iou_matrix(rects, rects, over_a=True)  # [i, j]: the share of i's rectangle inside j's
+    gone = set()
+    for i, o in enumerate(objs):
+        supports = stands_on.get(o.label)
+        if not supports:
+            continue
+        on_one = any(k.label in supports and inside[i, j] >= overlap for j, k in enumerate(objs) if j != i)
+        score = o.support.mean_score if o.support is not None else 0.0
+        if not on_one and score < min_score:
+            gone.add(o.id)
+    if not gone:
+        return smap
+    kept = [o for o in objs if o.id not in gone]
     return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))

@@ -26,7 +26,9 @@
    ``mapping.min_viewpoint_spread_m`` (off by default), with ``mapping.min_detected`` fresh
    detections; a region much smaller than another of its class holding the same instance is a
    fragment of that object and goes, and an object lying inside an object of another class seen in
-   many more frames is a confusion of the detector and goes (:func:`without_confusions`).
+   many more frames is a confusion of the detector and goes (:func:`without_confusions`); an object
+   of a class that stands on others (``mapping.stands_on``: a tv on a desk or a cabinet) lying on
+   none of them needs a high mean score (:func:`without_unsupported`).
 
 Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
 yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
@@ -48,11 +50,11 @@ from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
 from toolkit.localise import box_pixels, footprint_cells, localise, segment_object, to_cell, to_map
-from toolkit.map_rules import without_confusions, without_fragments
+from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
 
-__all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "object_depths"]
+__all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "object_depths", "stands_on"]
 
 # Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
 # sums of squares (metres), parent (union-find: instances that turned out to be one object), and the
@@ -118,6 +120,22 @@ def object_depths(entries: list[str], classes: tuple[str, ...], default: float) 
             raise ConfigError(f"mapping.object_depth_m: {e!r} is not class=depth (metres, >= 0), e.g. 'sofa=0.9'")
         if name.strip() in classes:
             out[classes.index(name.strip())] = v
+    return out
+
+
+def stands_on(entries: list[str]) -> dict[str, set[str]]:
+    """``mapping.stands_on`` entries ``class=support,support`` as ``{class: {support, ...}}``.
+
+    Raises:
+        ConfigError: an entry is not ``name=name[,name...]``.
+    """
+    out: dict[str, set[str]] = {}
+    for e in entries:
+        name, sep, rest = e.partition("=")
+        supports = {t.strip() for t in rest.split(",")}
+        if not sep or not name.strip() or "" in supports:
+            raise ConfigError(f"mapping.stands_on: {e!r} is not class=support[,support...], e.g. 'tv=desk,cabinet'")
+        out.setdefault(name.strip(), set()).update(supports)
     return out
 
 
@@ -193,6 +211,7 @@ class MapBuilder:
         self.fusion = SemanticFusion(self.classes, self.cfg.fusion)
         m = self.cfg.mapping
         self.depths = object_depths(list(m.object_depth_m), self.classes, m.default_depth_m)
+        self._stands_on = stands_on(list(m.stands_on))
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -465,7 +484,8 @@ class MapBuilder:
         m = self.cfg.mapping
         if m.one_object_per_instance:
             smap = without_fragments(smap, m.fragment_share)
-        return without_confusions(smap, m.confusion_support_share, m.confusion_overlap, tuple(m.stacked_classes))
+        smap = without_confusions(smap, m.confusion_support_share, m.confusion_overlap, tuple(m.stacked_classes))
+        return without_unsupported(smap, self._stands_on, m.support_overlap, m.unsupported_min_score)
 
     @property
     def instances(self) -> int:

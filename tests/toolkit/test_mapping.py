@@ -14,7 +14,7 @@ from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cells
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
-from toolkit.mapping import MapBuilder, known_window, object_depths
+from toolkit.mapping import MapBuilder, known_window, object_depths, stands_on
 from toolkit.records import Detections, Frame, OccupancyGrid
 
 CLASSES = ("sofa", "chair")
@@ -446,6 +446,46 @@ def test_an_object_inside_a_much_better_seen_object_of_another_class_is_a_confus
     # The weaker object goes whichever way round the two are listed.
     rev = dataclasses.replace(smap, objects=smap.objects[::-1])
     assert sorted(o.label for o in without_confusions(rev, 0.3, 0.5, ("tv",)).objects) == sorted(o.label for o in out.objects)
+
+
+def test_a_tv_on_no_desk_or_cabinet_needs_a_high_mean_score() -> None:
+    from toolkit.map_rules import without_unsupported
+    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
+
+    def obj(i: int, label: str, rect: tuple[int, int, int, int], mean_score: float) -> MapObject:
+        x, y, w, h = rect
+        support = ObjectSupport(50, 40, 0.0, (), 100, mean_score * 40)
+        return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h, 1, 0, None, support)
+
+    smap = SemanticMap(
+        (
+            obj(1, "desk", (10, 10, 20, 10), 0.9),
+            obj(2, "tv", (14, 12, 8, 3), 0.6),  # on the desk: stays, however weak
+            obj(3, "chair", (50, 50, 10, 10), 0.9),
+            obj(4, "tv", (52, 52, 6, 3), 0.7),  # on a chair's back, weakly: goes
+            obj(5, "tv", (80, 5, 8, 2), 0.93),  # on a wall, found surely: stays
+            obj(6, "tv", (27, 18, 10, 4), 0.7),  # 3 of its 10 columns x 2 of 4 rows on the desk: 15 %, goes
+        ),
+        0.05,
+        (0.0, 0.0, 0.0),
+        100,
+        100,
+    )
+    out = without_unsupported(smap, stands_on(["tv=desk,cabinet"]), 0.3, 0.85)
+    assert [(o.id, o.label, o.x) for o in out.objects] == [(1, "desk", 10), (2, "tv", 14), (3, "chair", 50), (4, "tv", 80)]
+    assert without_unsupported(smap, stands_on(["tv=desk,cabinet"]), 0.3, 0.0) == smap  # 0 keeps all
+    assert without_unsupported(smap, {}, 0.3, 0.85) == smap
+    # A chair is a support when the config says so.
+    assert len(without_unsupported(smap, stands_on(["tv=desk,chair"]), 0.3, 0.85).objects) == 5
+    # A lower overlap lets the tv hanging off the desk's corner stay.
+    assert len(without_unsupported(smap, stands_on(["tv=desk"]), 0.1, 0.85).objects) == 5
+
+
+def test_stands_on_entries_parse_and_reject_bad_ones() -> None:
+    assert stands_on(["tv=desk, cabinet", "lamp=desk"]) == {"tv": {"desk", "cabinet"}, "lamp": {"desk"}}
+    for bad in ("tv", "tv=", "=desk", "tv=desk,"):
+        with pytest.raises(ConfigError, match=r"mapping.stands_on: "):
+            stands_on([bad])
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 90.0])

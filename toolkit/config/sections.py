@@ -292,6 +292,15 @@ class MappingConfig:
     )
     confusion_overlap: float = share(0.3, "... inside: at least this share of the weaker object's rectangle")
     stacked_classes: list[str] = param(["tv"], "classes that stand on others (a tv on a desk) and are never compared so")
+    stands_on: list[str] = param(
+        ["tv=desk,cabinet"],
+        "what an object of a class stands on, as class=support,support: one that lies on none of them in the map "
+        "needs the score below (a tv is found on a chair's back more often than on a wall)",
+    )
+    support_overlap: float = share(0.3, "... it lies on one: at least this share of its rectangle inside the support's")
+    unsupported_min_score: float = share(
+        0.85, "... its fresh detections must score at least this on average when it lies on none (0 = keep all)"
+    )
     grid_margin_m: float = param(
         2.0,
         "the map is built on the occupancy grid's known cells (their bounding box, grown by this margin, whole metres, "
