@@ -481,6 +481,22 @@ def test_a_tv_on_no_desk_or_cabinet_needs_a_high_mean_score() -> None:
     assert len(without_unsupported(smap, stands_on(["tv=desk"]), 0.1, 0.85).objects) == 5
 
 
+def test_the_map_builder_drops_a_weak_tv_standing_on_nothing_unless_told_not_to() -> None:
+    classes = ("chair", "tv")
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+    kept = {}
+    for min_score in (0.85, 0.0):
+        b = MapBuilder(classes, _cfg(unsupported_min_score=min_score))
+        for i in range(12):
+            frame, _ = _frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid)
+            tv = Detections(
+                np.array([(50, 20, 110, 100)], np.float32), np.array([1]), np.array([0.6], np.float32), np.zeros(1, bool), classes
+            )
+            b.observe(frame, tv)
+        kept[min_score] = [o.label for o in b.finish().objects]
+    assert kept == {0.85: [], 0.0: ["tv"]}
+
+
 def test_stands_on_entries_parse_and_reject_bad_ones() -> None:
     assert stands_on(["tv=desk, cabinet", "lamp=desk"]) == {"tv": {"desk", "cabinet"}, "lamp": {"desk"}}
     for bad in ("tv", "tv=", "=desk", "tv=desk,"):
