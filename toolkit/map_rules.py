@@ -14,6 +14,17 @@ from toolkit.semantic_map import MapObject, SemanticMap
 __all__ = ["without_confusions", "without_fragments", "without_unsupported"]
 
 
+def _renumbered(smap: SemanticMap, kept: list[MapObject]) -> SemanticMap:
+    """``smap`` holding only ``kept`` (in map order), their ids renumbered from 1."""
+    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
+
+
+def _inside(objs: tuple[MapObject, ...]) -> np.ndarray:
+    """``[i, j]``: the share of object i's cell rectangle that lies inside object j's."""
+    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
+    return iou_matrix(rects, rects, over_a=True)
+
+
 def without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
     """One object per instance: where regions of one class hold the same object instance and one of
     them has fewer than ``share`` of the cells of a larger one, it is a piece of that object's
@@ -30,8 +41,7 @@ def without_fragments(smap: SemanticMap, share: float) -> SemanticMap:
             continue
         kept.append(o)
     kept.sort(key=lambda o: o.id)
-    objects = tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept))
-    return dataclasses.replace(smap, objects=objects)
+    return _renumbered(smap, kept)
 
 
 def without_confusions(smap: SemanticMap, support_share: float, overlap: float, stacked: tuple[str, ...] = ()) -> SemanticMap:
@@ -45,8 +55,7 @@ def without_confusions(smap: SemanticMap, support_share: float, overlap: float, 
         return smap
 
     objs = smap.objects
-    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
-    inside = iou_matrix(rects, rects, over_a=True)  # [i, j]: the share of i's rectangle inside j's
+    inside = _inside(objs)
     frames = [o.support.frames if o.support is not None else 0 for o in objs]
     gone = {
         o.id
@@ -57,10 +66,7 @@ def without_confusions(smap: SemanticMap, support_share: float, overlap: float, 
             for j, k in enumerate(objs)
         )
     }
-    if not gone:
-        return smap
-    kept = [o for o in smap.objects if o.id not in gone]
-    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
+    return _renumbered(smap, [o for o in objs if o.id not in gone]) if gone else smap
 
 
 def without_unsupported(smap: SemanticMap, stands_on: dict[str, set[str]], overlap: float, min_score: float) -> SemanticMap:
@@ -73,8 +79,7 @@ def without_unsupported(smap: SemanticMap, stands_on: dict[str, set[str]], overl
     if min_score <= 0 or not stands_on:
         return smap
     objs = smap.objects
-    rects = np.array([[o.x, o.y, o.x + o.w, o.y + o.h] for o in objs], np.float64).reshape(-1, 4)
-    inside = iou_matrix(rects, rects, over_a=True)  # [i, j]: the share of i's rectangle inside j's
+    inside = _inside(objs)
     gone = set()
     for i, o in enumerate(objs):
         supports = stands_on.get(o.label)
@@ -84,7 +89,4 @@ def without_unsupported(smap: SemanticMap, stands_on: dict[str, set[str]], overl
         score = o.support.mean_score if o.support is not None else 0.0
         if not on_one and score < min_score:
             gone.add(o.id)
-    if not gone:
-        return smap
-    kept = [o for o in objs if o.id not in gone]
-    return dataclasses.replace(smap, objects=tuple(dataclasses.replace(o, id=i + 1) for i, o in enumerate(kept)))
+    return _renumbered(smap, [o for o in objs if o.id not in gone]) if gone else smap

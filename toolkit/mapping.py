@@ -507,6 +507,5 @@ class MapBuilder:
         inst = np.asarray(st["instances"], np.float64)
         self._n_inst = len(inst)
         self._inst = np.zeros((max(16, len(inst)), _COLUMNS), np.float64)
-        self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = (
-            inst  # states written before _LOOKED / _SCORE have 9 / 10 columns
-        )
+        # States written before _LOOKED / _SCORE have 9 / 10 columns; the missing ones stay 0.
+        self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = inst
