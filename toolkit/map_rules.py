@@ -69,14 +69,19 @@ def without_confusions(smap: SemanticMap, support_share: float, overlap: float, 
     return _renumbered(smap, [o for o in objs if o.id not in gone]) if gone else smap
 
 
-def without_unsupported(smap: SemanticMap, stands_on: dict[str, set[str]], overlap: float, min_score: float) -> SemanticMap:
+def without_unsupported(
+    smap: SemanticMap, stands_on: dict[str, set[str]], overlap: float, min_score: float, rise_m: float = 0.0
+) -> SemanticMap:
     """An object of a class that stands on others (``stands_on``: a tv on a desk or a cabinet) whose
     rectangle lies less than ``overlap`` inside the rectangle of every map object it could stand on
     stays only when its fresh detections scored at least ``min_score`` on average: the detector
     calls a chair's back or a dark picture a tv now and then, weakly, while a tv on a wall or on a
-    stand the map missed is found as surely as on a desk. ``min_score`` 0 keeps all. Ids are
-    renumbered in order."""
-    if min_score <= 0 or not stands_on:
+    stand the map missed is found as surely as on a desk. ``min_score`` 0 keeps all. One that does
+    lie on a support must reach at least ``rise_m`` higher than the support it lies most inside
+    (their :attr:`ObjectSupport.top_m`): a screen rises above its desk, while a chair's back seen
+    in front of a desk, or the desk's own edge, called a tv does not. ``rise_m`` 0, or a height
+    that is not known, keeps it. Ids are renumbered in order."""
+    if not stands_on or (min_score <= 0 and rise_m <= 0):
         return smap
     objs = smap.objects
     inside = _inside(objs)
@@ -85,8 +90,15 @@ def without_unsupported(smap: SemanticMap, stands_on: dict[str, set[str]], overl
         supports = stands_on.get(o.label)
         if not supports:
             continue
-        on_one = any(k.label in supports and inside[i, j] >= overlap for j, k in enumerate(objs) if j != i)
-        score = o.support.mean_score if o.support is not None else 0.0
-        if not on_one and score < min_score:
+        under = [j for j, k in enumerate(objs) if j != i and k.label in supports and inside[i, j] >= overlap]
+        if not under:
+            score = o.support.mean_score if o.support is not None else 0.0
+            if min_score > 0 and score < min_score:
+                gone.add(o.id)
+            continue
+        base = objs[max(under, key=lambda j: inside[i, j])]
+        top = o.support.top_m if o.support is not None else None
+        floor = base.support.top_m if base.support is not None else None
+        if rise_m > 0 and top is not None and floor is not None and top - floor < rise_m:
             gone.add(o.id)
     return _renumbered(smap, [o for o in objs if o.id not in gone]) if gone else smap

@@ -24,11 +24,14 @@
    the camera stood. At :meth:`MapBuilder.finish`, a region of labelled cells becomes a map object
    only when its instances were seen in ``mapping.min_frames`` frames from camera positions spread by
    ``mapping.min_viewpoint_spread_m`` (off by default), with ``mapping.min_detected`` fresh
-   detections; a region much smaller than another of its class holding the same instance is a
+   detections, and, for a class ``mapping.min_top_m`` names, with points reaching that high on
+   average (a desk's top, a sofa's back) unless its detections scored ``mapping.low_min_score``
+   on average; a region much smaller than another of its class holding the same instance is a
    fragment of that object and goes, and an object lying inside an object of another class seen in
    many more frames is a confusion of the detector and goes (:func:`without_confusions`); an object
    of a class that stands on others (``mapping.stands_on``: a tv on a desk or a cabinet) lying on
-   none of them needs a high mean score (:func:`without_unsupported`).
+   none of them needs a high mean score, and one lying on one must reach ``mapping.rise_above_m``
+   higher than it (:func:`without_unsupported`).
 
 Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
 yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
@@ -54,14 +57,14 @@ from toolkit.map_rules import without_confusions, without_fragments, without_uns
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
 
-__all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "object_depths", "stands_on"]
+__all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "min_tops", "object_depths", "stands_on"]
 
 # Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
 # sums of squares (metres), parent (union-find: instances that turned out to be one object), and the
 # frames the detector ran on with the instance's cells in view (looked at), and the sum of its fresh
-# detections' scores.
-_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED, _SCORE = range(11)
-_COLUMNS = 11
+# detections' scores, and the tops of the boxes placed by their points (heights, metres) with their count.
+_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED, _SCORE, _TOP, _TOPS = range(13)
+_COLUMNS = 13
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,22 @@ def object_depths(entries: list[str], classes: tuple[str, ...], default: float) 
     Raises:
         ConfigError: an entry is not ``name=number`` or the number is negative.
     """
+    return _class_metres("mapping.object_depth_m", "depth", "sofa=0.9", entries, classes, default)
+
+
+def min_tops(entries: list[str], classes: tuple[str, ...]) -> NDArray[np.float64]:
+    """Per class index, the height an object's points must reach from ``mapping.min_top_m`` entries
+    ``class=height`` (0 for a class not named: no rule).
+
+    Raises:
+        ConfigError: an entry is not ``name=number`` or the number is negative.
+    """
+    return _class_metres("mapping.min_top_m", "height", "desk=0.6", entries, classes, 0.0)
+
+
+def _class_metres(
+    key: str, what: str, example: str, entries: list[str], classes: tuple[str, ...], default: float
+) -> NDArray[np.float64]:
     out = np.full(len(classes), default, np.float64)
     for e in entries:
         name, sep, value = e.partition("=")
@@ -117,7 +136,7 @@ def object_depths(entries: list[str], classes: tuple[str, ...], default: float) 
         except ValueError:
             v = -1.0
         if not sep or v < 0 or not math.isfinite(v):
-            raise ConfigError(f"mapping.object_depth_m: {e!r} is not class=depth (metres, >= 0), e.g. 'sofa=0.9'")
+            raise ConfigError(f"{key}: {e!r} is not class={what} (metres, >= 0), e.g. {example!r}")
         if name.strip() in classes:
             out[classes.index(name.strip())] = v
     return out
@@ -211,6 +230,7 @@ class MapBuilder:
         self.fusion = SemanticFusion(self.classes, self.cfg.fusion)
         m = self.cfg.mapping
         self.depths = object_depths(list(m.object_depth_m), self.classes, m.default_depth_m)
+        self.min_tops = min_tops(list(m.min_top_m), self.classes)
         self._stands_on = stands_on(list(m.stands_on))
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
@@ -281,7 +301,7 @@ class MapBuilder:
                 shield(fc.max_range_m)
                 obs.append(Observation(k, float(sc), bool(pr), box, skipped=skipped or "too few depth points or beyond range"))
                 continue
-            p_cam, p_map, surface, behind = placed
+            p_cam, p_map, surface, behind, top = placed
             cells = np.concatenate([surface, behind])
             cell = to_cell(p_map, grid)
             if cells.size == 0:
@@ -293,7 +313,7 @@ class MapBuilder:
             hits.append((k, surface, bool(pr), 1.0))
             if behind.size:
                 hits.append((k, behind, bool(pr), mc.behind_weight))
-            inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc))
+            inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc), top)
             if not pr:
                 detected.append(inst)
             obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, int(cells.size), inst))
@@ -307,9 +327,11 @@ class MapBuilder:
 
     def _place(
         self, frame: Frame, depth: NDArray[np.float32], box: NDArray[np.floating], label: int, cam_xy: tuple[float, float]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]] | None:
-        """The object's mean point (camera and map frame) and the cells its evidence goes to: those of
-        its visible face and those behind it (see :func:`toolkit.localise.footprint_cells`)."""
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], float | None] | None:
+        """The object's mean point (camera and map frame), the cells its evidence goes to (those of
+        its visible face and those behind it, see :func:`toolkit.localise.footprint_cells`) and how
+        high its points reach (``mapping.top_quantile`` of their heights; ``None`` for the paper's
+        one point per box)."""
         lc, mc, fc = self.cfg.localise, self.cfg.mapping, self.cfg.fusion
         grid = self.fusion.grid
         assert grid is not None
@@ -321,7 +343,7 @@ class MapBuilder:
             p_map = to_map(p_cam, frame.T_map_cam)
             cell = to_cell(p_map, grid)
             cells = np.array([cell[0] * grid.width + cell[1]], np.int64) if cell else np.zeros(0, np.int64)
-            return p_cam, p_map, cells, np.zeros(0, np.int64)
+            return p_cam, p_map, cells, np.zeros(0, np.int64), None
         pts, u, v = box_pixels(depth, frame.K, box, mc.max_box_pixels)
         if len(pts) < lc.min_points:
             return None
@@ -341,7 +363,8 @@ class MapBuilder:
             obj = obj[np.linspace(0, len(obj) - 1, mc.max_points).astype(np.int64)]
         obj_map = obj @ frame.T_map_cam[:3, :3].T + frame.T_map_cam[:3, 3]
         surface, behind = footprint_cells(obj_map, cam_xy, depth_prior, grid)
-        return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind
+        top = float(np.quantile(obj_map[:, 2], mc.top_quantile))
+        return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind, top
 
     # ------------------------------------------------------------------------------------------ grid
     def _adopt(self, source: OccupancyGrid) -> None:
@@ -371,7 +394,14 @@ class MapBuilder:
             out = nxt
 
     def _associate(
-        self, label: int, cells: NDArray[np.int64], index: int, cam_xy: tuple[float, float], propagated: bool, score: float = 0.0
+        self,
+        label: int,
+        cells: NDArray[np.int64],
+        index: int,
+        cam_xy: tuple[float, float],
+        propagated: bool,
+        score: float = 0.0,
+        top: float | None = None,
     ) -> int:
         owner = self._owner[label].reshape(-1)
         ids = owner[cells]
@@ -400,6 +430,9 @@ class MapBuilder:
         if not propagated:
             row[_DETECTED] += 1
             row[_SCORE] += score
+        if top is not None:
+            row[_TOP] += top
+            row[_TOPS] += 1
         free = cells[ids == 0]
         owner[free] = inst + 1
         return inst
@@ -433,7 +466,7 @@ class MapBuilder:
     def _union(self, keep: int, other: int) -> None:
         """Fold instance ``other``'s counts into ``keep`` (frames observed by both count twice)."""
         a, b = self._inst[keep], self._inst[other]
-        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED, _SCORE):
+        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED, _SCORE, _TOP, _TOPS):
             a[col] += b[col]
             b[col] = 0.0
         b[_PARENT] = keep
@@ -448,12 +481,12 @@ class MapBuilder:
         t = self._inst[roots]
         n = float(t[:, _FRAMES].sum())
         detected, looked, held = int(t[:, _DETECTED].sum()), int(t[:, _LOOKED].sum()), tuple(int(r) for r in roots)
-        scores = float(t[:, _SCORE].sum())
+        scores, tops, n_tops = float(t[:, _SCORE].sum()), float(t[:, _TOP].sum()), int(t[:, _TOPS].sum())
         if n <= 0:
-            return ObjectSupport(0, detected, 0.0, held, looked, scores)
+            return ObjectSupport(0, detected, 0.0, held, looked, scores, tops, n_tops)
         mx, my = t[:, _SX].sum() / n, t[:, _SY].sum() / n
         var = t[:, _SXX].sum() / n - mx**2 + t[:, _SYY].sum() / n - my**2
-        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked, scores)
+        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked, scores, tops, n_tops)
 
     def _emit(self, label: int, region: NDArray[np.bool_]) -> ObjectSupport | None:
         s = self.support(label, region)
@@ -464,6 +497,7 @@ class MapBuilder:
             and s.detected >= m.min_detected
             and s.detection_rate >= m.min_detection_rate
             and s.mean_score >= m.min_mean_score
+            and ((top := s.top_m) is None or top >= self.min_tops[label] or s.mean_score >= m.low_min_score)
         ):
             return s
         return None
@@ -485,7 +519,7 @@ class MapBuilder:
         if m.one_object_per_instance:
             smap = without_fragments(smap, m.fragment_share)
         smap = without_confusions(smap, m.confusion_support_share, m.confusion_overlap, tuple(m.stacked_classes))
-        return without_unsupported(smap, self._stands_on, m.support_overlap, m.unsupported_min_score)
+        return without_unsupported(smap, self._stands_on, m.support_overlap, m.unsupported_min_score, m.rise_above_m)
 
     @property
     def instances(self) -> int:
@@ -507,5 +541,6 @@ class MapBuilder:
         inst = np.asarray(st["instances"], np.float64)
         self._n_inst = len(inst)
         self._inst = np.zeros((max(16, len(inst)), _COLUMNS), np.float64)
-        # States written before _LOOKED / _SCORE have 9 / 10 columns; the missing ones stay 0.
+        # States written before _LOOKED / _SCORE / _TOP have 9 / 10 / 11 columns; the missing ones stay 0
+        # (an instance without tops gets no verdict from mapping.min_top_m).
         self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = inst

@@ -101,8 +101,9 @@ def read_semantic_map(path: str | Path) -> dict[str, Any]:
                 number(o[key], f"{where}.{key}", integer=True)
         if "viewpoint_spread_m" in o:
             number(o["viewpoint_spread_m"], f"{where}.viewpoint_spread_m")
-        if "mean_score" in o:
-            number(o["mean_score"], f"{where}.mean_score")
+        for key in ("mean_score", "top_m"):
+            if key in o:
+                number(o[key], f"{where}.{key}")
     return data
 
 

@@ -37,6 +37,9 @@ class ObjectSupport:
         looked: frames the detector ran on with the object in view (its cells seen in the depth
             image, or detected).
         score_sum: the scores of the fresh detections, summed.
+        top_sum: the tops of its placed boxes' points (each box's ``mapping.top_quantile`` of their
+            heights above the map plane, metres), summed.
+        top_count: how many boxes ``top_sum`` holds.
     """
 
     frames: int
@@ -45,6 +48,13 @@ class ObjectSupport:
     instances: tuple[int, ...]
     looked: int = 0
     score_sum: float = 0.0
+    top_sum: float = 0.0
+    top_count: int = 0
+
+    @property
+    def top_m(self) -> float | None:
+        """How high the object's points reach on average over its boxes, metres (``None`` without boxes placed by their points)."""
+        return self.top_sum / self.top_count if self.top_count > 0 else None
 
     @property
     def mean_score(self) -> float:
@@ -133,6 +143,7 @@ class SemanticMap:
                                 "viewpoint_spread_m": round(o.support.viewpoint_spread_m, 3),
                                 "looked_at": o.support.looked,
                                 "mean_score": round(o.support.mean_score, 4),
+                                **({"top_m": round(top, 3)} if (top := o.support.top_m) is not None else {}),
                             }
                             if o.support is not None
                             else {}
@@ -165,6 +176,8 @@ class SemanticMap:
                         (),
                         int(o.get("looked_at", 0)),
                         float(o.get("mean_score", 0.0)) * int(o.get("detections", 0)),
+                        float(o.get("top_m", 0.0)),
+                        int("top_m" in o),
                     )
                 objects.append(
                     MapObject(

@@ -4,6 +4,7 @@ footprints, instances that need several viewpoints, and a state that resumes to 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -14,8 +15,9 @@ from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cells
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
-from toolkit.mapping import MapBuilder, known_window, object_depths, stands_on
+from toolkit.mapping import MapBuilder, known_window, min_tops, object_depths, stands_on
 from toolkit.records import Detections, Frame, OccupancyGrid
+from toolkit.semantic_map import SemanticMap
 
 CLASSES = ("sofa", "chair")
 # REP-103 optical frame in a body frame looking along +x (x forward, z up).
@@ -185,9 +187,14 @@ def test_object_depths_parse_and_reject_bad_entries() -> None:
         object_depths(["sofa:0.9"], ("sofa",), 0.6)
 
 
-def _frame(index: int, cam: tuple[float, float, float], grid: OccupancyGrid, face_x: float = 3.0) -> tuple[Frame, Detections]:
+def _frame(
+    index: int,
+    cam: tuple[float, float, float],
+    grid: OccupancyGrid,
+    face_x: float = 3.0,
+    box: tuple[int, int, int, int] = (50, 20, 110, 100),
+) -> tuple[Frame, Detections]:
     T = _camera(*cam)
-    box = (50, 20, 110, 100)
     depth = _wall_depth(T, face_x, box)
     frame = Frame(1000 + index, np.zeros((H, W, 3), np.uint8), depth, K, T, grid, index)
     dets = Detections(np.array([box], np.float32), np.array([0]), np.array([0.9], np.float32), np.zeros(1, bool), CLASSES)
@@ -481,6 +488,48 @@ def test_a_tv_on_no_desk_or_cabinet_needs_a_high_mean_score() -> None:
     assert len(without_unsupported(smap, stands_on(["tv=desk"]), 0.1, 0.85).objects) == 5
 
 
+def test_a_tv_on_a_desk_must_rise_above_it() -> None:
+    """A screen on a desk reaches well above the desk's top; a chair's back in front of the desk,
+    called a tv, barely does."""
+    from toolkit.map_rules import without_unsupported
+    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
+
+    def obj(i: int, label: str, rect: tuple[int, int, int, int], top: float | None, score: float = 0.95) -> MapObject:
+        x, y, w, h = rect
+        support = ObjectSupport(50, 40, 0.0, (), 100, score * 40, 0.0 if top is None else top * 20, 0 if top is None else 20)
+        return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h, 1, 0, None, support)
+
+    objects = (
+        obj(1, "desk", (10, 10, 20, 10), 0.72),
+        obj(2, "tv", (14, 12, 8, 3), 1.15),  # a monitor: 0.43 m above the desk's top, stays
+        obj(3, "tv", (22, 16, 6, 4), 0.90),  # a chair's back: 0.18 m above it, goes, however sure
+        obj(4, "cabinet", (40, 10, 12, 6), 0.45),
+        obj(5, "tv", (42, 11, 8, 3), 0.70),  # 0.25 m above the low cabinet: goes
+        obj(6, "tv", (44, 12, 4, 2), None),  # no height known: stays
+        obj(7, "cabinet", (60, 10, 10, 6), None),
+        obj(8, "tv", (62, 11, 6, 3), 0.80),  # on a cabinet of unknown height: stays
+        obj(9, "tv", (80, 5, 8, 2), 1.40, 0.93),  # on a wall, found surely: stays (no support to compare with)
+    )
+    smap = SemanticMap(objects, 0.05, (0.0, 0.0, 0.0), 100, 100)
+    out = without_unsupported(smap, stands_on(["tv=desk,cabinet"]), 0.3, 0.85, 0.3)
+    assert [o.x for o in out.objects] == [10, 14, 40, 44, 60, 62, 80]
+    assert [o.id for o in out.objects] == list(range(1, 8))
+    assert without_unsupported(smap, stands_on(["tv=desk,cabinet"]), 0.3, 0.85, 0.0) == smap  # 0 is off
+    assert len(without_unsupported(smap, stands_on(["tv=desk,cabinet"]), 0.3, 0.0, 0.2).objects) == 8  # only 0.18 goes
+    # Lying on two supports, the tv is compared with the one it lies most inside.
+    two = SemanticMap(
+        (obj(1, "desk", (10, 10, 20, 10), 0.72), obj(2, "cabinet", (25, 10, 10, 10), 0.40), obj(3, "tv", (20, 12, 8, 3), 0.95)),
+        0.05,
+        (0.0, 0.0, 0.0),
+        100,
+        100,
+    )  # 5 of its 8 columns on the desk (0.23 above), 3 on the cabinet (0.55 above)
+    assert [o.label for o in without_unsupported(two, stands_on(["tv=desk,cabinet"]), 0.3, 0.85, 0.3).objects] == [
+        "desk",
+        "cabinet",
+    ]
+
+
 def test_the_map_builder_drops_a_weak_tv_standing_on_nothing_unless_told_not_to() -> None:
     classes = ("chair", "tv")
     grid = _grid(0.0, (-1.0, -1.0), size=160)
@@ -495,6 +544,51 @@ def test_the_map_builder_drops_a_weak_tv_standing_on_nothing_unless_told_not_to(
             b.observe(frame, tv)
         kept[min_score] = [o.label for o in b.finish().objects]
     assert kept == {0.85: [], 0.0: ["tv"]}
+
+
+def test_an_object_whose_points_stay_lower_than_its_class_reaches_is_not_emitted() -> None:
+    """A face 2 m ahead of a camera at 0.45 m: rows 20-100 span 0.05-0.85 m of height, rows 60-100
+    only 0.05-0.45 m (a bed's side, say). ``mapping.min_top_m`` asks a sofa to reach 0.5 m."""
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+
+    def build(cfg: PipelineConfig, box: tuple[int, int, int, int]) -> MapBuilder:
+        b = MapBuilder(CLASSES, cfg)
+        for i in range(12):
+            b.observe(*_frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid, box=box))
+        return b
+
+    tall, low = (50, 20, 110, 100), (50, 60, 110, 100)
+    high = build(_cfg(min_top_m=["sofa=0.5"], low_min_score=0.95), tall)
+    s = high.support(0, high.fusion.labelled()[0])
+    assert s.top_count == 12 and s.top_m is not None and 0.7 < s.top_m < 0.85  # the 90th percentile of 0.05-0.85 m
+    assert [o.label for o in high.finish().objects] == ["sofa"]
+    lower = build(_cfg(min_top_m=["sofa=0.5"], low_min_score=0.95), low)  # the boxes score 0.9
+    s = lower.support(0, lower.fusion.labelled()[0])
+    assert s.top_m is not None and 0.35 < s.top_m < 0.45
+    assert lower.finish().objects == ()
+    # Found surely (0.9, over mapping.low_min_score's 0.85), it stays: its top may have been hidden.
+    assert len(build(_cfg(min_top_m=["sofa=0.5"]), low).finish().objects) == 1
+    # A class the rule does not name (chair here), or the rule off: emitted, with its height on record.
+    assert len(build(_cfg(min_top_m=["chair=0.5"], low_min_score=0.95), low).finish().objects) == 1
+    kept = build(_cfg(min_top_m=[]), low).finish()
+    o = kept.objects[0]
+    assert o.support is not None and o.support.top_m == pytest.approx(s.top_m)
+    # semantic_map.json gives it as top_m (mm), and reading the file back keeps it.
+    doc = json.loads(kept.as_json())
+    assert doc["objects"][0]["top_m"] == round(s.top_m, 3)
+    back = SemanticMap.from_json(doc).objects[0].support
+    assert back is not None and back.top_m == pytest.approx(s.top_m, abs=5e-4)
+    # The paper's one point per box segments no points, so it records no height (and gets no verdict).
+    paper = build(_cfg(extent=False, min_top_m=["sofa=0.5"]), low)
+    s = paper.support(0, paper.fusion.labelled()[0])
+    assert s.frames > 0 and s.top_count == 0 and s.top_m is None
+
+
+def test_min_tops_parse_and_reject_bad_entries() -> None:
+    assert min_tops(["desk=0.6", "tv=1.0"], ("sofa", "desk")).tolist() == [0.0, 0.6]
+    for bad in ("desk", "desk=", "desk=-0.1", "desk=high", "desk=nan"):
+        with pytest.raises(ConfigError, match=r"mapping.min_top_m: .* is not class=height"):
+            min_tops([bad], ("desk",))
 
 
 def test_stands_on_entries_parse_and_reject_bad_ones() -> None:

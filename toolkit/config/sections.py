@@ -276,6 +276,18 @@ class MappingConfig:
     min_mean_score: float = share(
         0.0, "... and its fresh detections scored at least this on average (a confusion is often weakly scored; 0 = off)"
     )
+    min_top_m: list[str] = param(
+        ["desk=0.6", "sofa=0.5"],
+        "... and, for a class named here as class=height (metres), its points reach at least this high above the map "
+        "plane, on average over its boxes (a desk's top stands at about 0.7 m and a sofa's back higher; a bed or a "
+        "chair's seat the detector calls a desk or a sofa lies lower)",
+    )
+    low_min_score: float = share(
+        0.85,
+        "... unless its fresh detections scored at least this on average: a surely detected object whose top the "
+        "camera did not see (behind another, above the image) stays (1 = no exception)",
+    )
+    top_quantile: float = share(0.9, "how high a box's points reach: this quantile of their heights above the map plane")
     one_object_per_instance: bool = param(
         True, "a region that holds an instance of a larger region of its class, with few cells, is a fragment of it and goes"
     )
@@ -300,6 +312,13 @@ class MappingConfig:
     support_overlap: float = share(0.3, "... it lies on one: at least this share of its rectangle inside the support's")
     unsupported_min_score: float = share(
         0.85, "... its fresh detections must score at least this on average when it lies on none (0 = keep all)"
+    )
+    rise_above_m: float = param(
+        0.3,
+        "... and one that lies on one must reach at least this much higher than it (their points' heights, as "
+        "min_top_m measures them; a screen rises above its desk, a chair's back seen in front of the desk does not; 0 = off)",
+        min=0.0,
+        max=5.0,
     )
     grid_margin_m: float = param(
         2.0,
