@@ -584,6 +584,15 @@ def test_an_object_whose_points_stay_lower_than_its_class_reaches_is_not_emitted
     assert s.frames > 0 and s.top_count == 0 and s.top_m is None
 
 
+@pytest.mark.parametrize("n", [1, 2, 7, 400])
+def test_the_box_height_quantile_is_numpys(n: int) -> None:
+    from toolkit.mapping import _quantile
+
+    values = np.random.default_rng(n).normal(0.7, 0.2, n)
+    for q in (0.0, 0.5, 0.9, 1.0):
+        assert _quantile(values, q) == pytest.approx(float(np.quantile(values, q)), abs=1e-12)
+
+
 def test_min_tops_parse_and_reject_bad_entries() -> None:
     assert min_tops(["desk=0.6", "tv=1.0"], ("sofa", "desk")).tolist() == [0.0, 0.6]
     for bad in ("desk", "desk=", "desk=-0.1", "desk=high", "desk=nan"):
