@@ -184,6 +184,16 @@ def segment_object(
     return keep & (z >= edges[k_lo]) & (z < edges[k_hi + 1])
 
 
+def quantile(values: NDArray[np.floating], q: float) -> float:
+    """``np.quantile(values, q)`` (its default, linear interpolation) by a partial sort: on a box's few
+    hundred points numpy's general path costs about 0.1 ms, this one 30 times less."""
+    pos = q * (len(values) - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(values) - 1)
+    part = np.partition(values, (lo, hi))
+    return float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
+
+
 def footprint_cells(
     points_map: NDArray[np.float64],
     cam_xy: tuple[float, float],
@@ -224,7 +234,7 @@ def footprint_cells(
         if evals[1] > 0 and 4 * math.sqrt(evals[1]) >= 2 * grid.resolution_m and evals[0] < 0.25 * evals[1]:
             n = evecs[:, 0] if float(np.dot(evecs[:, 0], view)) >= 0 else -evecs[:, 0]
     r = (xy - centre) @ n  # (N,) metres along the normal
-    r_end = float(np.percentile(r, 5)) + depth_m
+    r_end = quantile(r, 0.05) + depth_m
     step = 0.5 * grid.resolution_m
     n_steps = int(np.ceil(max(0.0, r_end - float(r.min())) / step)) + 1
     t = np.arange(n_steps) * step  # (S,) metres beyond each point
@@ -240,7 +250,7 @@ def footprint_cells(
             float(np.cos(yaw)), float(np.sin(yaw)), float(grid.resolution_m), grid.data, occupied, first, kept,
         )  # fmt: skip
         surface = np.unique(first[first >= 0])
-        behind = np.setdiff1d(np.unique(kept[:k]), surface)
+        behind = np.setdiff1d(np.unique(kept[:k]), surface, assume_unique=True)
     elif backend == "numpy":
         pts = xy[:, None, :] + n[None, None, :] * t[None, :, None]  # (N, S, 2)
         cr = grid.world_to_cell(pts.reshape(-1, 2)).reshape(len(r), n_steps, 2)

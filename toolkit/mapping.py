@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
-from toolkit.localise import box_pixels, footprint_cells, localise, segment_object, to_cell, to_map
+from toolkit.localise import box_pixels, footprint_cells, localise, quantile, segment_object, to_cell, to_map
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
@@ -158,16 +158,6 @@ def stands_on(entries: list[str]) -> dict[str, set[str]]:
     return out
 
 
-def _quantile(values: NDArray[np.float64], q: float) -> float:
-    """``np.quantile(values, q)`` (its linear interpolation) by a partial sort: 30x faster on a box's
-    few hundred points, where numpy's general path costs about 0.1 ms."""
-    pos = q * (len(values) - 1)
-    lo = math.floor(pos)
-    hi = min(lo + 1, len(values) - 1)
-    part = np.partition(values, (lo, hi))
-    return float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
-
-
 def _heading_and_hfov(frame: Frame) -> tuple[tuple[float, float], float, float]:
     assert frame.T_map_cam is not None
     z = frame.T_map_cam[:3, 2]
@@ -195,7 +185,11 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
     c1, r1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
     if c1 <= c0 or r1 <= r0:
         return 0.0
-    return float(np.count_nonzero(depth_m[r0:r1, c0:c1])) / ((r1 - r0) * (c1 - c0))
+    box = depth_m[r0:r1, c0:c1]
+    # On a float32 image count the pixels by their bits (a float is non-zero when a bit other than
+    # the sign's is set): the same count, 10x faster than on the floats.
+    valid = np.count_nonzero(box.view(np.uint32) << np.uint32(1)) if box.dtype == np.float32 else np.count_nonzero(box)
+    return float(valid) / ((r1 - r0) * (c1 - c0))
 
 
 def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
@@ -373,7 +367,7 @@ class MapBuilder:
             obj = obj[np.linspace(0, len(obj) - 1, mc.max_points).astype(np.int64)]
         obj_map = obj @ frame.T_map_cam[:3, :3].T + frame.T_map_cam[:3, 3]
         surface, behind = footprint_cells(obj_map, cam_xy, depth_prior, grid)
-        top = _quantile(obj_map[:, 2], mc.top_quantile)
+        top = quantile(obj_map[:, 2], mc.top_quantile)
         return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind, top
 
     # ------------------------------------------------------------------------------------------ grid

@@ -586,11 +586,29 @@ def test_an_object_whose_points_stay_lower_than_its_class_reaches_is_not_emitted
 
 @pytest.mark.parametrize("n", [1, 2, 7, 400])
 def test_the_box_height_quantile_is_numpys(n: int) -> None:
-    from toolkit.mapping import _quantile
+    from toolkit.localise import quantile
 
     values = np.random.default_rng(n).normal(0.7, 0.2, n)
-    for q in (0.0, 0.5, 0.9, 1.0):
-        assert _quantile(values, q) == pytest.approx(float(np.quantile(values, q)), abs=1e-12)
+    for q in (0.0, 0.05, 0.5, 0.9, 1.0):
+        assert quantile(values, q) == pytest.approx(float(np.quantile(values, q)), abs=1e-12)
+
+
+def test_the_raw_depth_share_counts_what_numpy_counts() -> None:
+    """Counted on the bits of a float32 image: -0.0 is no depth, NaN and negatives are (as np.count_nonzero has it)."""
+    from toolkit.mapping import _raw_fraction
+
+    depth = np.random.default_rng(3).uniform(0.5, 4.0, (60, 80)).astype(np.float32)
+    depth[::3, ::2] = 0.0
+    depth[1::7, 1::5] = -0.0
+    depth[2, 2:9] = np.nan
+    depth[4, 4] = -1.0
+    depth[5, 5] = np.float32(1e-45)  # the smallest subnormal is not zero
+    for box in ((0, 0, 80, 60), (3.2, 1.5, 41.7, 33.9), (70, 50, 200, 200), (10, 10, 10, 20)):
+        x0, y0, x1, y1 = box
+        c0, r0, c1, r1 = max(0, int(x0)), max(0, int(y0)), min(80, math.ceil(x1)), min(60, math.ceil(y1))
+        want = np.count_nonzero(depth[r0:r1, c0:c1]) / max(1, (r1 - r0) * (c1 - c0)) if c1 > c0 and r1 > r0 else 0.0
+        assert _raw_fraction(depth, np.array(box, np.float32)) == want
+        assert _raw_fraction(depth.astype(np.float64), np.array(box, np.float32)) == want
 
 
 def test_min_tops_parse_and_reject_bad_entries() -> None:
