@@ -15,9 +15,10 @@ from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cells
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
+from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.mapping import MapBuilder, known_window, min_tops, object_depths, stands_on
 from toolkit.records import Detections, Frame, OccupancyGrid
-from toolkit.semantic_map import SemanticMap
+from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
 CLASSES = ("sofa", "chair")
 # REP-103 optical frame in a body frame looking along +x (x forward, z up).
@@ -385,12 +386,18 @@ def test_a_frame_without_pose_is_refused() -> None:
         MapBuilder(CLASSES).observe(dataclasses.replace(frame, T_map_cam=None), dets)
 
 
-def test_regions_holding_one_instance_become_one_object() -> None:
-    from toolkit.map_rules import without_fragments
-    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
+def _map_object(
+    i: int, label: str, rect: tuple[int, int, int, int], support: ObjectSupport, cells: int | None = None
+) -> MapObject:
+    """A map object for the map rules: its cell rectangle ``(x, y, w, h)``, its support, and as many
+    cells as the rectangle holds unless told."""
+    x, y, w, h = rect
+    return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h if cells is None else cells, 1, 0, None, support)
 
+
+def test_regions_holding_one_instance_become_one_object() -> None:
     def obj(i: int, label: str, cells: int, instances: tuple[int, ...]) -> MapObject:
-        return MapObject(i, label, 0, 0, 1, 1, (0.0, 0.0, 0.1, 0.1), 0.9, cells, 1, 0, None, ObjectSupport(9, 3, 0.0, instances))
+        return _map_object(i, label, (0, 0, 1, 1), ObjectSupport(9, 3, 0.0, instances), cells)
 
     smap = SemanticMap(
         (
@@ -417,12 +424,8 @@ def test_regions_holding_one_instance_become_one_object() -> None:
 
 
 def test_an_object_inside_a_much_better_seen_object_of_another_class_is_a_confusion() -> None:
-    from toolkit.map_rules import without_confusions
-    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
-
     def obj(i: int, label: str, rect: tuple[int, int, int, int], frames: int) -> MapObject:
-        x, y, w, h = rect
-        return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h, 1, 0, None, ObjectSupport(frames, 3, 0.0, ()))
+        return _map_object(i, label, rect, ObjectSupport(frames, 3, 0.0, ()))
 
     chair = obj(1, "chair", (20, 8, 19, 29), 241)
     smap = SemanticMap(
@@ -456,13 +459,8 @@ def test_an_object_inside_a_much_better_seen_object_of_another_class_is_a_confus
 
 
 def test_a_tv_on_no_desk_or_cabinet_needs_a_high_mean_score() -> None:
-    from toolkit.map_rules import without_unsupported
-    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
-
     def obj(i: int, label: str, rect: tuple[int, int, int, int], mean_score: float) -> MapObject:
-        x, y, w, h = rect
-        support = ObjectSupport(50, 40, 0.0, (), 100, mean_score * 40)
-        return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h, 1, 0, None, support)
+        return _map_object(i, label, rect, ObjectSupport(50, 40, 0.0, (), 100, mean_score * 40))
 
     smap = SemanticMap(
         (
@@ -491,13 +489,10 @@ def test_a_tv_on_no_desk_or_cabinet_needs_a_high_mean_score() -> None:
 def test_a_tv_on_a_desk_must_rise_above_it() -> None:
     """A screen on a desk reaches well above the desk's top; a chair's back in front of the desk,
     called a tv, barely does."""
-    from toolkit.map_rules import without_unsupported
-    from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
     def obj(i: int, label: str, rect: tuple[int, int, int, int], top: float | None, score: float = 0.95) -> MapObject:
-        x, y, w, h = rect
-        support = ObjectSupport(50, 40, 0.0, (), 100, score * 40, 0.0 if top is None else top * 20, 0 if top is None else 20)
-        return MapObject(i, label, x, y, w, h, (0.0, 0.0, 0.1, 0.1), 0.9, w * h, 1, 0, None, support)
+        tops = (0.0, 0) if top is None else (top * 20, 20)
+        return _map_object(i, label, rect, ObjectSupport(50, 40, 0.0, (), 100, score * 40, *tops))
 
     objects = (
         obj(1, "desk", (10, 10, 20, 10), 0.72),
