@@ -1,4 +1,13 @@
-"""The numba kernel of :mod:`toolkit.repair` (imported lazily: importing numba costs about half a second)."""
+"""The numba kernel of :mod:`toolkit.repair` (imported lazily: importing numba costs about half a second).
+
+The kernel fills invalid pixels in groups of ``LANES`` at a time, each lane one pixel. Every loop
+over the lanes runs the same operation on 64 independent pixels, so LLVM vectorises it (the loads
+of the window's samples stay scalar gathers), and each pixel keeps its own running sums in the same
+order as a pixel-by-pixel loop would. Two costs of the one-pixel-at-a-time form go away: the chain
+of dependent additions into one ``num`` / ``den`` pair (121 adds of 4 cycles each for an 11-px
+window), and the median's rank counting, replaced by a sorting network applied to all lanes at
+once (data-independent, so it has no branches to mispredict).
+"""
 
 from __future__ import annotations
 
@@ -10,14 +19,48 @@ import numpy as np
 # TBB would be tried first and warns when the system's TBB is older than numba wants; OpenMP is fine.
 nb.config.THREADING_LAYER = "omp"
 
-__all__ = ["fill"]
+__all__ = ["LANES", "fill", "median_network"]
+
+#: Pixels filled together. 64 float32 make the lane loops long enough for LLVM's loop vectoriser
+#: (with 8 or 16 it unrolls them fully and then leaves them scalar).
+LANES = 64
+_UL = np.uintp(LANES)
+#: Stands for an invalid sample in the median's network: it sorts after every depth.
+_BIG = np.float32(3.0e38)
+
+
+def median_network(n: int) -> np.ndarray:
+    """Comparators ``(i, j)``, ``i < j``, that put the ``(n + 1) // 2`` smallest of ``n`` values in
+    order at positions ``0 .. (n - 1) // 2`` (Batcher's odd-even merge sort, padded to a power of
+    two, with the comparators that cannot reach those positions removed). Enough for the lower
+    median of any ``m <= n`` valid values when the invalid ones sort last."""
+    size = 1
+    while size < n:
+        size *= 2
+    pairs: list[tuple[int, int]] = []
+    p = 1
+    while p < size:
+        k = p
+        while k >= 1:
+            for j in range(k % p, size - k, 2 * k):
+                for i in range(min(k, size - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p) and i + j + k < n:
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    needed = set(range((n + 1) // 2))
+    kept: list[tuple[int, int]] = []
+    for a, b in reversed(pairs):
+        if a in needed or b in needed:
+            kept.append((a, b))
+            needed |= {a, b}
+    return np.array(kept[::-1], dtype=np.uintp).reshape(-1, 2)
 
 
 @nb.njit(cache=True, nogil=True)
 def _lower_median(buf, m):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
-    """The lower median of ``buf[:m]`` by counting ranks (no data-dependent branches in the inner
-    loop, so it vectorises; for the at most 36 lattice samples it beats quickselect's mispredictions).
-    Ties are ranked by position, so exactly one sample has each rank."""
+    """The lower median of ``buf[:m]`` by counting ranks (for the rare pixel whose lattice holds no
+    valid sample and whose whole window is searched instead)."""
     k = (m - 1) // 2
     for a in range(m):
         va = buf[a]
@@ -31,83 +74,154 @@ def _lower_median(buf, m):  # type: ignore[no-untyped-def]  # pragma: no cover -
 
 
 @nb.njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def fill(pad, gpad, flat, ws, mode, lut, lut_scale, inv_2s2, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """Fill the pixels ``flat`` (indices into ``out`` raveled) from the valid pixels around them (see
     :mod:`toolkit.repair`).
 
     ``pad`` is the depth with ``r = window // 2`` zero pixels added on every side (``gpad`` the
-    guide, likewise, or a 1x1 dummy), so every window is whole: the loops have a fixed length and
-    unsigned indices, which lets LLVM vectorise them. ``mode``: 0 spatial only, 1 range term
-    against the window's lattice median depth, 2 against the guide. The range weight
+    guide, likewise, or a 1x1 dummy), so every window is whole and every sample of pixel ``l`` at
+    window offset ``(jj, ii)`` lies at ``base[l] + jj * padded_width + ii``. ``mode``: 0 spatial
+    only, 1 range term against the window's lattice median depth (``net`` is
+    :func:`median_network` of the lattice's size), 2 against the guide. The range weight
     ``exp(-d^2 / 2 sigma^2)`` is read from ``lut`` at ``|d| * lut_scale``; the table's last entry is
     0 and takes every larger ``|d|`` (beyond 9 sigmas, a weight under 3e-18). In mode 1 the median
     sample itself weighs 1 x its spatial weight, so those dropped weights change nothing a float
     can hold; in mode 2 a pixel whose every weight fell beyond the table is computed exactly.
-    Work is split into chunks that allocate their scratch buffer once.
+    ``pad`` and ``gpad`` must be finite (the caller maps NaN and infinities to 0).
     """
     win = ws.shape[0]
     r = win // 2
+    pw = np.uintp(pad.shape[1])
+    pf = pad.ravel()
+    gf = gpad.ravel()
+    of = out.ravel()
     n = flat.shape[0]
-    width = out.shape[1]  # the image has fewer than 2^32 pixels (checked by the caller)
-    top = np.int32(lut.shape[0] - 1)
+    width = np.uint32(out.shape[1])  # the image has fewer than 2^32 pixels (checked by the caller)
+    topf = np.float32(lut.shape[0] - 1)
     lat0 = (r + 1) % 2
-    n_chunks = min(n, 64)
+    nq = ((win - lat0 + 1) // 2) ** 2
+    centre = np.uintp(r) * pw + np.uintp(r)
+    n_groups = (n + LANES - 1) // LANES
+    n_chunks = min(n_groups, 64)
     for c in nb.prange(n_chunks):
+        srt = np.empty(nq * LANES, np.float32)
         buf = np.empty(win * win, np.float32)
-        for k in range(c * n // n_chunks, (c + 1) * n // n_chunks):
-            f = np.uint32(flat[k])
-            y = np.uintp(f // np.uint32(width))
-            x = np.uintp(f - np.uint32(y) * np.uint32(width))
-            ref = np.float32(0.0)
+        base = np.empty(LANES, np.uintp)
+        nvalid = np.empty(LANES, np.int32)
+        ok = np.empty(LANES, np.bool_)
+        ref = np.zeros(LANES, np.float32)
+        vv = np.empty(LANES, np.float32)
+        ww = np.empty(LANES, np.float32)
+        qq = np.empty(LANES, np.uintp)
+        num = np.empty(LANES, np.float32)
+        den = np.empty(LANES, np.float32)
+        for g in range(c * n_groups // n_chunks, (c + 1) * n_groups // n_chunks):
+            k0 = g * LANES
+            cnt = min(LANES, n - k0)
+            # Lanes past the last pixel repeat it; their results are not written.
+            for l in range(LANES):
+                f = np.uint32(flat[k0 + min(l, cnt - 1)])
+                y = f // width
+                base[l] = np.uintp(y) * pw + np.uintp(f - y * width)
+                ok[l] = True
             if mode == 1:
-                # Lower median over the lattice of odd offsets (every second row and column), or over
-                # the whole window when the lattice holds no valid pixel. Padding is 0 (invalid).
-                m = 0
+                # Lower median over the lattice of odd offsets (every second row and column): each
+                # lane's samples, invalid ones as _BIG, sorted by the network across all lanes.
+                for l in range(LANES):
+                    nvalid[l] = 0
+                q = 0
                 for jj in range(lat0, win, 2):
                     for ii in range(lat0, win, 2):
-                        v = pad[y + np.uintp(jj), x + np.uintp(ii)]
-                        buf[m] = v
-                        m += v > 0
-                if m == 0:
+                        off = np.uintp(jj) * pw + np.uintp(ii)
+                        row = np.uintp(q) * _UL
+                        for l in range(LANES):
+                            vv[l] = pf[base[l] + off]
+                        for l in range(LANES):
+                            v = vv[l]
+                            srt[row + np.uintp(l)] = v if v > 0 else _BIG
+                            nvalid[l] += v > 0
+                        q += 1
+                for p in range(net.shape[0]):
+                    i = net[p, 0] * _UL
+                    j = net[p, 1] * _UL
+                    for l in range(LANES):
+                        ul = np.uintp(l)
+                        a = srt[i + ul]
+                        b = srt[j + ul]
+                        srt[i + ul] = min(a, b)
+                        srt[j + ul] = max(a, b)
+                for l in range(cnt):
+                    m = nvalid[l]
+                    if m > 0:
+                        ref[l] = srt[np.uintp((m - 1) // 2) * _UL + np.uintp(l)]
+                        continue
+                    # No valid lattice sample: the lower median of the whole window, if any.
                     for jj in range(win):
                         for ii in range(win):
-                            v = pad[y + np.uintp(jj), x + np.uintp(ii)]
+                            v = pf[base[l] + np.uintp(jj) * pw + np.uintp(ii)]
                             buf[m] = v
                             m += v > 0
-                if m == 0:
-                    continue
-                ref = _lower_median(buf, m)
+                    ok[l] = m > 0
+                    ref[l] = _lower_median(buf, m) if m > 0 else np.float32(0.0)
+                for l in range(cnt, LANES):
+                    ref[l] = ref[cnt - 1]
             elif mode == 2:
-                ref = gpad[y + np.uintp(r), x + np.uintp(r)]
-            num = np.float32(0.0)
-            den = np.float32(0.0)
+                for l in range(LANES):
+                    ref[l] = gf[base[l] + centre]
+            for l in range(LANES):
+                num[l] = np.float32(0.0)
+                den[l] = np.float32(0.0)
             for jj in range(win):
                 for ii in range(win):
-                    v = pad[y + np.uintp(jj), x + np.uintp(ii)]
-                    wt = ws[np.uintp(jj), np.uintp(ii)]
-                    if mode != 0:
-                        d = (v - ref) if mode == 1 else (gpad[y + np.uintp(jj), x + np.uintp(ii)] - ref)
-                        q = min(np.int32(abs(d) * lut_scale + np.float32(0.5)), top)
-                        wt = wt * lut[np.uintp(q)]
-                    wt = wt if v > 0 else np.float32(0.0)
-                    num += wt * v
-                    den += wt
-            if den == 0 and mode == 2:
-                # Every neighbour's guide differs by more than 9 sigmas: the exact (tiny) weights,
-                # scaled by the largest so that they do not underflow (the fill is a ratio).
-                lo = np.float32(np.inf)
-                for jj in range(win):
-                    for ii in range(win):
-                        if pad[y + np.uintp(jj), x + np.uintp(ii)] > 0:
-                            d = gpad[y + np.uintp(jj), x + np.uintp(ii)] - ref
-                            lo = min(lo, d * d)
-                for jj in range(win):
-                    for ii in range(win):
-                        v = pad[y + np.uintp(jj), x + np.uintp(ii)]
-                        if v > 0:
-                            d = gpad[y + np.uintp(jj), x + np.uintp(ii)] - ref
-                            wt = ws[np.uintp(jj), np.uintp(ii)] * math.exp(-(d * d - lo) * inv_2s2)
-                            num += wt * v
-                            den += wt
-            if den > 0:
-                out[y, x] = num / den
+                    off = np.uintp(jj) * pw + np.uintp(ii)
+                    w0 = ws[np.uintp(jj), np.uintp(ii)]
+                    for l in range(LANES):
+                        vv[l] = pf[base[l] + off]
+                    if mode == 0:
+                        for l in range(LANES):
+                            v = vv[l]
+                            wt = w0 if v > 0 else np.float32(0.0)
+                            num[l] += wt * v
+                            den[l] += wt
+                        continue
+                    if mode == 1:
+                        for l in range(LANES):
+                            d = vv[l] - ref[l]
+                            qq[l] = np.uintp(np.int32(min(abs(d) * lut_scale + np.float32(0.5), topf)))
+                    else:
+                        for l in range(LANES):
+                            d = gf[base[l] + off] - ref[l]
+                            qq[l] = np.uintp(np.int32(min(abs(d) * lut_scale + np.float32(0.5), topf)))
+                    for l in range(LANES):
+                        ww[l] = lut[qq[l]]
+                    for l in range(LANES):
+                        v = vv[l]
+                        wt = w0 * ww[l]
+                        wt = wt if v > 0 else np.float32(0.0)
+                        num[l] += wt * v
+                        den[l] += wt
+            if mode == 2:
+                for l in range(cnt):
+                    if den[l] > 0:
+                        continue
+                    # Every neighbour's guide differs by more than 9 sigmas: the exact (tiny) weights,
+                    # scaled by the largest so that they do not underflow (the fill is a ratio).
+                    lo = np.float32(np.inf)
+                    for jj in range(win):
+                        for ii in range(win):
+                            off = np.uintp(jj) * pw + np.uintp(ii)
+                            if pf[base[l] + off] > 0:
+                                d = gf[base[l] + off] - ref[l]
+                                lo = min(lo, d * d)
+                    for jj in range(win):
+                        for ii in range(win):
+                            off = np.uintp(jj) * pw + np.uintp(ii)
+                            v = pf[base[l] + off]
+                            if v > 0:
+                                d = gf[base[l] + off] - ref[l]
+                                wt = ws[np.uintp(jj), np.uintp(ii)] * math.exp(-(d * d - lo) * inv_2s2)
+                                num[l] += wt * v
+                                den[l] += wt
+            for l in range(cnt):
+                if ok[l] and den[l] > 0:
+                    of[np.uint32(flat[k0 + l])] = num[l] / den[l]

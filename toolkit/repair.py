@@ -1,6 +1,6 @@
 """Depth repair: the paper's bilateral-style fill of invalid depth pixels, on CPU (numba) and torch (CPU/CUDA).
 
-For every invalid pixel ``p = (x, y)`` (depth 0) and the **valid** pixels ``q = (i, j)`` of its
+For every invalid pixel ``p = (x, y)`` (depth 0; NaN, infinite and negative depths count as 0) and the **valid** pixels ``q = (i, j)`` of its
 ``window_px`` x ``window_px`` window::
 
     D(p) = sum_q w(q) D(q) / sum_q w(q),
@@ -25,7 +25,8 @@ nearest valid pixel; what is still unreached stays 0 and is reported in the ``un
 invented. ``crop_rows`` leaves that many rows at the top and bottom untouched (the paper skips 12).
 
 Backends: :func:`repair_reference` is the literal formula in plain Python (slow; the tests' yardstick);
-``numba`` runs the same arithmetic compiled and parallel over the invalid pixels; ``torch`` gathers the
+``numba`` runs the same arithmetic compiled, 64 invalid pixels at a time in vector lanes (the median by
+a sorting network) and parallel over groups of them; ``torch`` gathers the
 windows of all invalid pixels of a batch ``(N, H, W)`` at once on CPU or CUDA.
 """
 
@@ -88,6 +89,18 @@ def _check(depth: np.ndarray, guide: np.ndarray | None, cfg: RepairConfig) -> No
             raise UsageError(f"guide shape {guide.shape} differs from depth shape {depth.shape}")
 
 
+def _finite(a: np.ndarray, *, nonnegative: bool) -> np.ndarray:
+    """``a`` as float32 with NaN, infinities (and with ``nonnegative`` negative values) replaced by 0,
+    the invalid depth; copied only when there is one."""
+    a = np.asarray(a, dtype=np.float32)
+    if np.isfinite(a).all() and (not nonnegative or a.size == 0 or a.min() >= 0):
+        return a
+    bad = ~np.isfinite(a)
+    if nonnegative:
+        bad |= a < 0
+    return np.where(bad, np.float32(0.0), a)
+
+
 def _sigma_r(cfg: RepairConfig) -> float:
     """The range sigma of the configured reference (metres for median, guide units for guide)."""
     return cfg.sigma_guide if cfg.range_ref == "guide" else cfg.sigma_range
@@ -128,6 +141,8 @@ def _lattice(c: int, r: int, n: int) -> range:
 def repair_reference(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.ndarray | None = None) -> RepairResult:
     """The formula, pixel by pixel in plain Python (for tests on small images; about 10 µs per neighbour)."""
     cfg = cfg or RepairConfig()
+    depth_m = _finite(depth_m, nonnegative=True)
+    guide = None if guide is None else _finite(guide, nonnegative=False)
     _check(depth_m, guide, cfg)
     if depth_m.ndim == 3:
         parts = [repair_reference(d, cfg, None if guide is None else guide[k]) for k, d in enumerate(depth_m)]
@@ -206,6 +221,20 @@ def _spatial_kernel_cached(window_px: int, sigma_px: float) -> NDArray[np.float3
 _MODES = {"none": 0, "median": 1, "guide": 2}
 
 
+@functools.lru_cache(maxsize=8)
+def _median_network(window_px: int) -> NDArray[np.uintp]:
+    """The kernel's sorting network for the lattice of a ``window_px`` window (cached, read-only)."""
+    from toolkit import _repair_kernel
+
+    lat0 = (window_px // 2 + 1) % 2
+    net = _repair_kernel.median_network(((window_px - lat0 + 1) // 2) ** 2)
+    net.flags.writeable = False
+    return net
+
+
+_NO_NETWORK = np.zeros((0, 2), np.uintp)
+
+
 def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> Depth:
     kernel = _numba_kernel()
     ws = _spatial_kernel_cached(cfg.window_px, cfg.sigma_space_px)
@@ -216,12 +245,14 @@ def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> 
     r = cfg.window_px // 2
     gpad = np.pad(g, r) if guide is not None else g
     inv_2s2 = np.float32(1.0 / (2 * _sigma_r(cfg) ** 2))
+    mode = _MODES[cfg.range_ref]
+    net = _median_network(cfg.window_px) if mode == 1 else _NO_NETWORK
     for _ in range(_passes(cfg)):
         flat = np.flatnonzero(elig & (src == 0))
         if flat.size == 0:
             break
         out = src.copy()
-        kernel(np.pad(src, r), gpad, flat, ws, _MODES[cfg.range_ref], lut, np.float32(lut_scale), inv_2s2, out)
+        kernel(np.pad(src, r), gpad, flat, ws, mode, net, lut, np.float32(lut_scale), inv_2s2, out)
         src = out
     return src
 
@@ -320,7 +351,8 @@ def repair_depth(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.ndar
     """Repair ``(H, W)`` or ``(N, H, W)`` float32 metres (0 = invalid) with ``cfg.backend``.
 
     Args:
-        depth_m: depth in metres; 0 marks invalid pixels.
+        depth_m: depth in metres; 0 marks invalid pixels, and so do NaN, infinities and negative
+            values (the result holds 0 or a fill there).
         cfg: window, sigmas, range reference, passes, cropped rows, backend and device.
         guide: for ``range_ref = guide``, a registered gray image (0-255) of the same shape.
 
@@ -328,7 +360,8 @@ def repair_depth(depth_m: Depth, cfg: RepairConfig | None = None, guide: np.ndar
         UsageError: bad shapes, a missing guide, or CUDA asked for and absent.
     """
     cfg = cfg or RepairConfig()
-    depth_m = np.asarray(depth_m, dtype=np.float32)
+    depth_m = _finite(depth_m, nonnegative=True)
+    guide = None if guide is None else _finite(guide, nonnegative=False)
     _check(depth_m, guide, cfg)
     invalid = depth_m == 0
     if cfg.backend == "torch":

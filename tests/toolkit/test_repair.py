@@ -77,6 +77,71 @@ def test_torch_batch_equals_frame_by_frame() -> None:
         assert np.abs(batch[k] - repair_reference(frames[k], cfg).depth).max() < 1e-3
 
 
+def test_the_median_network_orders_the_lower_half_of_every_input() -> None:
+    """The kernel's sorting network leaves the (n + 1) // 2 smallest values in order at the front,
+    with ties and with the invalid marker (sorting last) among them: what the lower median of any
+    m <= n valid samples needs."""
+    from toolkit._repair_kernel import median_network
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 9, 25, 36, 49):
+        net = median_network(n)
+        assert net.ndim == 2 and (net[:, 0] < net[:, 1]).all() and (net < n).all()
+        for trial in range(300):
+            v = rng.integers(0, 4, n).astype(np.float32) if trial % 2 else rng.random(n, dtype=np.float32)
+            v[rng.random(n) < 0.3] = 3.0e38
+            w = v.copy()
+            for i, j in net:
+                w[i], w[j] = min(w[i], w[j]), max(w[i], w[j])
+            half = (n + 1) // 2
+            assert np.array_equal(w[:half], np.sort(v)[:half]), (n, trial)
+
+
+def test_a_hole_whose_lattice_holds_no_valid_pixel_uses_the_whole_window() -> None:
+    """Valid depth only at even rows and columns: a hole at (even, odd) or (odd, even) finds nothing on
+    its lattice of odd offsets and takes the lower median of its whole window, a hole at (odd, odd)
+    the lattice's; both kinds share the kernel's groups of pixels."""
+    rng = np.random.default_rng(5)
+    h, w = 30, 34
+    d = rng.uniform(1.0, 3.0, (h, w)).astype(np.float32)
+    yy, xx = np.mgrid[:h, :w]
+    d[(yy % 2 == 1) | (xx % 2 == 1)] = 0
+    cfg = RepairConfig(range_ref="median", sigma_range=0.3)
+    ref = repair_reference(d, cfg)
+    got = repair_depth(d, cfg)
+    assert np.array_equal(got.filled, ref.filled)
+    assert got.filled[(yy % 2) != (xx % 2)].mean() > 0.9
+    assert np.abs(got.depth - ref.depth).max() < 1e-3
+
+
+def test_a_full_frame_agrees_between_the_numba_and_torch_backends() -> None:
+    """A 512x424 frame: tens of thousands of holes, so the numba kernel runs many groups of pixels
+    in every chunk, with a short last group."""
+    d, _ = _scene(seed=4, h=424, w=512)
+    for ref in ("median", "none"):
+        cfg = RepairConfig(range_ref=ref)
+        a = repair_depth(d, cfg)
+        b = repair_depth(d, dataclasses.replace(cfg, backend="torch", device="cpu"))
+        assert a.filled.sum() > 20000 and a.filled.sum() % 64
+        assert np.array_equal(a.filled, b.filled)
+        assert np.abs(a.depth - b.depth).max() < 1e-3
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch", "reference"])
+def test_nan_infinite_and_negative_depths_are_invalid(backend: str) -> None:
+    """Such values (a 32FC1 image marks missing depth with NaN) are filled like 0 and never spread."""
+    d, _ = _scene()
+    bad = d.copy()
+    bad[5, 5], bad[6, 30], bad[25, 8], bad[30, 40] = np.nan, np.inf, -np.inf, -1.0
+    clean = np.where(np.isfinite(bad) & (bad > 0), bad, 0).astype(np.float32)
+    cfg = RepairConfig(range_ref="median", backend="torch" if backend == "torch" else "numba", device="cpu")
+    run = repair_reference if backend == "reference" else repair_depth
+    got, want = run(bad, cfg), run(clean, cfg)
+    assert np.isfinite(got.depth).all()
+    assert np.array_equal(got.depth, want.depth)
+    assert got.filled[5, 5] and got.filled[30, 40]
+
+
 def test_valid_pixels_are_untouched_and_out_of_reach_stays_zero() -> None:
     d, _ = _scene()
     d[:, :] = np.where(d > 0, d, 0)
