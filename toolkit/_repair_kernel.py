@@ -79,8 +79,8 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
     :mod:`toolkit.repair`).
 
     ``pad`` is the depth with ``r = window // 2`` zero pixels added on every side (``gpad`` the
-    guide, likewise, or a 1x1 dummy), so every window is whole and every sample of pixel ``l`` at
-    window offset ``(jj, ii)`` lies at ``base[l] + jj * padded_width + ii``. ``mode``: 0 spatial
+    guide, likewise, or a 1x1 dummy), so every window is whole and every sample of the pixel in lane ``ln`` at
+    window offset ``(jj, ii)`` lies at ``base[ln] + jj * padded_width + ii``. ``mode``: 0 spatial
     only, 1 range term against the window's lattice median depth (``net`` is
     :func:`median_network` of the lattice's size), 2 against the guide. The range weight
     ``exp(-d^2 / 2 sigma^2)`` is read from ``lut`` at ``|d| * lut_scale``; the table's last entry is
@@ -119,90 +119,90 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
             k0 = g * LANES
             cnt = min(LANES, n - k0)
             # Lanes past the last pixel repeat it; their results are not written.
-            for l in range(LANES):
-                f = np.uint32(flat[k0 + min(l, cnt - 1)])
+            for ln in range(LANES):
+                f = np.uint32(flat[k0 + min(ln, cnt - 1)])
                 y = f // width
-                base[l] = np.uintp(y) * pw + np.uintp(f - y * width)
-                ok[l] = True
+                base[ln] = np.uintp(y) * pw + np.uintp(f - y * width)
+                ok[ln] = True
             if mode == 1:
                 # Lower median over the lattice of odd offsets (every second row and column): each
                 # lane's samples, invalid ones as _BIG, sorted by the network across all lanes.
-                for l in range(LANES):
-                    nvalid[l] = 0
+                for ln in range(LANES):
+                    nvalid[ln] = 0
                 q = 0
                 for jj in range(lat0, win, 2):
                     for ii in range(lat0, win, 2):
                         off = np.uintp(jj) * pw + np.uintp(ii)
                         row = np.uintp(q) * _UL
-                        for l in range(LANES):
-                            vv[l] = pf[base[l] + off]
-                        for l in range(LANES):
-                            v = vv[l]
-                            srt[row + np.uintp(l)] = v if v > 0 else _BIG
-                            nvalid[l] += v > 0
+                        for ln in range(LANES):
+                            vv[ln] = pf[base[ln] + off]
+                        for ln in range(LANES):
+                            v = vv[ln]
+                            srt[row + np.uintp(ln)] = v if v > 0 else _BIG
+                            nvalid[ln] += v > 0
                         q += 1
                 for p in range(net.shape[0]):
                     i = net[p, 0] * _UL
                     j = net[p, 1] * _UL
-                    for l in range(LANES):
-                        ul = np.uintp(l)
+                    for ln in range(LANES):
+                        ul = np.uintp(ln)
                         a = srt[i + ul]
                         b = srt[j + ul]
                         srt[i + ul] = min(a, b)
                         srt[j + ul] = max(a, b)
-                for l in range(cnt):
-                    m = nvalid[l]
+                for ln in range(cnt):
+                    m = nvalid[ln]
                     if m > 0:
-                        ref[l] = srt[np.uintp((m - 1) // 2) * _UL + np.uintp(l)]
+                        ref[ln] = srt[np.uintp((m - 1) // 2) * _UL + np.uintp(ln)]
                         continue
                     # No valid lattice sample: the lower median of the whole window, if any.
                     for jj in range(win):
                         for ii in range(win):
-                            v = pf[base[l] + np.uintp(jj) * pw + np.uintp(ii)]
+                            v = pf[base[ln] + np.uintp(jj) * pw + np.uintp(ii)]
                             buf[m] = v
                             m += v > 0
-                    ok[l] = m > 0
-                    ref[l] = _lower_median(buf, m) if m > 0 else np.float32(0.0)
-                for l in range(cnt, LANES):
-                    ref[l] = ref[cnt - 1]
+                    ok[ln] = m > 0
+                    ref[ln] = _lower_median(buf, m) if m > 0 else np.float32(0.0)
+                for ln in range(cnt, LANES):
+                    ref[ln] = ref[cnt - 1]
             elif mode == 2:
-                for l in range(LANES):
-                    ref[l] = gf[base[l] + centre]
-            for l in range(LANES):
-                num[l] = np.float32(0.0)
-                den[l] = np.float32(0.0)
+                for ln in range(LANES):
+                    ref[ln] = gf[base[ln] + centre]
+            for ln in range(LANES):
+                num[ln] = np.float32(0.0)
+                den[ln] = np.float32(0.0)
             for jj in range(win):
                 for ii in range(win):
                     off = np.uintp(jj) * pw + np.uintp(ii)
                     w0 = ws[np.uintp(jj), np.uintp(ii)]
-                    for l in range(LANES):
-                        vv[l] = pf[base[l] + off]
+                    for ln in range(LANES):
+                        vv[ln] = pf[base[ln] + off]
                     if mode == 0:
-                        for l in range(LANES):
-                            v = vv[l]
+                        for ln in range(LANES):
+                            v = vv[ln]
                             wt = w0 if v > 0 else np.float32(0.0)
-                            num[l] += wt * v
-                            den[l] += wt
+                            num[ln] += wt * v
+                            den[ln] += wt
                         continue
                     if mode == 1:
-                        for l in range(LANES):
-                            d = vv[l] - ref[l]
-                            qq[l] = np.uintp(np.int32(min(abs(d) * lut_scale + np.float32(0.5), topf)))
+                        for ln in range(LANES):
+                            d = vv[ln] - ref[ln]
+                            qq[ln] = np.uintp(np.int32(min(abs(d) * lut_scale + np.float32(0.5), topf)))
                     else:
-                        for l in range(LANES):
-                            d = gf[base[l] + off] - ref[l]
-                            qq[l] = np.uintp(np.int32(min(abs(d) * lut_scale + np.float32(0.5), topf)))
-                    for l in range(LANES):
-                        ww[l] = lut[qq[l]]
-                    for l in range(LANES):
-                        v = vv[l]
-                        wt = w0 * ww[l]
+                        for ln in range(LANES):
+                            d = gf[base[ln] + off] - ref[ln]
+                            qq[ln] = np.uintp(np.int32(min(abs(d) * lut_scale + np.float32(0.5), topf)))
+                    for ln in range(LANES):
+                        ww[ln] = lut[qq[ln]]
+                    for ln in range(LANES):
+                        v = vv[ln]
+                        wt = w0 * ww[ln]
                         wt = wt if v > 0 else np.float32(0.0)
-                        num[l] += wt * v
-                        den[l] += wt
+                        num[ln] += wt * v
+                        den[ln] += wt
             if mode == 2:
-                for l in range(cnt):
-                    if den[l] > 0:
+                for ln in range(cnt):
+                    if den[ln] > 0:
                         continue
                     # Every neighbour's guide differs by more than 9 sigmas: the exact (tiny) weights,
                     # scaled by the largest so that they do not underflow (the fill is a ratio).
@@ -210,18 +210,18 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
                     for jj in range(win):
                         for ii in range(win):
                             off = np.uintp(jj) * pw + np.uintp(ii)
-                            if pf[base[l] + off] > 0:
-                                d = gf[base[l] + off] - ref[l]
+                            if pf[base[ln] + off] > 0:
+                                d = gf[base[ln] + off] - ref[ln]
                                 lo = min(lo, d * d)
                     for jj in range(win):
                         for ii in range(win):
                             off = np.uintp(jj) * pw + np.uintp(ii)
-                            v = pf[base[l] + off]
+                            v = pf[base[ln] + off]
                             if v > 0:
-                                d = gf[base[l] + off] - ref[l]
+                                d = gf[base[ln] + off] - ref[ln]
                                 wt = ws[np.uintp(jj), np.uintp(ii)] * math.exp(-(d * d - lo) * inv_2s2)
-                                num[l] += wt * v
-                                den[l] += wt
-            for l in range(cnt):
-                if ok[l] and den[l] > 0:
-                    of[np.uint32(flat[k0 + l])] = num[l] / den[l]
+                                num[ln] += wt * v
+                                den[ln] += wt
+            for ln in range(cnt):
+                if ok[ln] and den[ln] > 0:
+                    of[np.uint32(flat[k0 + ln])] = num[ln] / den[ln]
