@@ -24,18 +24,24 @@ def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_fi
     When ``filled`` has the shape of ``depth`` (its repaired copy) it goes into ``out_filled`` in the
     same pass, its valid pixels included; pass ``(0, 0)`` arrays to skip it.
 
+    ``out`` and ``out_filled`` must be C-contiguous, with fewer than 2^31 pixels.
+
     Row by row in two loops: the first projects every pixel without a data-dependent branch (so it
-    vectorises) and notes its target pixel, or -1; the second writes the z-buffer."""
+    vectorises) and notes its target pixel (a flat index), or -1; the second writes the z-buffer
+    with a ``min`` on the flat index (no division back into row and column, no unpredictable
+    branch on the depth)."""
     h, w = depth.shape
     gh, gw = out.shape
     both = filled.shape[0] == h and filled.shape[1] == w
     xn = np.empty(w, np.float32)
     for u in range(w):
         xn[u] = np.float32((u - cx) / fx)
-    target = np.empty(w, np.int64)
+    target = np.empty(w, np.int32)  # int32: AVX2 converts float32 to int32 in vectors, not to int64
     zs = np.empty(w, np.float32)
     fgw = np.float32(gw)
     fgh = np.float32(gh)
+    zr = out.ravel()  # views: the caller's arrays are C-contiguous
+    zf = out_filled.ravel()
     for v in range(h):
         yn = np.float32((v - cy) / fy)
         src = filled[v] if both else depth[v]
@@ -50,22 +56,18 @@ def project(depth, filled, fx, fy, cx, cy, R, t, tfx, tfy, tcx, tcy, out, out_fi
             fv = np.rint(yc / zc * tfy + tcy)
             # NaN fails every comparison, so a NaN depth or projection lands nowhere
             ok = (z > 0) & (zc > np.float32(1e-6)) & (fu >= 0) & (fu < fgw) & (fv >= 0) & (fv < fgh)
-            target[u] = np.int64(fv) * gw + np.int64(fu) if ok else -1
+            target[u] = np.int32(fv) * np.int32(gw) + np.int32(fu) if ok else np.int32(-1)
             zs[u] = zc
         for u in range(w):
             k = target[u]
             if k < 0:
                 continue
             zc = zs[u]
-            iv = k // gw
-            iu = k - iv * gw
             if both:
-                if zc < out_filled[iv, iu]:
-                    out_filled[iv, iu] = zc
+                zf[k] = min(zf[k], zc)
                 if not depth[v, u] > 0:
                     continue
-            if zc < out[iv, iu]:
-                out[iv, iu] = zc
+            zr[k] = min(zr[k], zc)
 
 
 @nb.njit(cache=True, nogil=True)
