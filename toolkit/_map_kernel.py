@@ -13,7 +13,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["cast_rays", "march"]
+__all__ = ["cast_rays", "look_up_depth", "march"]
 
 _FAR = 2.0**62  # world_to_cell's clip: far points stay far outside the grid instead of overflowing
 
@@ -85,3 +85,26 @@ def march(xy, nx, ny, t, reach, ox, oy, c, s, res, data, occupied, first, kept):
             kept[n] = lin
             n += 1
     return n
+
+
+@nb.njit(cache=True, nogil=True)
+def look_up_depth(p_cam, fx, cx, fy, cy, depth, tolerance, seen):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """OR into ``seen`` which points ``p_cam`` (``(N, 3)`` camera frame, float64) the depth image
+    reaches: in front of the camera (z > 0.1 m), projecting into the image (pinhole ``fx, cx, fy,
+    cy``, rounded half up), where the depth is valid and at least ``z - tolerance``. The float64
+    arithmetic and the float32 -> float64 comparison are numpy's in
+    :func:`toolkit.fusion.seen_in_depth`, in the same order."""
+    h, w = depth.shape
+    fw = np.float64(w)
+    fh = np.float64(h)
+    for i in range(p_cam.shape[0]):
+        zc = p_cam[i, 2]
+        if not zc > 0.1:
+            continue
+        u = np.floor(fx * p_cam[i, 0] / zc + cx + 0.5)
+        v = np.floor(fy * p_cam[i, 1] / zc + cy + 0.5)
+        if not (u >= 0 and u < fw and v >= 0 and v < fh):
+            continue
+        d = np.float64(depth[np.int64(v), np.int64(u)])
+        if d > 0 and d >= zc - tolerance:
+            seen[i] = True

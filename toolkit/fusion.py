@@ -129,6 +129,8 @@ def seen_in_depth(
     depth_m: NDArray[np.float32],
     heights_m: tuple[float, ...] = (0.3, 0.7),
     tolerance_m: float = 0.15,
+    *,
+    backend: str = "numba",
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """The ``visible`` cells the camera really looked at this frame: a cell counts when, at one of
     ``heights_m`` above the map plane, its centre projects into the image and the depth measured
@@ -136,7 +138,11 @@ def seen_in_depth(
     know: cells below the image's lower edge (a low bench right in front of the robot), cells hidden
     by things the laser grid lacks, and cells where the depth is a hole.
 
-    ``depth_m``: ``(H, W) float32`` metres registered to the color image of ``K``; 0 = invalid."""
+    ``depth_m``: ``(H, W) float32`` metres registered to the color image of ``K``; 0 = invalid.
+    ``backend``: ``numba`` projects and looks up the points in one compiled loop
+    (:func:`toolkit._map_kernel.look_up_depth`); ``numpy`` is the reference it equals."""
+    if backend not in ("numba", "numpy"):
+        raise ValueError(f"seen_in_depth backend {backend!r}: choose numba or numpy")
     rows, cols = visible
     if rows.size == 0:
         return visible
@@ -146,7 +152,13 @@ def seen_in_depth(
     xy = grid.cell_to_world(np.stack([cols, rows], 1))
     for z in heights_m:
         p_map = np.concatenate([xy, np.full((len(xy), 1), z)], 1)
-        p_cam = (p_map - t) @ R  # R^T (p - t), row-wise
+        p_cam = (p_map - t) @ R  # R^T (p - t), row-wise; numpy's product in both backends
+        if backend == "numba":
+            from toolkit._map_kernel import look_up_depth
+
+            fx, cx, fy, cy = float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
+            look_up_depth(np.ascontiguousarray(p_cam), fx, cx, fy, cy, depth_m, float(tolerance_m), seen)
+            continue
         zc = p_cam[:, 2]
         front = zc > 0.1
         u = np.full(zc.shape, -1, np.int64)

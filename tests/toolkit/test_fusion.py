@@ -190,6 +190,37 @@ def test_sector_cells_keep_the_view_between_the_bearings_and_within_reach() -> N
     assert len(other) > 0 and len(far) > 10 and not far & set(other.tolist())
 
 
+def test_seen_in_depth_compiled_equals_the_numpy_reference() -> None:
+    """The numba loop keeps the same cells as numpy on random yawed grids, camera poses (some looking
+    away, some tilted), image sizes and depth with holes and near and far surfaces."""
+    from toolkit.fusion import seen_in_depth
+    from toolkit.geometry import quat_from_yaw, transform_from_tq
+
+    rng = np.random.default_rng(11)
+    base = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # optical axes of a camera looking along map +x
+    kept = dropped = 0
+    for trial in range(12):
+        g = OccupancyGrid(np.zeros((70, 90), np.int8), 0.05, (-1.0, -2.0, float(rng.uniform(-0.8, 0.8))), "map", 0)
+        tilt = np.array([[1, 0, 0], [0, math.cos(a := rng.uniform(-0.3, 0.3)), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+        T = transform_from_tq([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 0.0], quat_from_yaw(rng.uniform(-3.2, 3.2)))
+        T[:3, :3] = T[:3, :3] @ base @ tilt
+        T[2, 3] = rng.uniform(0.3, 1.2)
+        h, w = (240, 320) if trial % 2 else (270, 480)
+        K = np.array([[rng.uniform(200, 400), 0, w / 2 + 0.3], [0, rng.uniform(200, 400), h / 2 - 0.7], [0, 0, 1]])
+        depth = rng.uniform(0.3, 4.0, (h, w)).astype(np.float32)
+        depth[rng.random((h, w)) < 0.25] = 0
+        rows, cols = np.mgrid[0:70, 0:90]
+        vis = (rows.ravel().astype(np.int64), cols.ravel().astype(np.int64))
+        a = seen_in_depth(vis, g, T, K, depth, (0.3, 0.7), 0.15, backend="numba")
+        b = seen_in_depth(vis, g, T, K, depth, (0.3, 0.7), 0.15, backend="numpy")
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+        kept += len(a[0])
+        dropped += len(vis[0]) - len(a[0])
+    assert kept > 1000 and dropped > 1000
+    with pytest.raises(ValueError, match="backend"):
+        seen_in_depth(vis, g, T, K, depth, backend="cuda")
+
+
 def test_seen_in_depth_drops_cells_behind_a_wall_below_the_image_or_in_holes() -> None:
     from toolkit.fusion import seen_in_depth
 
