@@ -19,7 +19,7 @@ import numpy as np
 # TBB would be tried first and warns when the system's TBB is older than numba wants; OpenMP is fine.
 nb.config.THREADING_LAYER = "omp"
 
-__all__ = ["LANES", "fill", "median_network"]
+__all__ = ["LANES", "fill", "holes", "median_network"]
 
 #: Pixels filled together. 64 float32 make the lane loops long enough for LLVM's loop vectoriser
 #: (with 8 or 16 it unrolls them fully and then leaves them scalar).
@@ -55,6 +55,21 @@ def median_network(n: int) -> np.ndarray:
             kept.append((a, b))
             needed |= {a, b}
     return np.array(kept[::-1], dtype=np.uintp).reshape(-1, 2)
+
+
+@nb.njit(cache=True, nogil=True)
+def holes(src, near, crop, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """Write into ``out`` the flat indices of the pixels to fill: ``src == 0`` where ``near`` (the
+    valid pixels dilated by the reach) is set, outside ``crop`` rows at the top and bottom; return
+    how many. One pass instead of numpy's three masks and ``flatnonzero``."""
+    h, w = src.shape
+    n = 0
+    for y in range(crop, h - crop):
+        for x in range(w):
+            if src[y, x] == 0 and near[y, x]:
+                out[n] = y * w + x
+                n += 1
+    return n
 
 
 @nb.njit(cache=True, nogil=True)

@@ -93,7 +93,10 @@ def _finite(a: np.ndarray, *, nonnegative: bool) -> np.ndarray:
     """``a`` as float32 with NaN, infinities (and with ``nonnegative`` negative values) replaced by 0,
     the invalid depth; copied only when there is one."""
     a = np.asarray(a, dtype=np.float32)
-    if np.isfinite(a).all() and (not nonnegative or a.size == 0 or a.min() >= 0):
+    if a.size == 0:
+        return a
+    lo, hi = a.min(), a.max()  # NaN propagates into both: no temporary mask on the common path
+    if np.isfinite(lo) and np.isfinite(hi) and (not nonnegative or lo >= 0):
         return a
     bad = ~np.isfinite(a)
     if nonnegative:
@@ -235,24 +238,43 @@ def _median_network(window_px: int) -> NDArray[np.uintp]:
 _NO_NETWORK = np.zeros((0, 2), np.uintp)
 
 
+def _padded(a: np.ndarray, r: int) -> np.ndarray:
+    """``a`` with ``r`` zero pixels on every side (``np.pad``'s result, without its Python overhead)."""
+    h, w = a.shape
+    out = np.zeros((h + 2 * r, w + 2 * r), a.dtype)
+    out[r : r + h, r : r + w] = a
+    return out
+
+
 def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> Depth:
+    import cv2
+
+    from toolkit._repair_kernel import holes
+
     kernel = _numba_kernel()
     ws = _spatial_kernel_cached(cfg.window_px, cfg.sigma_space_px)
     g = np.ascontiguousarray(guide, dtype=np.float32) if guide is not None else np.zeros((1, 1), np.float32)
     lut, lut_scale = _range_lut(_sigma_r(cfg))
-    src = np.ascontiguousarray(depth, dtype=np.float32)
-    elig = _eligible(src > 0, cfg)
+    src = np.ascontiguousarray(depth, dtype=np.float32)  # finite and >= 0 (repair_depth's _finite)
+    # The pixels within reach of a valid one: _eligible's dilation; the hole list comes from it
+    # in one compiled pass per pass of the fill.
+    lim = _reach_limit(cfg)
+    near = cv2.dilate(
+        (src > 0).view(np.uint8), np.ones((2 * lim + 1, 2 * lim + 1), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0
+    )
+    crop = min(cfg.crop_rows, src.shape[0])
     r = cfg.window_px // 2
-    gpad = np.pad(g, r) if guide is not None else g
+    gpad = _padded(g, r) if guide is not None else g
     inv_2s2 = np.float32(1.0 / (2 * _sigma_r(cfg) ** 2))
     mode = _MODES[cfg.range_ref]
     net = _median_network(cfg.window_px) if mode == 1 else _NO_NETWORK
+    idx = np.empty(src.size, np.int64)
     for _ in range(_passes(cfg)):
-        flat = np.flatnonzero(elig & (src == 0))
+        flat = idx[: holes(src, near, crop, idx)]
         if flat.size == 0:
             break
         out = src.copy()
-        kernel(np.pad(src, r), gpad, flat, ws, mode, net, lut, np.float32(lut_scale), inv_2s2, out)
+        kernel(_padded(src, r), gpad, flat, ws, mode, net, lut, np.float32(lut_scale), inv_2s2, out)
         src = out
     return src
 
