@@ -30,7 +30,7 @@ from toolkit.config import PipelineConfig, config_hash, config_to_dict
 from toolkit.errors import InputError, SyncError, UsageError
 from toolkit.files import atomic_output, atomic_write_text, claim_output_dir, read_marker
 from toolkit.pipeline import FrameDetector, ReplayPipeline
-from toolkit.pipelined import ThreadBudget, apply_thread_budget, run_frames, set_numba_threads, thread_budget
+from toolkit.pipelined import ThreadBudget, apply_thread_budget, keep_freed_memory, run_frames, set_numba_threads, thread_budget
 from toolkit.provenance import BackgroundChecksum, git_commit, path_checksum, peak_rss_mb, rss_mb
 from toolkit.recorded import RecordedDetector
 from toolkit.records import Frame
@@ -212,6 +212,7 @@ def replay(
 
     budget = thread_budget(cfg.compute)
     apply_thread_budget(budget, torch_detector=getattr(detector, "runtime", None) == "torch")
+    malloc = keep_freed_memory(cfg.compute.keep_freed_mb)
     reading = _Reading()  # counted where the session is read (a thread when pipelined)
 
     t_frames = [0.0, 0.0]  # when the first usable frame came out of the reader, and when the last reached the map
@@ -317,6 +318,7 @@ def replay(
             "objects": len(smap.objects),
             "instances": pipe.builder.instances,
             "threads": _threads_record(budget, detector),
+            "malloc": malloc,
             "device": {
                 "detector": str(getattr(detector, "device", "?")),
                 "runtime": getattr(detector, "runtime", None),

@@ -25,6 +25,7 @@ replay to a seventh of its stand-alone speed.
 
 from __future__ import annotations
 
+import ctypes
 import queue
 import threading
 from collections.abc import Callable, Iterable, Iterator
@@ -36,7 +37,7 @@ from toolkit.pipeline import FrameResult, Prepared, ReplayPipeline
 from toolkit.provenance import usable_cpus
 from toolkit.records import Frame
 
-__all__ = ["ThreadBudget", "apply_thread_budget", "run_frames", "set_numba_threads", "thread_budget"]
+__all__ = ["ThreadBudget", "apply_thread_budget", "keep_freed_memory", "run_frames", "set_numba_threads", "thread_budget"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,36 @@ def apply_thread_budget(budget: ThreadBudget, torch_detector: bool) -> None:
         torch.set_num_threads(budget.detector)
     cv2.setNumThreads(budget.opencv)
     set_numba_threads(budget.repair)
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+_MMAP_THRESHOLD_MAX_MB = 32  # glibc's largest M_MMAP_THRESHOLD on 64-bit
+
+
+def keep_freed_memory(mb: int) -> dict[str, Any]:
+    """Make malloc keep freed memory for reuse, for the whole process (``compute.keep_freed_mb``).
+
+    By default glibc serves a block of more than 128 KiB (a frame's images are 0.2-2 MB each) with a
+    fresh ``mmap`` and returns it to the kernel when it is freed. The next frame's block then
+    faults in new pages: 300-400 page faults a frame while reading 801, about 15 % of the
+    reading. With ``mb`` > 0, blocks up to 32 MiB come from malloc's heaps (``M_MMAP_THRESHOLD``),
+    and up to ``mb`` MiB of free memory at a heap's top stays mapped (``M_TRIM_THRESHOLD``). The
+    process's resident memory then stays at its peak instead of shrinking after it.
+
+    Returns what was set, for ``run.json``. Without glibc's ``mallopt`` (musl, macOS) nothing is
+    set and ``applied`` is false."""
+    rec: dict[str, Any] = {"keep_freed_mb": mb, "applied": False}
+    if mb <= 0:
+        return rec
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return {**rec, "reason": "no mallopt in the C library"}
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX_MB << 20) == 1
+    ok = mallopt(_M_TRIM_THRESHOLD, mb << 20) == 1 and ok
+    return {**rec, "mmap_threshold_mb": _MMAP_THRESHOLD_MAX_MB, "applied": ok}
 
 
 def set_numba_threads(n: int) -> None:

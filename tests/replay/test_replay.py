@@ -612,6 +612,7 @@ def test_the_pipelined_replay_builds_the_sequential_loops_map(
     run = json.loads((tmp_path / "par" / "run.json").read_text())
     assert run["threads"]["budget"]["workers"] == workers and run["frames_used"] == seq.used
     assert run["config_hash"] == json.loads((tmp_path / "seq" / "run.json").read_text())["config_hash"]
+    assert run["malloc"]["keep_freed_mb"] == 256  # the default, recorded (applied where glibc has mallopt)
     if workers >= 2 and batch > 1:
         assert det.calls and max(det.calls) == 3  # the frames that waited while the first was detected
     else:

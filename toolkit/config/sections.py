@@ -369,6 +369,14 @@ class ComputeConfig:
     )
     repair_threads: int = param(0, "numba threads of the depth repair; 0 = auto", min=0, max=1024)
     opencv_threads: int = param(0, "OpenCV's threads (MGP's optical flow, resizing); 0 = auto", min=0, max=1024)
+    keep_freed_mb: int = param(
+        256,
+        "freed memory, MiB, the C library's malloc keeps for reuse (glibc: blocks up to 32 MiB come from its heaps "
+        "and are not returned), so each frame's image buffers reuse pages instead of faulting in new ones; "
+        "0 = malloc's defaults",
+        min=0,
+        max=2047,
+    )
 
 
 @dataclass(frozen=True)
