@@ -141,6 +141,7 @@ def bench_replay(
                 "mgp": mgp,
                 "workers": c.compute.workers,
                 "threads": run["threads"],
+                "malloc": run["malloc"],
                 "frames": res.used,
                 "seconds": run["seconds"],
                 "setup_seconds": run["setup_seconds"],
@@ -284,6 +285,7 @@ def bench_replay_scaling(
                     "peak_rss_mb": run["peak_rss_mb"],
                     "workers": cfg.compute.workers,
                     "threads": run["threads"],
+                    "malloc": run["malloc"],
                 }
             )
             shutil.rmtree(res.out, ignore_errors=True)

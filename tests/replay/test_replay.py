@@ -414,6 +414,7 @@ def test_bench_replay_times_each_case_and_checks_the_goals(sim: Path) -> None:
     assert rows[0]["x_sequential"] == 1.0 and rows[2]["x_sequential"] is None
     assert rows[1]["x_sequential"] == pytest.approx(rows[1]["x_real_time"] / rows[0]["x_real_time"], rel=0.01)
     assert rows[1]["threads"]["budget"]["workers"] == 2 and rows[0]["threads"]["budget"]["workers"] == 0
+    assert rows[0]["malloc"]["keep_freed_mb"] == 256
     for r in rows:
         assert r["frames"] == 30
         assert r["session_seconds"] == pytest.approx(30 / 30.0, rel=0.02)  # 30 frames of a 30 Hz session
