@@ -143,7 +143,26 @@ class StampedTransform:
         _check_pose(f"transform {self.parent} -> {self.child}", self.translation, self.rotation_xyzw)
 
 
+def _plainly_valid_pose(translation: object, rotation_xyzw: object) -> bool:
+    """The common case checked in plain floats (a TF message makes a pose, several every frame):
+    float arrays of 3 and 4 finite values, well inside the distance limit and well away from a zero
+    quaternion. Anything else goes to the full check, which also words the error."""
+    if not (isinstance(translation, np.ndarray) and isinstance(rotation_xyzw, np.ndarray)):
+        return False
+    if (
+        translation.shape != (3,)
+        or rotation_xyzw.shape != (4,)
+        or translation.dtype.kind != "f"
+        or rotation_xyzw.dtype.kind != "f"
+    ):
+        return False
+    t, q = translation.tolist(), rotation_xyzw.tolist()
+    return all(abs(v) < MAX_DISTANCE_M for v in t) and all(math.isfinite(v) for v in q) and math.hypot(*q) > 2e-6
+
+
 def _check_pose(name: str, translation: object, rotation_xyzw: object) -> None:
+    if _plainly_valid_pose(translation, rotation_xyzw):
+        return
     t = _finite(f"{name}: translation", translation)
     _shape(f"{name}: translation", t, (3,))
     if np.abs(t).max() > MAX_DISTANCE_M:

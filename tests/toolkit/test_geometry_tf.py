@@ -97,3 +97,30 @@ def test_nms_suppresses_within_a_class_only_and_keeps_by_score() -> None:
     # at a threshold above their IoU nothing is suppressed except the exact duplicate of a better box
     assert nms(boxes, scores, 0.7).tolist() == [1, 3, 2]
     assert nms(np.zeros((0, 4)), np.zeros(0), 0.5).tolist() == []
+
+
+@pytest.mark.parametrize(
+    ("translation", "rotation", "message"),
+    [
+        ([0.0, np.nan, 0.0], [0, 0, 0, 1.0], "non-finite"),
+        ([0.0, 0.0, np.inf], [0, 0, 0, 1.0], "non-finite"),
+        ([2e6, 0.0, 0.0], [0, 0, 0, 1.0], "beyond any map"),
+        ([0.0, 0.0, 0.0], [0, 0, 0, 0.0], "zero quaternion"),
+        ([0.0, 0.0, 0.0], [np.nan, 0, 0, 1.0], "non-finite"),
+        ([0.0, 0.0], [0, 0, 0, 1.0], "translation"),
+        ([0.0, 0.0, 0.0], [0, 0, 1.0], "rotation"),
+    ],
+)
+def test_a_damaged_transform_is_refused_with_its_cause(translation: list, rotation: list, message: str) -> None:
+    """Float arrays take a plain-float fast path; anything it does not plainly accept gets the full
+    check, which names the cause."""
+    from toolkit.errors import RecordError
+
+    with pytest.raises(RecordError, match=message):
+        StampedTransform(0, "map", "base_link", np.array(translation, float), np.array(rotation, float))
+
+
+def test_a_valid_transform_is_accepted_in_any_numeric_form() -> None:
+    StampedTransform(0, "map", "base_link", np.array([1.0, -2.0, 0.5]), np.array([0.0, 0.0, 0.38, 0.92]))
+    StampedTransform(0, "map", "base_link", np.array([1, 2, 0]), np.array([0, 0, 0, 1]))  # integers: the full check
+    StampedTransform(0, "map", "base_link", [1.0, 2.0, 0.0], (0.0, 0.0, 0.0, 1.0))  # type: ignore[arg-type]

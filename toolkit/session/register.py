@@ -18,15 +18,21 @@ from toolkit.records import CameraIntrinsics
 
 __all__ = ["needs_registration", "register_depth", "register_depth_pair"]
 
+_EYE4 = np.eye(4)
+
 
 def needs_registration(
     depth_cam: CameraIntrinsics, color_cam: CameraIntrinsics, T_color_depth: NDArray[np.float64] | None
 ) -> bool:
     """False when depth is already in the color camera: same size, same K, identity extrinsic."""
+    # np.allclose's test (|a - b| <= atol + rtol |b|) without its overhead: it runs every frame, and
+    # K and the extrinsic are finite (checked when they are read), where the two agree.
     same_size = (depth_cam.width, depth_cam.height) == (color_cam.width, color_cam.height)
-    same_k = np.allclose(depth_cam.K, color_cam.K, rtol=1e-4, atol=1e-3)
-    same_pose = T_color_depth is None or np.allclose(T_color_depth, np.eye(4), atol=1e-6)
-    return not (same_size and same_k and same_pose)
+    if not same_size:
+        return True
+    same_k = bool((np.abs(depth_cam.K - color_cam.K) <= 1e-3 + 1e-4 * np.abs(color_cam.K)).all())
+    same_pose = T_color_depth is None or bool((np.abs(T_color_depth - _EYE4) <= 1e-6 + 1e-5 * _EYE4).all())
+    return not (same_k and same_pose)
 
 
 def register_depth(
