@@ -1,7 +1,7 @@
 """Depth repair: the paper's bilateral-style fill of invalid depth pixels, on CPU (numba) and torch (CPU/CUDA).
 
-For every invalid pixel ``p = (x, y)`` (depth 0; NaN, infinite and negative depths count as 0) and the **valid** pixels ``q = (i, j)`` of its
-``window_px`` x ``window_px`` window::
+For every invalid pixel ``p = (x, y)`` (depth 0; NaN, infinite and negative depths count as 0) and
+the **valid** pixels ``q = (i, j)`` of its ``window_px`` x ``window_px`` window::
 
     D(p) = sum_q w(q) D(q) / sum_q w(q),
     w(q) = exp(-((i - x)^2 + (j - y)^2) / (2 sigma_space^2)) * exp(-(R(q) - R_ref(p))^2 / (2 sigma_range^2))
@@ -26,8 +26,8 @@ invented. ``crop_rows`` leaves that many rows at the top and bottom untouched (t
 
 Backends: :func:`repair_reference` is the literal formula in plain Python (slow; the tests' yardstick);
 ``numba`` runs the same arithmetic compiled, 64 invalid pixels at a time in vector lanes (the median by
-a sorting network) and parallel over groups of them; ``torch`` gathers the
-windows of all invalid pixels of a batch ``(N, H, W)`` at once on CPU or CUDA.
+a sorting network) and parallel over groups of them; ``torch`` gathers the windows of all invalid
+pixels of a batch ``(N, H, W)`` at once on CPU or CUDA.
 """
 
 from __future__ import annotations
