@@ -43,12 +43,25 @@ def git_commit() -> str | None:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
+_CHECKSUMS: dict[tuple[object, ...], str] = {}
+_CHECKSUMS_LOCK = threading.Lock()
+
+
 def path_checksum(path: str | os.PathLike[str], stop: threading.Event | None = None) -> str:
     """``sha256:<hex>`` of a file, or of a folder's files (relative names and contents, in name order),
-    as a ROS 2 bag is a folder. ``stop``: when set, the sweep ends early and returns ``""``."""
+    as a ROS 2 bag is a folder. ``stop``: when set, the sweep ends early and returns ``""``.
+
+    A finished sweep is remembered for the rest of the process, keyed on the files' names, sizes,
+    modification times and inodes: a second replay of the same unchanged session (``bench replay``
+    runs one per case) does not read it again."""
     p = Path(path)
-    h = hashlib.sha256()
     files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+    key = (str(p.resolve()), *((str(f), *_identity(f)) for f in files))
+    with _CHECKSUMS_LOCK:
+        known = _CHECKSUMS.get(key)
+    if known is not None:
+        return known
+    h = hashlib.sha256()
     for f in files:
         if p.is_dir():
             h.update(str(f.relative_to(p)).encode() + b"\0")
@@ -57,7 +70,17 @@ def path_checksum(path: str | os.PathLike[str], stop: threading.Event | None = N
                 if stop is not None and stop.is_set():
                     return ""
                 h.update(chunk)
-    return "sha256:" + h.hexdigest()
+    value = "sha256:" + h.hexdigest()
+    with _CHECKSUMS_LOCK:
+        if len(_CHECKSUMS) >= 64:
+            _CHECKSUMS.clear()
+        _CHECKSUMS[key] = value
+    return value
+
+
+def _identity(f: Path) -> tuple[int, int, int, int]:
+    st = f.stat()
+    return st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev
 
 
 class BackgroundChecksum:

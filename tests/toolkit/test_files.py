@@ -87,3 +87,26 @@ def test_a_background_checksum_equals_the_plain_one_and_hands_on_its_error(tmp_p
     with pytest.raises(RuntimeError, match="cancelled"):
         ck.result()
     assert stopped_early
+
+
+def test_a_checksum_is_remembered_until_the_file_changes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``bench replay`` replays one session once per case: the second sweep comes from memory, and a
+    changed file (size or modification time) is read again."""
+    import hashlib
+
+    from toolkit import provenance
+
+    f = tmp_path / "s.bag"
+    f.write_bytes(b"a" * 5000)
+    first = provenance.path_checksum(f)
+    assert first == "sha256:" + hashlib.sha256(b"a" * 5000).hexdigest()
+    f.write_bytes(b"b" * 6000)
+    second = provenance.path_checksum(f)
+    assert second == "sha256:" + hashlib.sha256(b"b" * 6000).hexdigest()
+    with monkeypatch.context() as m:
+        m.setattr(provenance.hashlib, "sha256", lambda: (_ for _ in ()).throw(AssertionError("read again")))
+        assert provenance.path_checksum(f) == second  # unchanged: not read
+    f.write_bytes(b"c" * 6000)  # same size; the modification time moves on
+    st = f.stat()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert provenance.path_checksum(f) == "sha256:" + hashlib.sha256(b"c" * 6000).hexdigest()
