@@ -123,7 +123,6 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
         buf = np.empty(win * win, np.float32)
         base = np.empty(LANES, np.uintp)
         nvalid = np.empty(LANES, np.int32)
-        ok = np.empty(LANES, np.bool_)
         ref = np.zeros(LANES, np.float32)
         vv = np.empty(LANES, np.float32)
         ww = np.empty(LANES, np.float32)
@@ -138,7 +137,6 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
                 f = np.uint32(flat[k0 + min(ln, cnt - 1)])
                 y = f // width
                 base[ln] = np.uintp(y) * pw + np.uintp(f - y * width)
-                ok[ln] = True
             if mode == 1:
                 # Lower median over the lattice of odd offsets (every second row and column): each
                 # lane's samples, invalid ones as _BIG, sorted by the network across all lanes.
@@ -176,7 +174,7 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
                             v = pf[base[ln] + np.uintp(jj) * pw + np.uintp(ii)]
                             buf[m] = v
                             m += v > 0
-                    ok[ln] = m > 0
+                    # None at all: every weight is 0 below, so the pixel is not written.
                     ref[ln] = _lower_median(buf, m) if m > 0 else np.float32(0.0)
                 for ln in range(cnt, LANES):
                     ref[ln] = ref[cnt - 1]
@@ -238,5 +236,5 @@ def fill(pad, gpad, flat, ws, mode, net, lut, lut_scale, inv_2s2, out):  # type:
                                 num[ln] += wt * v
                                 den[ln] += wt
             for ln in range(cnt):
-                if ok[ln] and den[ln] > 0:
+                if den[ln] > 0:
                     of[np.uint32(flat[k0 + ln])] = num[ln] / den[ln]

@@ -150,13 +150,14 @@ def seen_in_depth(
     R, t = T_map_cam[:3, :3], T_map_cam[:3, 3]
     seen = np.zeros(rows.shape, bool)
     xy = grid.cell_to_world(np.stack([cols, rows], 1))
+    if backend == "numba":
+        from toolkit._map_kernel import look_up_depth
+
+        fx, cx, fy, cy = float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
     for z in heights_m:
         p_map = np.concatenate([xy, np.full((len(xy), 1), z)], 1)
         p_cam = (p_map - t) @ R  # R^T (p - t), row-wise; numpy's product in both backends
         if backend == "numba":
-            from toolkit._map_kernel import look_up_depth
-
-            fx, cx, fy, cy = float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
             look_up_depth(np.ascontiguousarray(p_cam), fx, cx, fy, cy, depth_m, float(tolerance_m), seen)
             continue
         zc = p_cam[:, 2]

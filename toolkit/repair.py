@@ -119,14 +119,18 @@ def _reach_limit(cfg: RepairConfig) -> int:
     return cfg.window_px // 2 if cfg.max_gap_px <= 0 else max(cfg.window_px // 2, cfg.max_gap_px // 2)
 
 
-def _eligible(valid: np.ndarray, cfg: RepairConfig) -> np.ndarray:
-    """Invalid pixels within reach of a valid one, outside the cropped rows."""
+def _within_reach(valid: NDArray[np.bool_], cfg: RepairConfig) -> np.ndarray:
+    """Pixels (1) within :func:`_reach_limit` of a valid one: the valid mask dilated."""
     import cv2
 
     lim = _reach_limit(cfg)
     k = np.ones((2 * lim + 1, 2 * lim + 1), np.uint8)
-    near = cv2.dilate(valid.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    out = near & ~valid
+    return cv2.dilate(valid.view(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _eligible(valid: np.ndarray, cfg: RepairConfig) -> np.ndarray:
+    """Invalid pixels within reach of a valid one, outside the cropped rows."""
+    out = _within_reach(valid, cfg).astype(bool) & ~valid
     if cfg.crop_rows:
         out[: cfg.crop_rows] = False
         out[out.shape[0] - cfg.crop_rows :] = False
@@ -247,8 +251,6 @@ def _padded(a: np.ndarray, r: int) -> np.ndarray:
 
 
 def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> Depth:
-    import cv2
-
     from toolkit._repair_kernel import holes
 
     kernel = _numba_kernel()
@@ -256,12 +258,8 @@ def _repair_numba(depth: Depth, guide: np.ndarray | None, cfg: RepairConfig) -> 
     g = np.ascontiguousarray(guide, dtype=np.float32) if guide is not None else np.zeros((1, 1), np.float32)
     lut, lut_scale = _range_lut(_sigma_r(cfg))
     src = np.ascontiguousarray(depth, dtype=np.float32)  # finite and >= 0 (repair_depth's _finite)
-    # The pixels within reach of a valid one: _eligible's dilation; the hole list comes from it
-    # in one compiled pass per pass of the fill.
-    lim = _reach_limit(cfg)
-    near = cv2.dilate(
-        (src > 0).view(np.uint8), np.ones((2 * lim + 1, 2 * lim + 1), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0
-    )
+    # The hole list of each pass comes from the pixels within reach (as _eligible's) in one compiled pass.
+    near = _within_reach(src > 0, cfg)
     crop = min(cfg.crop_rows, src.shape[0])
     r = cfg.window_px // 2
     gpad = _padded(g, r) if guide is not None else g
