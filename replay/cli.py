@@ -193,27 +193,38 @@ def demo(out_dir: str, config_path: str | None, frames: int) -> None:
 @click.command("map", context_settings=CONTEXT)
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.argument("truth_file", required=False, type=click.Path(exists=True, dir_okay=False))
+@click.option(
+    "--seen",
+    type=click.Choice(["in_view", "glimpsed"]),
+    default="in_view",
+    show_default=True,
+    help="Which true objects count: in_view, at least 30 % of the object and 150 px in view in some frame within the "
+    "depth range (the frame evaluation's rule); glimpsed, also those of which only 3,000 px were ever in view (the "
+    "rule before 2026-12-18).",
+)
 @json_out_options
-def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str | None) -> None:
+def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool, out: str | None) -> None:
     """Score a replay run's semantic map against the ground truth of its simulated session.
 
     TRUTH.json defaults to the truth file the run recorded, else <SESSION>.truth.json beside the
     session it replayed. Per class and overall: precision, recall and F1 under two rules (the true
     centre within 0.5 m of the map rectangle; same class and footprint IoU >= 0.25), the position
     error and the footprint IoU of matched objects, and frame-level detection recall/precision with
-    and without MGP.
+    and without MGP. The true objects are those the camera saw within the depth range (--seen); a
+    map object on one it did not see is neither a match nor an error.
 
     \b
     Examples:
       semmap eval map runs/replay/apartment
       semmap eval map runs/replay/apartment sim.bag.truth.json --json
+      semmap eval map runs/replay/apartment --seen glimpsed   # the rule before 2026-12-18
     """
     import json
 
     from replay.evaluate import evaluate_run
     from toolkit.files import atomic_write_text
 
-    ev = evaluate_run(run_dir, truth_file)
+    ev = evaluate_run(run_dir, truth_file, seen)
     text = json.dumps(ev, indent=1)
     if out:
         atomic_write_text(out, text + "\n")
@@ -221,6 +232,11 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, as_json: bool, out: str |
         click.echo(text)
         return
     click.echo(f"run {ev['run']}  truth {ev['truth_file']}")
+    glimpsed = ev.get("glimpsed_only") or []
+    click.echo(
+        f"  true objects: those seen ({ev['seen_rule']}: {ev['seen']})"
+        + (f"; {len(glimpsed)} only glimpsed are left out ({', '.join(o['label'] for o in glimpsed)})" if glimpsed else "")
+    )
     click.echo(f"  {'class':8s} {'true':>4s} {'map':>4s} {'centre':>6s} {'F1':>5s} {'IoU>=.25':>8s} {'F1':>5s} {'IoU':>5s}")
     for name, v in ev["per_class"].items():
         if v["true_objects"] or v["map_objects"]:

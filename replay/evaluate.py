@@ -1,9 +1,17 @@
 """Scoring a replay against the ground truth of a simulated session: the map's objects (two matching
 rules, position error, footprint IoU) and the frame-level detections with and without MGP.
 
-The true objects that count are those the camera saw within the depth range (``max_range_m``): in
-some frame at least 150 pixels and either 30 % of the object or 3,000 pixels in view
-(:func:`toolkit.sim.oracle.detectable`). Two rules match map objects to them, one to one, greedily:
+The true objects that count are those the camera saw within the depth range (``max_range_m``). The
+``seen`` rule says what "saw" means:
+
+- ``in_view`` (the default): in some frame at least 30 % of the object and 150 pixels in view, the
+  rule of the frame-level evaluation (:func:`toolkit.sim.oracle.in_frame_truth`) and of the training
+  sets, which mark less visible objects ``difficult``;
+- ``glimpsed`` (the rule before 2026-12-18, kept for comparison): also an object of which only
+  3,000 pixels were ever in view, however small a share of it (:func:`toolkit.sim.oracle.detectable`):
+  a sliver of a sofa at the image's edge counts.
+
+Two rules match map objects to them, one to one, greedily:
 
 - ``centre`` (the first-wave rule, kept for comparison): same class, the true footprint centre
   within ``radius_m`` (0.5 m) of the map rectangle, closest pairs first;
@@ -29,9 +37,27 @@ from toolkit.errors import InputError, UsageError
 from toolkit.records import Detections
 from toolkit.runfiles import number, read_detections_jsonl, read_json_object, read_semantic_map
 from toolkit.semantic_map import MapObject, SemanticMap
-from toolkit.sim.oracle import detectable, match_frame
+from toolkit.sim.oracle import detectable, in_frame_truth, match_frame
 
-__all__ = ["evaluate_map", "evaluate_run", "footprint_polygon", "frame_eval_from", "polygon_iou"]
+__all__ = ["SEEN_RULES", "evaluate_map", "evaluate_run", "footprint_polygon", "frame_eval_from", "polygon_iou", "seen_objects"]
+
+#: The rules for which true objects the camera saw (see the module doc).
+SEEN_RULES: dict[str, str] = {
+    "in_view": "in some frame within the depth range, at least 30 % of the object and 150 pixels in view",
+    "glimpsed": "in some frame within the depth range, 150 pixels and either 30 % of the object or 3,000 pixels in view",
+}
+
+
+def seen_objects(truth: dict[str, Any], max_range_m: float = 4.5, seen: str = "in_view") -> set[int]:
+    """Ids of the true objects the camera saw under the rule ``seen`` (one of :data:`SEEN_RULES`).
+
+    Raises:
+        UsageError: an unknown rule.
+    """
+    if seen not in SEEN_RULES:
+        raise UsageError(f"seen rule {seen!r} is not one of {', '.join(SEEN_RULES)}")
+    test = in_frame_truth if seen == "in_view" else detectable
+    return {o["id"] for f in truth["frames"] for o in f["objects"] if o.get("distance_m", 0.0) <= max_range_m and test(o)}
 
 
 def footprint_polygon(obj: dict[str, Any]) -> np.ndarray:
@@ -130,12 +156,15 @@ def evaluate_map(
     radius_m: float = 0.5,
     max_range_m: float = 4.5,
     min_iou: float = 0.25,
+    seen: str = "in_view",
 ) -> dict[str, Any]:
     """Object-level precision/recall/F1 per class under both rules, position error and footprint IoU;
-    frame-level detection recall and precision with and without MGP (see the module doc)."""
-    seen_ids = {
-        o["id"] for f in truth["frames"] for o in f["objects"] if detectable(o) and o.get("distance_m", 0.0) <= max_range_m
-    }
+    frame-level detection recall and precision with and without MGP (see the module doc). ``seen``:
+    which true objects count (one of :data:`SEEN_RULES`)."""
+    seen_ids = seen_objects(truth, max_range_m, seen)
+    # Objects the camera only glimpsed: they count under "glimpsed" but not under "in_view" (where a
+    # map object on one is ignored, like one on an object never seen).
+    glimpsed = sorted(seen_objects(truth, max_range_m, "glimpsed") - seen_ids)
     gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
     unseen = [o for o in truth["world"]["objects"] if o["label"] and o["id"] not in seen_ids]
     classes = list(truth["classes"])
@@ -198,6 +227,9 @@ def evaluate_map(
     present = [c for c in classes if per[c]["true_objects"] or per[c]["map_objects"] > per[c]["ignored"]]
     present_s = [c for c in classes if strict[c]["true_objects"] or strict[c]["map_objects"] > strict[c]["ignored"]]
     result: dict[str, Any] = {
+        "seen_rule": seen,
+        "seen": SEEN_RULES[seen],
+        "glimpsed_only": [{"id": o["id"], "label": o["label"]} for o in truth["world"]["objects"] if o["id"] in set(glimpsed)],
         "rule": (
             f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw "
             "(a map object on one it did not see is ignored)"
@@ -274,13 +306,16 @@ def _frame_scores(truth: dict[str, Any], frame_eval: list[dict[str, Any]]) -> di
     return out
 
 
-def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None) -> dict[str, Any]:
+def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None, seen: str = "in_view") -> dict[str, Any]:
     """Score a replay run folder against a truth file (default: the one ``run.json`` names, else the
-    ``<session>.truth.json`` beside the session it replayed).
+    ``<session>.truth.json`` beside the session it replayed). ``seen``: which true objects count
+    (one of :data:`SEEN_RULES`).
 
     Raises:
-        UsageError: not a run folder, no truth file found, or a truth of other classes.
+        UsageError: not a run folder, no truth file found, a truth of other classes, or an unknown rule.
     """
+    if seen not in SEEN_RULES:
+        raise UsageError(f"seen rule {seen!r} is not one of {', '.join(SEEN_RULES)}")
     run_dir = Path(run_dir)
     run_file, map_file, jsonl = run_dir / "run.json", run_dir / "semantic_map.json", run_dir / "detections.jsonl"
     for f in (run_file, map_file):
@@ -312,7 +347,7 @@ def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None) -> d
         raise InputError(f"{run_file}: config.fusion is not an object")
     max_range = number(fusion.get("max_range_m", 4.5), f"{run_file}: config.fusion.max_range_m")
     frame_eval = frame_eval_from(jsonl, classes) if jsonl.exists() else None
-    ev = evaluate_map(smap, truth, frame_eval, max_range_m=max_range)
+    ev = evaluate_map(smap, truth, frame_eval, max_range_m=max_range, seen=seen)
     ev["truth_file"] = str(tf.resolve())
     ev["run"] = str(run_dir.resolve())
     return ev

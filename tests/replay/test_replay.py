@@ -13,9 +13,10 @@ from unittest.mock import ANY
 import numpy as np
 import pytest
 
+from replay.evaluate import seen_objects
 from replay.run import TruthDetector, evaluate_map, replay
 from toolkit.config import PipelineConfig, config_from_dict
-from toolkit.errors import SyncError
+from toolkit.errors import SyncError, UsageError
 from toolkit.semantic_map import MapObject, SemanticMap
 from toolkit.session import open_session
 from toolkit.sim.session import KinectRig, SimSpec, simulate_session, truth_path
@@ -125,6 +126,51 @@ def test_evaluation_matching_rule() -> None:
     assert ev["strict"]["per_class"]["sofa"]["matched"] == 0 and ev["strict"]["overall"]["f1"] == 0.0
     assert ev["overall"]["matched"] == 1 and ev["overall"]["ignored"] == 1
     assert ev["overall"]["precision"] == pytest.approx(1 / 4)  # 5 map objects, 1 ignored
+
+
+def test_the_seen_rule_leaves_out_objects_only_glimpsed() -> None:
+    """A sofa of which only a sliver was ever in view (3,000+ pixels, 6 % of it) counts under the old
+    "glimpsed" rule, not under the default "in_view" one, where a map object on it is ignored; a
+    chair once 30 % in view counts under both, and one 30 % in view only beyond the depth range
+    under neither."""
+    truth = {
+        "classes": ["sofa", "chair"],
+        "frames": [
+            {
+                "objects": [
+                    {"id": 1, "visible_fraction": 0.06, "pixels": 9000, "distance_m": 3.0},
+                    {"id": 2, "visible_fraction": 0.29, "pixels": 900, "distance_m": 2.0},
+                    {"id": 3, "visible_fraction": 0.9, "pixels": 900, "distance_m": 6.0},
+                ]
+            },
+            {"objects": [{"id": 2, "visible_fraction": 0.3, "pixels": 150, "distance_m": 4.5}]},
+        ],
+        "world": {
+            "objects": [
+                {"id": 1, "label": "sofa", "centre": [1.0, 1.0, 0.4], "size": [1.0, 0.8, 0.8], "yaw": 0.0},
+                {"id": 2, "label": "chair", "centre": [3.0, 1.0, 0.4], "size": [0.5, 0.5, 0.9], "yaw": 0.0},
+                {"id": 3, "label": "chair", "centre": [6.0, 1.0, 0.4], "size": [0.5, 0.5, 0.9], "yaw": 0.0},
+            ]
+        },
+    }
+    assert seen_objects(truth) == {2} and seen_objects(truth, seen="glimpsed") == {1, 2}
+    assert seen_objects(truth, max_range_m=10.0) == {2, 3}
+
+    def obj(i: int, label: str, rect: tuple[float, float, float, float]) -> MapObject:
+        return MapObject(i, label, 0, 0, 1, 1, rect, 0.9, 1, 1, 0)
+
+    smap = SemanticMap((obj(1, "sofa", (0.6, 0.7, 1.4, 1.3)), obj(2, "chair", (2.8, 0.8, 3.2, 1.2))), 0.05, (0, 0, 0), 10, 10)
+    now, before = evaluate_map(smap, truth), evaluate_map(smap, truth, seen="glimpsed")
+    assert now["seen_rule"] == "in_view" and now["glimpsed_only"] == [{"id": 1, "label": "sofa"}]
+    assert now["per_class"]["sofa"]["true_objects"] == 0 and now["per_class"]["sofa"]["ignored"] == 1
+    assert before["per_class"]["sofa"]["true_objects"] == 1 and before["per_class"]["sofa"]["matched"] == 1
+    assert before["glimpsed_only"] == [] and now["per_class"]["chair"] == before["per_class"]["chair"]
+    # Without the sofa on the map, only the old rule counts a miss.
+    chair_only = SemanticMap((smap.objects[1],), 0.05, (0, 0, 0), 10, 10)
+    assert evaluate_map(chair_only, truth)["mean_f1"] == 1.0
+    assert evaluate_map(chair_only, truth, seen="glimpsed")["mean_f1"] == pytest.approx(0.5)
+    with pytest.raises(UsageError, match="seen rule 'all' is not one of in_view, glimpsed"):
+        evaluate_map(smap, truth, seen="all")
 
 
 def test_replay_never_replaces_another_sessions_run_or_a_users_files(
@@ -519,6 +565,10 @@ def test_eval_map_scores_a_run_folder_and_names_what_is_missing(sim: Path, tmp_p
     assert {"mean_footprint_iou", "strict", "overall", "frames"} <= set(ev)
     human = CliRunner().invoke(cli, ["eval", "map", str(run_dir), str(truth_path(sim))])
     assert human.exit_code == 0 and "class-mean F1" in human.output and "footprint IoU" in human.output
+    assert "true objects: those seen (in_view:" in human.output
+    old = json.loads(CliRunner().invoke(cli, ["eval", "map", str(run_dir), "--seen", "glimpsed", "--json"]).output)
+    assert old["seen_rule"] == "glimpsed" and ev["seen_rule"] == "in_view"
+    assert ev["overall"]["true_objects"] == old["overall"]["true_objects"] - len(ev["glimpsed_only"])
     # A run whose session and truth are gone: the truth must be named.
     run = json.loads((run_dir / "run.json").read_text())
     run["truth_file"], run["session"] = None, str(tmp_path / "gone.bag")

@@ -81,6 +81,32 @@ def test_data_errors_exit_1_in_one_line(tmp_path: Path) -> None:
     assert r.output.strip().splitlines() == [f"Error: {tmp_path / 'nope.bag'}: no such file or folder"]
 
 
+def test_a_closed_pipe_ends_quietly() -> None:
+    """``semmap ... | head`` closes stdout early: the command stops with SIGPIPE's shell status (141)
+    and no "internal error" (it was one)."""
+    import subprocess
+    import sys
+
+    prog = (
+        "import click, sys\n"
+        "from toolkit.cli.main import SemmapGroup\n"
+        "@click.group(cls=SemmapGroup)\n"
+        "def g():\n"
+        "    pass\n"
+        "@g.command()\n"
+        "def talk():\n"
+        "    for i in range(200000):\n"
+        "        click.echo('line %d of many' % i)\n"
+        "g(['talk'])\n"
+    )
+    p = subprocess.Popen([sys.executable, "-c", prog], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert p.stdout is not None and p.stderr is not None
+    assert p.stdout.readline().startswith(b"line 0")
+    p.stdout.close()  # the reader goes away while the command is still writing
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 141 and err == ""
+
+
 def test_debug_shows_the_traceback(tmp_path: Path) -> None:
     r = CliRunner().invoke(cli, ["--debug", "inspect", str(tmp_path / "nope.bag")])
     assert r.exit_code == 1 and type(r.exception).__name__ == "SessionError"

@@ -9,6 +9,7 @@ data, 2 for bad usage); ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from importlib.metadata import entry_points
 from typing import Any
@@ -74,6 +75,13 @@ class SemmapGroup(PluginGroup):
             raise SemmapFailure(str(err), err.exit_code) from err
         except (click.ClickException, click.exceptions.Exit, click.Abort, KeyboardInterrupt):
             raise
+        except BrokenPipeError:
+            # The reader of stdout went away (``semmap ... | head``): stop quietly, as a tool killed
+            # by SIGPIPE would. Python's own flush at exit would fail again on the closed pipe, so
+            # stdout is pointed at /dev/null first.
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            raise click.exceptions.Exit(128 + 13) from None
         except Exception as err:
             if (ctx.obj or {}).get("debug"):
                 raise
