@@ -114,7 +114,7 @@ def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: Occupan
     lab = fusion.labelled()
     # One figure for both pictures: the grid, axes and legend are drawn and laid out once, and only
     # the layer on top changes (half the time of two figures).
-    fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8))
+    fig, ax = plt.subplots(figsize=(9, 9 * grid.height / max(grid.width, 1) + 0.8), dpi=_DPI)
     try:
         # Everything is drawn in the grid's own frame (cells as they lie from its origin) and, on a
         # map whose origin has a yaw, turned about the origin into the map frame.
@@ -139,8 +139,7 @@ def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: Occupan
         for k in range(len(classes)):
             rgba[lab[k]] = (*palette(k % 10)[:3], 1.0)
         cells = ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest", transform=rot)
-        with atomic_output(out / "semantic_map_raw.png") as tmp:
-            fig.savefig(tmp, dpi=90, format="png")
+        _save_canvas(fig, out / "semantic_map_raw.png")
         cells.remove()
         for o in smap.objects:
             c = palette(classes.index(o.label) % 10)
@@ -148,7 +147,24 @@ def draw_map(out: Path, smap: SemanticMap, fusion: SemanticFusion, grid: Occupan
             ax.add_patch(Rectangle((x0, y0), o.w * res, o.h * res, fc=(*c[:3], 0.45), ec=c, lw=2, transform=rot))
             ax.text(x0, y0 + o.h * res, str(o.id), fontsize=7, color="black", va="bottom", transform=rot)
         ax.set_title("semantic map")
-        with atomic_output(out / "semantic_map.png") as tmp:
-            fig.savefig(tmp, dpi=90, format="png")
+        _save_canvas(fig, out / "semantic_map.png")
     finally:
         plt.close(fig)
+
+
+_DPI = 90
+
+
+def _save_canvas(fig: Any, path: Path) -> None:
+    """Render ``fig`` once on its Agg canvas and write the pixels as PNG (atomically). ``savefig``
+    drew the figure and then encoded it through PIL at its slowest compression; OpenCV's encoder
+    at level 3 writes the same pixels in a fraction of the time."""
+    import cv2
+
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise UsageError(f"cannot encode {path.name}")
+    with atomic_output(path) as tmp:
+        tmp.write_bytes(buf.tobytes())

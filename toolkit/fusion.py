@@ -372,12 +372,15 @@ class SemanticFusion:
         hits: Sequence[tuple[int, NDArray[np.int64], bool, float]],
         visible: tuple[NDArray[np.int64], NDArray[np.int64]] | None,
         shielded: Sequence[tuple[int, NDArray[np.int64]]] | None = None,
+        visible_by_class: Mapping[int, tuple[NDArray[np.int64], NDArray[np.int64]]] | None = None,
     ) -> None:
         """:meth:`update` with the hits as ``(class, linear cell indices row * width + col, propagated,
         weight)``: a box's evidence may cover many cells (its object's footprint), some of them
         surer than others. A hit adds ``weight`` times the hit log-odds (1 = the full Bayes update).
         Indices must lie in the grid. Per class and cell the strongest hit of the frame counts, and a
-        cell hit by a detected and a propagated box of one class counts as detected."""
+        cell hit by a detected and a propagated box of one class counts as detected.
+        ``visible_by_class``: for the classes it names, the cells whose misses count instead of
+        ``visible`` (only when ``visible`` is given)."""
         if self.grid is None or self.geo is None:
             raise RuntimeError("SemanticFusion.update before set_grid")
         self.frames += 1
@@ -406,10 +409,18 @@ class SemanticFusion:
             hit_w.append(w)
         saved = [flat[idx, k] for k, idx in enumerate(hit_idx)]
         keep = [(k, idx, flat[idx, k]) for k, idx in (shielded or []) if idx.size and visible is not None]
+        own = sorted(visible_by_class or {}) if visible is not None else []
         if visible is not None and visible[0].size:
             # Misses for every class over the whole view in one gather/scatter ...
             vis = visible[0] * self.grid.width + visible[1]
+            undo = flat[np.ix_(vis, own)] if own else None
             flat[vis] = np.clip(flat[vis] + self.l_miss[geo[vis]][:, None], self.lo, self.hi)
+            if undo is not None:  # ... except for the classes that see with their own cells ...
+                flat[np.ix_(vis, own)] = undo
+        for k in own:  # ... which get theirs there.
+            r, c = (visible_by_class or {})[k]
+            idx = r * self.grid.width + c
+            flat[idx, k] = np.clip(flat[idx, k] + self.l_miss[geo[idx]], self.lo, self.hi)
         for k, idx, before in keep:  # ... shielded cells get their pre-miss value back ...
             flat[idx, k] = before
         for k, idx in enumerate(hit_idx):

@@ -125,6 +125,27 @@ def min_tops(entries: list[str], classes: tuple[str, ...]) -> NDArray[np.float64
     return _class_metres("mapping.min_top_m", "height", "desk=0.6", entries, classes, 0.0)
 
 
+def class_view_heights(entries: list[str], classes: tuple[str, ...]) -> dict[int, tuple[float, ...]]:
+    """``fusion.class_view_heights_m`` entries ``class=height`` as ``{class index: heights}``; a class
+    named more than once gets every height, one the session's classes lack is left out.
+
+    Raises:
+        ConfigError: an entry is not ``name=number`` or the number is negative.
+    """
+    out: dict[int, list[float]] = {}
+    for e in entries:
+        name, sep, value = e.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = -1.0
+        if not sep or v < 0 or not math.isfinite(v):
+            raise ConfigError(f"fusion.class_view_heights_m: {e!r} is not class=height (metres, >= 0), e.g. 'tv=0.9'")
+        if name.strip() in classes:
+            out.setdefault(classes.index(name.strip()), []).append(v)
+    return {k: tuple(v) for k, v in sorted(out.items())}
+
+
 def _class_metres(
     key: str, what: str, example: str, entries: list[str], classes: tuple[str, ...], default: float
 ) -> NDArray[np.float64]:
@@ -236,6 +257,7 @@ class MapBuilder:
         self.depths = object_depths(list(m.object_depth_m), self.classes, m.default_depth_m)
         self.min_tops = min_tops(list(m.min_top_m), self.classes)
         self._stands_on = stands_on(list(m.stands_on))
+        self._own_heights = class_view_heights(list(self.cfg.fusion.class_view_heights_m), self.classes)
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -276,9 +298,20 @@ class MapBuilder:
         assert grid is not None
         fc, lc, mc = self.cfg.fusion, self.cfg.localise, self.cfg.mapping
         xy, heading, hfov = _heading_and_hfov(frame)
-        visible = visible_cells(grid, xy, heading, hfov, fc.max_range_m)
+        cone = visible_cells(grid, xy, heading, hfov, fc.max_range_m)
+        visible = cone
         if fc.view_heights_m:
-            visible = seen_in_depth(visible, grid, frame.T_map_cam, frame.K, depth, tuple(fc.view_heights_m), fc.view_tolerance_m)
+            visible = seen_in_depth(cone, grid, frame.T_map_cam, frame.K, depth, tuple(fc.view_heights_m), fc.view_tolerance_m)
+        # Classes with heights of their own (a tv stands above the desk whose underside the default
+        # heights look into) take their misses from the cells seen there; shielding covers both sets.
+        own_visible = {
+            k: seen_in_depth(cone, grid, frame.T_map_cam, frame.K, depth, hs, fc.view_tolerance_m)
+            for k, hs in self._own_heights.items()
+        }
+        shield_from = visible
+        if own_visible:
+            lin = np.unique(np.concatenate([r * grid.width + c for r, c in (visible, *own_visible.values())]))
+            shield_from = (lin // grid.width, lin % grid.width)
         hits: list[tuple[int, NDArray[np.int64], bool, float]] = []
         detected: list[int] = []
         shielded: list[tuple[int, NDArray[np.int64]]] = []
@@ -299,7 +332,7 @@ class MapBuilder:
 
             def shield(reach: float, k: int = k, b: NDArray[np.float32] = b) -> None:
                 """No miss of the box's class in its viewing sector up to ``reach`` metres."""
-                shielded.append((k, sector_cells(visible, grid, xy, _box_bearings(frame, b), reach)))
+                shielded.append((k, sector_cells(shield_from, grid, xy, _box_bearings(frame, b), reach)))
 
             if placed is None:
                 shield(fc.max_range_m)
@@ -324,7 +357,7 @@ class MapBuilder:
         if detector_ran:
             self._count_looked(visible, detected)
         t1 = time.perf_counter()
-        self.fusion.update_cells(hits, visible if complete else None, shielded)
+        self.fusion.update_cells(hits, visible if complete else None, shielded, own_visible if complete else None)
         self.timings["localise"] += t1 - t0
         self.timings["fusion"] += time.perf_counter() - t1
         return FrameObservations(frame.index, frame.stamp_ns, tuple(obs), int(visible[0].size))

@@ -16,7 +16,7 @@ from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cel
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
-from toolkit.mapping import MapBuilder, known_window, min_tops, object_depths, stands_on
+from toolkit.mapping import MapBuilder, class_view_heights, known_window, min_tops, object_depths, stands_on
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
@@ -310,6 +310,35 @@ def test_frames_without_a_whole_detection_set_give_no_misses() -> None:
     lo_looked, lo_idle = looked.fusion.logodds[0], idle.fusion.logodds[0]
     assert lo_idle.max() > 0 and (lo_looked < lo_idle - 1e-6).any()  # misses lowered the looked-at cells
     assert np.array_equal(lo_idle, _seen_then_missed(_cfg(), 0).fusion.logodds[0])  # and nothing else did
+
+
+def _fusion_cfg(**fusion: object) -> PipelineConfig:
+    cfg = _cfg()
+    return dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, **fusion))
+
+
+def test_class_view_heights_parse_and_reject_bad_entries() -> None:
+    got = class_view_heights(["chair=0.9", "tv=1.0", "chair=1.2", "bed=0.4"], ("sofa", "chair", "bed"))
+    assert got == {1: (0.9, 1.2), 2: (0.4,)}  # tv is not a class of this session: left out
+    for bad in ("chair", "chair=high", "chair=-0.1", "chair=nan"):
+        with pytest.raises(ConfigError, match=rf"fusion.class_view_heights_m: '{bad}' is not class=height"):
+            class_view_heights([bad], ("chair",))
+
+
+def test_a_class_with_its_own_view_heights_takes_its_misses_there() -> None:
+    default = _seen_then_missed(_cfg(), 40)
+    # The default heights named as the sofa's own: the same cells, the same map, bit for bit.
+    same = _seen_then_missed(_fusion_cfg(class_view_heights_m=["sofa=0.3", "sofa=0.7"]), 40)
+    assert np.array_equal(same.fusion.logodds, default.fusion.logodds)
+    # At 5 m no cell centre is ever in the image: the sofa gets no miss at all, in the 40 frames
+    # without a box or beside its boxes, while the chair keeps the default heights' misses.
+    high = _seen_then_missed(_fusion_cfg(class_view_heights_m=["sofa=5.0"]), 40)
+    never = _seen_then_missed(_fusion_cfg(class_view_heights_m=["sofa=5.0"]), 0)
+    assert np.array_equal(high.fusion.logodds[0], never.fusion.logodds[0])
+    assert (high.fusion.logodds[0] > default.fusion.logodds[0] + 1e-6).any()
+    assert np.array_equal(high.fusion.logodds[1], default.fusion.logodds[1])
+    assert (default.fusion.logodds[1] < 0).any()  # the chair's layer did get misses
+    assert [o.label for o in high.finish().objects] == ["sofa"]
 
 
 def test_state_restores_to_the_identical_map() -> None:

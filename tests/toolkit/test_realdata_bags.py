@@ -106,6 +106,40 @@ def test_ros1_fixtures_counts_and_tf(realdata: Path) -> None:
     assert inspect_session(realdata / "bags/rosbag_js_fixtures/no-messages.bag").as_dict()["message_count"] == 0
 
 
+ROS1_READABLE = [
+    "ccny_scan_tools/laser_scan_matcher_demo_2022_fixed.bag",
+    "ccny_scan_tools/laser_scan_matcher_demo_2010_original.bag",
+    "ros_navigation_robot_pose_ekf/gps_data.bag",
+    "rosbag_js_fixtures/example.bag",
+    "rosbag_js_fixtures/example-bz2.bag",
+    "rosbag_js_fixtures/example-lz4.bag",
+    "rosbag_js_fixtures/example-unsorted-chunks.bag",
+]
+
+
+@pytest.mark.parametrize("rel", ROS1_READABLE)
+def test_ros1_messages_read_in_place_equal_rosbags_reading_whole_chunks(realdata: Path, rel: str) -> None:
+    """Messages of uncompressed chunks are read where they lie, not through a copy of their chunk:
+    every message, and every one of a topic subset, in the same order with the same bytes as
+    rosbags' own loop (compressed bags still take that loop)."""
+    from rosbags.rosbag1 import Reader
+
+    from toolkit.session.sources.ros1 import _TolerantRos1Reader
+
+    path = realdata / "bags" / rel
+    with _TolerantRos1Reader(path) as ours, _TolerantRos1Reader(path) as theirs:
+
+        def plain(conns: list) -> list:
+            return [(c.id, t, bytes(d)) for c, t, d in Reader.messages(theirs, conns)]
+
+        got = [(c.id, t, bytes(d)) for c, t, d in ours.messages()]
+        assert got == plain([]) and len(got) > 0
+        conns = ours.connections[::2]
+        assert [(c.id, t, bytes(d)) for c, t, d in ours.messages(conns)] == plain(conns)
+        mid = got[len(got) // 2][1]
+        assert [t for _, t, _ in ours.messages(start=mid)] == [t for _, t, _ in Reader.messages(theirs, start=mid)]
+
+
 def test_mcap_ros1_profile_and_damaged_files(realdata: Path) -> None:
     for name in ("compressed.mcap", "uncompressed.mcap"):
         report = inspect_session(realdata / "bags/mcap_rust_crate_fixtures" / name).as_dict()

@@ -220,6 +220,11 @@ class FusionConfig:
         min=0.0,
         max=10.0,
     )
+    class_view_heights_m: list[str] = param(
+        [],
+        "class=height entries: misses of that class count where the depth sees a cell's centre at its own heights "
+        "instead of view_heights_m (a class may be named more than once)",
+    )
     view_tolerance_m: float = param(0.15, "depth may fall this short of a cell and still see it", min=0.0, max=5.0)
     box_margin_m: float = param(
         1.0, "cells in a box's viewing sector up to this far behind its point get no miss of its class", min=0.0, max=50.0

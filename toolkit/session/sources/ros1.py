@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import heapq
 import struct
+from collections.abc import Collection, Iterator
 from pathlib import Path
+from typing import Any
 
 from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag1 import Reader as Ros1Reader
-from rosbags.rosbag1.reader import IndexData
+from rosbags.rosbag1.reader import Header, IndexData, ReaderError, RecordType, decompressors, read_bytes, read_uint32
 
 from toolkit.errors import SessionError
 from toolkit.session.sources.base import RosbagsSource, SourceTopic, normalise_type
@@ -24,6 +27,50 @@ class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
     """
 
     repairs: list[str]
+
+    def messages(
+        self, connections: Collection[Any] = (), start: int | None = None, stop: int | None = None
+    ) -> Iterator[tuple[Any, int, bytes]]:
+        """rosbags' message loop, except that a message in an uncompressed chunk is read where it lies.
+
+        rosbags reads (and copies) the whole chunk a message is in before slicing it out. For the TF
+        messages of a session, read before its frames, that meant reading the whole bag: about 0.2 s
+        for a 475 MB one, against a few milliseconds for the messages themselves. Compressed chunks
+        still go through rosbags' own path.
+        """
+        self._check_open()
+        assert self.bio
+        none = decompressors["none"]
+        if not connections:
+            connections = self.connections
+        if not all(self.chunks[e.chunk_pos].decompressor is none for c in connections for e in self.indexes[c.id]):
+            yield from super().messages(connections, start, stop)
+            return
+        connmap = {x.id: x for x in self.connections}
+        for entry in heapq.merge(*(self.indexes[x.id] for x in connections)):
+            if start is not None and entry.time < start:
+                continue
+            if stop is not None and entry.time >= stop:
+                return
+            chunk = self.chunks[entry.chunk_pos]
+            if not 0 <= entry.offset < chunk.datasize:
+                raise ReaderError("Expected to find message data.")
+            self.bio.seek(chunk.datapos + entry.offset)
+            while True:
+                header = Header.read(self.bio)
+                have = header.get_uint8("op")
+                if have != RecordType.CONNECTION:
+                    break
+                self.bio.seek(read_uint32(self.bio), 1)
+            if have != RecordType.MSGDATA:
+                raise ReaderError("Expected to find message data.")
+            data = read_bytes(self.bio, read_uint32(self.bio))
+            if self.bio.tell() > chunk.datapos + chunk.datasize:
+                raise ReaderError("Expected to find message data.")
+            connection = connmap[header.get_uint32("conn")]
+            if entry.time != header.get_time("time"):
+                raise ReaderError("Expected to find message data.")
+            yield connection, entry.time, data
 
     def read_index_data(self, pos: int, indexes: dict[int, list[IndexData]]) -> None:
         assert self.bio
