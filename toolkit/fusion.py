@@ -409,15 +409,15 @@ class SemanticFusion:
             hit_w.append(w)
         saved = [flat[idx, k] for k, idx in enumerate(hit_idx)]
         keep = [(k, idx, flat[idx, k]) for k, idx in (shielded or []) if idx.size and visible is not None]
-        own = sorted(visible_by_class or {}) if visible is not None else []
+        own = np.array(sorted(visible_by_class or {}) if visible is not None else [], np.int64)
         if visible is not None and visible[0].size:
             # Misses for every class over the whole view in one gather/scatter ...
             vis = visible[0] * self.grid.width + visible[1]
-            undo = flat[np.ix_(vis, own)] if own else None
+            undo = flat[np.ix_(vis, own)] if own.size else None
             flat[vis] = np.clip(flat[vis] + self.l_miss[geo[vis]][:, None], self.lo, self.hi)
             if undo is not None:  # ... except for the classes that see with their own cells ...
                 flat[np.ix_(vis, own)] = undo
-        for k in own:  # ... which get theirs there.
+        for k in own.tolist():  # ... which get theirs there.
             r, c = (visible_by_class or {})[k]
             idx = r * self.grid.width + c
             flat[idx, k] = np.clip(flat[idx, k] + self.l_miss[geo[idx]], self.lo, self.hi)

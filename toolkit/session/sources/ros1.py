@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import heapq
 import struct
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Generator
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,7 @@ class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
 
     def messages(
         self, connections: Collection[Any] = (), start: int | None = None, stop: int | None = None
-    ) -> Iterator[tuple[Any, int, bytes]]:
+    ) -> Generator[tuple[Any, int, bytes], None, None]:
         """rosbags' message loop, except that a message in an uncompressed chunk is read where it lies.
 
         rosbags reads (and copies) the whole chunk a message is in before slicing it out. For the TF
