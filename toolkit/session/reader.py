@@ -213,6 +213,10 @@ class Session:
                 f"{src.path}: unreadable after {n} messages (truncated or corrupt): {type(err).__name__}: {err}"
             ) from err
 
+    def fielddefs(self) -> dict[str, Any]:
+        """The field definitions of the message types this session decodes (rosbags' form)."""
+        return dict(self._store.fielddefs) if self._store is not None else {}
+
     def decode(self, msg: RawMessage) -> Any:
         """Deserialize ``msg`` into a rosbags message object.
 

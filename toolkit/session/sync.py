@@ -42,6 +42,7 @@ from toolkit.session.reader import RawMessage, Session
 from toolkit.session.register import needs_registration, register_depth, register_depth_pair
 from toolkit.session.roles import Roles, detect_roles
 from toolkit.session.tf import TFBuffer
+from toolkit.session.tfbytes import parse_tf, standard_tf_layout
 
 __all__ = ["FrameIterator", "ResumePoint", "SyncStats", "first_info", "load_tf"]
 
@@ -91,15 +92,25 @@ def load_tf(session: Session, roles: Roles, max_extrapolation_ns: int, stats: Sy
     n = 0
     index: Counter[str] = Counter()
     if topics:
+        fields = session.fielddefs()
+        fast: dict[tuple[str, str], bool] = {}  # (topic, type): read straight from the bytes
         for msg in session.messages(topics):
             i = index[msg.topic]
             index[msg.topic] += 1
             bad: list[DecodeError] = []
-            try:
-                edges = dec.decode_tf(session.decode(msg), f"{msg.topic} message {i}", bad)
-            except DecodeError as failed:
-                bad.append(failed)
-                edges = []
+            serialization = session.topics[msg.topic].serialization
+            key = (msg.topic, msg.msgtype)
+            if key not in fast:
+                fast[key] = session.topics[msg.topic].decodable and standard_tf_layout(fields, msg.msgtype, serialization)
+            parsed = parse_tf(msg.data, serialization) if fast[key] else None
+            if parsed is not None:
+                edges = parsed
+            else:
+                try:
+                    edges = dec.decode_tf(session.decode(msg), f"{msg.topic} message {i}", bad)
+                except DecodeError as failed:
+                    bad.append(failed)
+                    edges = []
             for fault in bad:
                 if stats is not None:
                     stats.skip(msg.topic, fault)
