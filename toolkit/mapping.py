@@ -303,15 +303,11 @@ class MapBuilder:
         if fc.view_heights_m:
             visible = seen_in_depth(cone, grid, frame.T_map_cam, frame.K, depth, tuple(fc.view_heights_m), fc.view_tolerance_m)
         # Classes with heights of their own (a tv stands above the desk whose underside the default
-        # heights look into) take their misses from the cells seen there; shielding covers both sets.
+        # heights look into) take their misses, and so their shielding, from the cells seen there.
         own_visible = {
             k: seen_in_depth(cone, grid, frame.T_map_cam, frame.K, depth, hs, fc.view_tolerance_m)
             for k, hs in self._own_heights.items()
         }
-        shield_from = visible
-        if own_visible:
-            lin = np.unique(np.concatenate([r * grid.width + c for r, c in (visible, *own_visible.values())]))
-            shield_from = (lin // grid.width, lin % grid.width)
         hits: list[tuple[int, NDArray[np.int64], bool, float]] = []
         detected: list[int] = []
         shielded: list[tuple[int, NDArray[np.int64]]] = []
@@ -332,7 +328,8 @@ class MapBuilder:
 
             def shield(reach: float, k: int = k, b: NDArray[np.float32] = b) -> None:
                 """No miss of the box's class in its viewing sector up to ``reach`` metres."""
-                shielded.append((k, sector_cells(shield_from, grid, xy, _box_bearings(frame, b), reach)))
+                seen = own_visible.get(k, visible)
+                shielded.append((k, sector_cells(seen, grid, xy, _box_bearings(frame, b), reach)))
 
             if placed is None:
                 shield(fc.max_range_m)

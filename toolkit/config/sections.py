@@ -221,9 +221,10 @@ class FusionConfig:
         max=10.0,
     )
     class_view_heights_m: list[str] = param(
-        [],
+        ["tv=0.9"],
         "class=height entries: misses of that class count where the depth sees a cell's centre at its own heights "
-        "instead of view_heights_m (a class may be named more than once)",
+        "instead of view_heights_m (a class may be named more than once; a tv stands above the desk whose "
+        "underside the default heights look into)",
     )
     view_tolerance_m: float = param(0.15, "depth may fall this short of a cell and still see it", min=0.0, max=5.0)
     box_margin_m: float = param(
