@@ -6,7 +6,8 @@
 
 1. **Visibility.** 2-D rays across the camera's field of view up to ``fusion.max_range_m``, stopped
    by obstacles in the grid, then only the cells the depth image really saw
-   (:func:`toolkit.fusion.seen_in_depth`).
+   (:func:`toolkit.fusion.seen_in_depth`, at ``fusion.view_heights_m``; a class named in
+   ``fusion.class_view_heights_m``, the tv by default, is looked for at its own heights).
 2. **Localisation.** A box is placed only when it is not cut by the image edge (``localise.edge_margin_px``),
    enough of its depth was measured rather than invented by the repair (``localise.min_raw_fraction``)
    and it holds ``localise.min_points`` valid points. With ``mapping.extent`` (the default) its
