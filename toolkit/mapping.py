@@ -11,7 +11,9 @@
 2. **Localisation.** A box is placed only when it is not cut by the image edge (``localise.edge_margin_px``),
    enough of its depth was measured rather than invented by the repair (``localise.min_raw_fraction``)
    and it holds ``localise.min_points`` valid points. With ``mapping.extent`` (the default) its
-   points are segmented from floor and background (:func:`toolkit.localise.segment_object`) and
+   points are segmented from floor and background (:func:`toolkit.localise.segment_object`; the
+   depth mode of a class in ``mapping.mode_from_top_classes``, the tv, from the upper half of the
+   box's centre, above the chair's back that hides a monitor's lower half) and
    the object's **footprint** is their cells extended away from the camera by the class's typical
    depth (:func:`toolkit.localise.footprint_cells`); without it, the paper's one cell per box
    (the centroid of its valid points, eq. 5).
@@ -259,6 +261,7 @@ class MapBuilder:
         self.min_tops = min_tops(list(m.min_top_m), self.classes)
         self._stands_on = stands_on(list(m.stands_on))
         self._own_heights = class_view_heights(list(self.cfg.fusion.class_view_heights_m), self.classes)
+        self._from_top = {self.classes.index(c) for c in m.mode_from_top_classes if c in self.classes}
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -386,6 +389,9 @@ class MapBuilder:
         x0, y0, x1, y1 = (float(t) for t in box)
         qx, qy = (x1 - x0) / 4, (y1 - y0) / 4
         central = (u >= x0 + qx) & (u < x1 - qx) & (v >= y0 + qy) & (v < y1 - qy)
+        if label in self._from_top:
+            top = central & (v < y0 + 2 * qy)
+            central = top if top.sum() >= lc.min_points // 4 else central
         depth_prior = float(self.depths[label])
         mask = segment_object(pts, frame.T_map_cam, central, depth_prior, mc.floor_m, mc.ceiling_m, mc.gap_m, mc.front_m) & (
             pts[:, 2] <= fc.max_range_m

@@ -679,3 +679,26 @@ def test_map_picture_turns_the_grid_by_its_origin_yaw(yaw_deg: float, tmp_path: 
         ratio = w / h
         # 30 x 10 cells along the grid's x axis: wide unturned, tall when the grid is turned 90 degrees.
         assert (ratio > 2.0) if yaw_deg == 0.0 else (ratio < 0.5), (name, ratio)
+
+
+def test_a_class_whose_depth_mode_comes_from_the_top_of_its_box_is_placed_behind_what_hides_its_lower_half() -> None:
+    """A monitor's box (a face at x = 3 m) whose lower half a chair's back hides (a face at x = 2.4 m,
+    rows 60-100 of the box's 20-100): from the box's central half the nearer back is the object's
+    depth; from the upper half of that centre (``mapping.mode_from_top_classes``) the monitor is."""
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+    box = (50, 20, 110, 100)
+
+    def placed_x(cfg: PipelineConfig) -> float:
+        b = MapBuilder(CLASSES, cfg)
+        frame, dets = _frame(0, (1.0, 1.0, 0.0), grid, box=box)
+        back = _wall_depth(frame.T_map_cam, 2.4, (50, 60, 110, 100))
+        depth = frame.depth_m.copy()
+        depth[60:100, 50:110] = back[60:100, 50:110]
+        frame = dataclasses.replace(frame, depth_m=depth)
+        obs = b.observe(frame, dets).observations[0]
+        assert obs.skipped is None and obs.point_map is not None
+        return float(obs.point_map[0])
+
+    assert 2.35 < placed_x(_cfg(mode_from_top_classes=[])) < 2.5  # the chair's back
+    assert 2.95 < placed_x(_cfg(mode_from_top_classes=["sofa"])) < 3.05  # the monitor
+    assert 2.35 < placed_x(_cfg(mode_from_top_classes=["chair"])) < 2.5  # another class: unchanged

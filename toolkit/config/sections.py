@@ -310,6 +310,11 @@ class MappingConfig:
     )
     confusion_overlap: float = share(0.3, "... inside: at least this share of the weaker object's rectangle")
     stacked_classes: list[str] = param(["tv"], "classes that stand on others (a tv on a desk) and are never compared so")
+    mode_from_top_classes: list[str] = param(
+        ["tv"],
+        "classes whose depth mode is taken from the upper half of their box's centre (a chair's back in front of a "
+        "desk hides the lower half of the monitor on it)",
+    )
     stands_on: list[str] = param(
         ["tv=desk,cabinet"],
         "what an object of a class stands on, as class=support,support: one that lies on none of them in the map "
