@@ -390,8 +390,8 @@ class MapBuilder:
         qx, qy = (x1 - x0) / 4, (y1 - y0) / 4
         central = (u >= x0 + qx) & (u < x1 - qx) & (v >= y0 + qy) & (v < y1 - qy)
         if label in self._from_top:
-            top = central & (v < y0 + 2 * qy)
-            central = top if top.sum() >= lc.min_points // 4 else central
+            upper = central & (v < y0 + 2 * qy)
+            central = upper if upper.sum() >= lc.min_points // 4 else central
         depth_prior = float(self.depths[label])
         mask = segment_object(pts, frame.T_map_cam, central, depth_prior, mc.floor_m, mc.ceiling_m, mc.gap_m, mc.front_m) & (
             pts[:, 2] <= fc.max_range_m
