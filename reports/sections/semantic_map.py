@@ -44,7 +44,8 @@ def map_section(ctx: BuildContext) -> Section | None:
                 f"Map evaluation of {r.name} against the truth",
                 ["class", "true objects seen", "map objects", "ignored", "matched", "precision", "recall", "F1", "matched, strict",
                  "F1, strict", "footprint IoU"],
-                note=f"Rule: {ev.data.get('rule', 'see evaluation.json')}. Strict rule: "
+                note=f"True objects seen: {ev.data.get('seen', 'by the rule of the evaluation (written before the rules were named)')}. "
+                f"Rule: {ev.data.get('rule', 'see evaluation.json')}. Strict rule: "
                 f"{ev.data.get('strict', {}).get('rule', 'not in this evaluation.json')}. Footprint IoU: the map rectangle "
                 "against the true footprint, over the pairs the first rule matched. Ignored: map objects on a true object "
                 "of their class the camera did not see well enough to count (neither a match nor an error). Classes with "

@@ -106,6 +106,8 @@ def test_report_paper_quick_writes_every_section(paper: dict[str, Any]) -> None:
     for caption in ("Table 2 analogue", "The paper's Table 2", "Table 3 analogue", "The paper's Table 3", "Table 4 analogue",
                     "The paper's Table 4", "Repair quality, simulated"):  # fmt: skip
         assert caption in md, caption
+    # the map evaluation's note says which true objects count
+    assert "True objects seen: in some frame within the depth range, at least 30 % of the object and 150 pixels in view" in md
     if _has_realdata():
         assert "Repair quality, masked_real" in md and "Repair quality, matterport" in md and "Fig. 8 analogue" in md
     else:
