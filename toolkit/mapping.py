@@ -136,23 +136,19 @@ def class_view_heights(entries: list[str], classes: tuple[str, ...]) -> dict[int
         ConfigError: an entry is not ``name=number`` or the number is negative.
     """
     out: dict[int, list[float]] = {}
-    for e in entries:
-        name, sep, value = e.partition("=")
-        try:
-            v = float(value)
-        except ValueError:
-            v = -1.0
-        if not sep or v < 0 or not math.isfinite(v):
-            raise ConfigError(f"fusion.class_view_heights_m: {e!r} is not class=height (metres, >= 0), e.g. 'tv=0.9'")
-        if name.strip() in classes:
-            out.setdefault(classes.index(name.strip()), []).append(v)
+    for k, v in _class_entries("fusion.class_view_heights_m", "height", "tv=0.9", entries, classes):
+        out.setdefault(k, []).append(v)
     return {k: tuple(v) for k, v in sorted(out.items())}
 
 
-def _class_metres(
-    key: str, what: str, example: str, entries: list[str], classes: tuple[str, ...], default: float
-) -> NDArray[np.float64]:
-    out = np.full(len(classes), default, np.float64)
+def _class_entries(key: str, what: str, example: str, entries: list[str], classes: tuple[str, ...]) -> list[tuple[int, float]]:
+    """``class=metres`` entries of config ``key`` as ``(class index, metres)``, in order; entries of a
+    class the session lacks are left out.
+
+    Raises:
+        ConfigError: an entry is not ``name=number`` or the number is negative.
+    """
+    out = []
     for e in entries:
         name, sep, value = e.partition("=")
         try:
@@ -162,7 +158,16 @@ def _class_metres(
         if not sep or v < 0 or not math.isfinite(v):
             raise ConfigError(f"{key}: {e!r} is not class={what} (metres, >= 0), e.g. {example!r}")
         if name.strip() in classes:
-            out[classes.index(name.strip())] = v
+            out.append((classes.index(name.strip()), v))
+    return out
+
+
+def _class_metres(
+    key: str, what: str, example: str, entries: list[str], classes: tuple[str, ...], default: float
+) -> NDArray[np.float64]:
+    out = np.full(len(classes), default, np.float64)
+    for k, v in _class_entries(key, what, example, entries, classes):
+        out[k] = v
     return out
 
 
