@@ -48,16 +48,32 @@ SEEN_RULES: dict[str, str] = {
 }
 
 
+def _check_seen(seen: str) -> None:
+    if seen not in SEEN_RULES:
+        raise UsageError(f"seen rule {seen!r} is not one of {', '.join(SEEN_RULES)}")
+
+
+def _seen_by_rule(truth: dict[str, Any], max_range_m: float) -> dict[str, set[int]]:
+    """Per rule of :data:`SEEN_RULES`, the ids it counts, in one pass over the frames (an object
+    ``in_view`` in a frame is also ``detectable`` there)."""
+    out: dict[str, set[int]] = {name: set() for name in SEEN_RULES}
+    for f in truth["frames"]:
+        for o in f["objects"]:
+            if o.get("distance_m", 0.0) <= max_range_m and detectable(o):
+                out["glimpsed"].add(o["id"])
+                if in_frame_truth(o):
+                    out["in_view"].add(o["id"])
+    return out
+
+
 def seen_objects(truth: dict[str, Any], max_range_m: float = 4.5, seen: str = "in_view") -> set[int]:
     """Ids of the true objects the camera saw under the rule ``seen`` (one of :data:`SEEN_RULES`).
 
     Raises:
         UsageError: an unknown rule.
     """
-    if seen not in SEEN_RULES:
-        raise UsageError(f"seen rule {seen!r} is not one of {', '.join(SEEN_RULES)}")
-    test = in_frame_truth if seen == "in_view" else detectable
-    return {o["id"] for f in truth["frames"] for o in f["objects"] if o.get("distance_m", 0.0) <= max_range_m and test(o)}
+    _check_seen(seen)
+    return _seen_by_rule(truth, max_range_m)[seen]
 
 
 def footprint_polygon(obj: dict[str, Any]) -> np.ndarray:
@@ -161,10 +177,12 @@ def evaluate_map(
     """Object-level precision/recall/F1 per class under both rules, position error and footprint IoU;
     frame-level detection recall and precision with and without MGP (see the module doc). ``seen``:
     which true objects count (one of :data:`SEEN_RULES`)."""
-    seen_ids = seen_objects(truth, max_range_m, seen)
+    _check_seen(seen)
+    by_rule = _seen_by_rule(truth, max_range_m)
+    seen_ids = by_rule[seen]
     # Objects the camera only glimpsed: they count under "glimpsed" but not under "in_view" (where a
     # map object on one is ignored, like one on an object never seen).
-    glimpsed = sorted(seen_objects(truth, max_range_m, "glimpsed") - seen_ids)
+    glimpsed = by_rule["glimpsed"] - seen_ids
     gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
     unseen = [o for o in truth["world"]["objects"] if o["label"] and o["id"] not in seen_ids]
     classes = list(truth["classes"])
@@ -229,7 +247,7 @@ def evaluate_map(
     result: dict[str, Any] = {
         "seen_rule": seen,
         "seen": SEEN_RULES[seen],
-        "glimpsed_only": [{"id": o["id"], "label": o["label"]} for o in truth["world"]["objects"] if o["id"] in set(glimpsed)],
+        "glimpsed_only": [{"id": o["id"], "label": o["label"]} for o in truth["world"]["objects"] if o["id"] in glimpsed],
         "rule": (
             f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw "
             "(a map object on one it did not see is ignored)"
@@ -314,8 +332,7 @@ def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None, seen
     Raises:
         UsageError: not a run folder, no truth file found, a truth of other classes, or an unknown rule.
     """
-    if seen not in SEEN_RULES:
-        raise UsageError(f"seen rule {seen!r} is not one of {', '.join(SEEN_RULES)}")
+    _check_seen(seen)
     run_dir = Path(run_dir)
     run_file, map_file, jsonl = run_dir / "run.json", run_dir / "semantic_map.json", run_dir / "detections.jsonl"
     for f in (run_file, map_file):

@@ -31,19 +31,19 @@ class _TolerantRos1Reader(Ros1Reader):  # type: ignore[misc]
     def messages(
         self, connections: Collection[Any] = (), start: int | None = None, stop: int | None = None
     ) -> Generator[tuple[Any, int, bytes], None, None]:
-        """rosbags' message loop, except that a message in an uncompressed chunk is read where it lies.
+        """rosbags' message loop, except that in a bag of uncompressed chunks a message is read where it lies.
 
         rosbags reads (and copies) the whole chunk a message is in before slicing it out. For the TF
         messages of a session, read before its frames, that meant reading the whole bag: about 0.2 s
-        for a 475 MB one, against a few milliseconds for the messages themselves. Compressed chunks
-        still go through rosbags' own path.
+        for a 475 MB one, against a few milliseconds for the messages themselves. A bag with
+        any compressed chunk still goes through rosbags' own path.
         """
         self._check_open()
         assert self.bio
         none = decompressors["none"]
         if not connections:
             connections = self.connections
-        if not all(self.chunks[e.chunk_pos].decompressor is none for c in connections for e in self.indexes[c.id]):
+        if not all(chunk.decompressor is none for chunk in self.chunks.values()):
             yield from super().messages(connections, start, stop)
             return
         connmap = {x.id: x for x in self.connections}
