@@ -54,6 +54,14 @@ from toolkit.cli.options import (
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--limit", default=None, type=click.IntRange(min=1), help="Use only the first N training images (smoke runs).")
 @path_option("--init-weights", "Start from this checkpoint's weights (fine-tuning; same classes and base net).", exists=True)
+@click.option(
+    "--repeat-threshold",
+    default=0.0,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Repeat-factor sampling: an image whose rarest class is in a share f of the images below this is seen "
+    "sqrt(threshold / f) times an epoch on average (0 = every image once).",
+)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
     """Train the SSD detector (Light_L base, or the VGG16 baseline) on a COCO or VOC dataset.
@@ -68,6 +76,7 @@ def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
       semmap train --data data/sim --base-net vgg16 --epochs 30 --out runs/train/vgg
       semmap train --data data/sim --data data/hard --init-weights best.pt --epochs 6 --out runs/train/hard
       semmap train --data data/sim --init-weights best.pt --input-size 268 --epochs 3 --out runs/train/s268
+      semmap train --data data/sim --init-weights best.pt --repeat-threshold 0.2 --epochs 2 --out runs/train/rfs
     """
     from training.train import TrainSpec
     from training.train import train as run

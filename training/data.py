@@ -26,7 +26,17 @@ from torchvision.transforms import v2
 
 from toolkit.errors import UsageError
 
-__all__ = ["DetectionDataset", "Sample", "collate", "eval_transform", "has_split", "load_split", "ssd_train_transform"]
+__all__ = [
+    "DetectionDataset",
+    "RepeatFactorSampler",
+    "Sample",
+    "collate",
+    "eval_transform",
+    "has_split",
+    "load_split",
+    "repeat_factors",
+    "ssd_train_transform",
+]
 
 
 @dataclass(frozen=True)
@@ -226,6 +236,53 @@ class DetectionDataset(torch.utils.data.Dataset[tuple[Any, dict[str, Any]]]):
         if self.transform is not None:
             image, target = self.transform(image, target)
         return image, target
+
+
+def repeat_factors(samples: list[Sample], n_classes: int, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Repeat-factor sampling (Gupta et al., LVIS, 2019): a class held by a share f of the images
+    (counting its non-difficult boxes) gets the factor max(1, sqrt(threshold / f)), an image the
+    largest factor of its classes (1 with none). Returns the images' factors and, per class (index
+    0 = label 1), its image share and factor. ``threshold`` 0 gives every image 1."""
+    held = np.zeros((len(samples), n_classes), bool)
+    for i, s in enumerate(samples):
+        labels = s.labels[~s.difficult]
+        labels = labels[(labels >= 1) & (labels <= n_classes)]
+        held[i, labels - 1] = True
+    share = held.mean(0) if len(samples) else np.zeros(n_classes)
+    per_class = np.ones(n_classes)
+    if threshold > 0:
+        per_class = np.maximum(np.where(share > 0, np.sqrt(threshold / np.maximum(share, 1e-12)), 1.0), 1.0)
+    factors = np.where(held.any(1), (held * per_class).max(1), 1.0)
+    return factors, share, per_class
+
+
+class RepeatFactorSampler(torch.utils.data.Sampler[int]):
+    """Each epoch, image i appears floor(r_i) times plus once more with probability frac(r_i)
+    (stochastic rounding, so rare classes are seen r times as often on average), in a random order;
+    both drawn from ``generator``."""
+
+    def __init__(self, factors: np.ndarray, generator: torch.Generator) -> None:
+        self.factors = torch.as_tensor(np.asarray(factors, np.float64))
+        self.generator = generator
+        self._epoch: list[int] | None = None
+
+    def _draw(self) -> list[int]:
+        whole = torch.floor(self.factors)
+        extra = torch.rand(len(self.factors), generator=self.generator, dtype=torch.float64) < self.factors - whole
+        reps = (whole + extra).to(torch.int64)
+        idx = torch.repeat_interleave(torch.arange(len(self.factors)), reps)
+        return idx[torch.randperm(len(idx), generator=self.generator)].tolist()
+
+    def __iter__(self) -> Any:
+        order = self._epoch if self._epoch is not None else self._draw()
+        self._epoch = None
+        return iter(order)
+
+    def __len__(self) -> int:
+        # The next epoch's draw, kept for the iteration that follows (a loader asks its length first).
+        if self._epoch is None:
+            self._epoch = self._draw()
+        return len(self._epoch)
 
 
 def collate(batch: list[tuple[Any, dict[str, Any]]]) -> tuple[list[Any], list[dict[str, Any]]]:

@@ -34,7 +34,16 @@ from toolkit.detector.model import LIGHT_L_SIZE_RULE, LIGHT_L_SIZES
 from toolkit.devices import resolve_device
 from toolkit.errors import InputError, SemmapError, UsageError
 from toolkit.files import atomic_write_text
-from training.data import DetectionDataset, collate, eval_transform, has_split, load_split, ssd_train_transform
+from training.data import (
+    DetectionDataset,
+    RepeatFactorSampler,
+    collate,
+    eval_transform,
+    has_split,
+    load_split,
+    repeat_factors,
+    ssd_train_transform,
+)
 from training.evaluate import DetectionSet, coco_map, pr_curve, voc_ap
 
 __all__ = ["TrainSpec", "evaluate_model", "predict_split", "train"]
@@ -65,6 +74,7 @@ class TrainSpec:
     train_split: str = "train"
     limit: int | None = None
     init_weights: str | None = None
+    repeat_threshold: float = 0.0
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -242,10 +252,21 @@ def train(
         if trained_on != fp_train:
             raise UsageError(f"{spec.data}: the dataset changed since {last} was written; start a new run")
     gen = torch.Generator().manual_seed(spec.seed + start_epoch)
+    sampler = None
+    if spec.repeat_threshold > 0:
+        factors, share, per_class = repeat_factors(train_samples, len(classes), spec.repeat_threshold)
+        sampler = RepeatFactorSampler(factors, gen)
+        if progress:
+            shares = ", ".join(f"{c} {s:.3f} x{r:.2f}" for c, s, r in zip(classes, share, per_class, strict=True))
+            progress(
+                f"repeat-factor sampling (threshold {spec.repeat_threshold:g}): image share and factor per class: {shares}; "
+                f"about {factors.sum():.0f} images an epoch instead of {len(train_samples)}"
+            )
     loader = torch.utils.data.DataLoader(
         DetectionDataset(train_samples, ssd_train_transform(spec.size)),
         batch_size=spec.batch,
-        shuffle=True,
+        shuffle=sampler is None,
+        sampler=sampler,
         num_workers=spec.workers,
         collate_fn=collate,
         drop_last=len(train_samples) > spec.batch,

@@ -205,3 +205,68 @@ def test_bench_detect_times_a_checkpoint_at_its_own_input_size(tmp_path: Path) -
     # Convolution work scales with the input's area (the last maps are 1x1 at both sizes).
     assert a["gflops"] / b["gflops"] == pytest.approx((268 / 300) ** 2, rel=0.03)
     assert a["semmap_onnxruntime_cpu_batch1_fps"] > 0
+
+
+def _sample(labels: list[int], difficult: list[bool] | None = None) -> object:
+    from training.data import Sample
+
+    n = len(labels)
+    return Sample(
+        Path("x.jpg"),
+        np.zeros((n, 4), np.float32),
+        np.array(labels, np.int64),
+        np.array(difficult or [False] * n, bool),
+        10,
+        10,
+    )
+
+
+def test_repeat_factors_follow_the_lvis_rule() -> None:
+    from training.data import repeat_factors
+
+    # class 1 in 8 of 10 images, class 2 in 1 (and once only as difficult), class 3 in none
+    samples = [_sample([1]) for _ in range(7)] + [_sample([1, 2]), _sample([2], [True]), _sample([])]
+    factors, share, per_class = repeat_factors(samples, 3, 0.4)  # type: ignore[arg-type]
+    np.testing.assert_allclose(share, [0.8, 0.1, 0.0])
+    np.testing.assert_allclose(per_class, [1.0, 2.0, 1.0])  # sqrt(0.4 / 0.1) = 2; a common class never goes below 1
+    np.testing.assert_allclose(factors, [1.0] * 7 + [2.0, 1.0, 1.0])  # the difficult-only and empty images stay at 1
+    off, _, flat = repeat_factors(samples, 3, 0.0)  # type: ignore[arg-type]
+    assert (off == 1).all() and (flat == 1).all()
+
+
+def test_repeat_factor_sampler_repeats_rare_images_on_average_and_is_seeded() -> None:
+    import torch
+
+    from training.data import RepeatFactorSampler
+
+    factors = np.array([1.0, 1.0, 2.5, 1.0])
+    draws = []
+    for seed in (0, 0, 1):
+        s = RepeatFactorSampler(factors, torch.Generator().manual_seed(seed))
+        epochs = []
+        for _ in range(400):
+            n = len(s)
+            order = list(iter(s))
+            assert len(order) == n  # the length asked first is the epoch that follows
+            epochs.append(order)
+        draws.append(epochs)
+    assert draws[0] == draws[1] and draws[0] != draws[2]
+    counts = np.array([[e.count(i) for i in range(4)] for e in draws[0]])
+    assert set(counts[:, 0]) == {1} and set(counts[:, 2]) == {2, 3}  # floor 2, plus one more half of the time
+    assert abs(counts[:, 2].mean() - 2.5) < 0.1
+
+
+def test_train_with_repeat_factor_sampling_from_the_cli(tmp_path: Path) -> None:
+    from toolkit.sim.dataset import DatasetSpec, simulate_dataset
+
+    root = simulate_dataset(tmp_path / "ds", DatasetSpec(images=8, per_world=4, size=(160, 90))).root
+    args = ["train", "--data", str(root), "--out", str(tmp_path / "run"), "--batch", "4", "--workers", "0"]
+    r = CliRunner().invoke(cli, [*args, "--warmup-iters", "2", "--epochs", "1", "--repeat-threshold", "0.9"])
+    assert r.exit_code == 0, r.output
+    assert "repeat-factor sampling (threshold 0.9)" in r.output
+    meta = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert meta["epochs"] == 1
+    import torch
+
+    ckpt = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert ckpt["meta"]["spec"]["repeat_threshold"] == 0.9
