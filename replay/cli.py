@@ -211,7 +211,10 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool,
     centre within 0.5 m of the map rectangle; same class and footprint IoU >= 0.25), the position
     error and the footprint IoU of matched objects, and frame-level detection recall/precision with
     and without MGP. The true objects are those the camera saw within the depth range (--seen); a
-    map object on one it did not see is neither a match nor an error.
+    map object on one it did not see is neither a match nor an error. Every missed true object and
+    every map object that matches nothing is listed with its likeliest cause (outside the depth
+    camera's view, not detected, not placed, merged with a neighbour, placed elsewhere, too little
+    evidence; a confusion, a duplicate, an unlabelled object or background).
 
     \b
     Examples:
@@ -257,6 +260,14 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool,
         click.echo(
             f"  frames: recall {a['recall']:.3f} -> {b['recall']:.3f} with MGP, precision {a['precision']:.3f} -> {b['precision']:.3f}"
         )
+    errors = ev.get("errors") or {}
+    for kind, title in (("missed", "missed true objects"), ("false", "map objects that match nothing")):
+        items = errors.get(kind) or []
+        if items:
+            click.echo(f"  {title} ({len(items)}):")
+        for e in items:
+            x, y = e["centre"]
+            click.echo(f"    {e['label']:8s} #{e['id']:<3d} at ({x:.2f}, {y:.2f}) m  {e['cause']}: {e['why']}")
 
 
 @click.command("replay", context_settings=CONTEXT)

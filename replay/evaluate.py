@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from replay.diagnose import diagnose
 from toolkit.errors import InputError, UsageError
 from toolkit.records import Detections
 from toolkit.runfiles import number, read_detections_jsonl, read_json_object, read_semantic_map
@@ -173,10 +174,13 @@ def evaluate_map(
     max_range_m: float = 4.5,
     min_iou: float = 0.25,
     seen: str = "in_view",
+    records: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Object-level precision/recall/F1 per class under both rules, position error and footprint IoU;
     frame-level detection recall and precision with and without MGP (see the module doc). ``seen``:
-    which true objects count (one of :data:`SEEN_RULES`)."""
+    which true objects count (one of :data:`SEEN_RULES`). ``errors`` says why each missed and each
+    false object is wrong (:func:`replay.diagnose.diagnose`); ``records``, the run's
+    ``detections.jsonl`` lines, let it trace a missed object's boxes."""
     _check_seen(seen)
     by_rule = _seen_by_rule(truth, max_range_m)
     seen_ids = by_rule[seen]
@@ -192,6 +196,8 @@ def evaluate_map(
     errors: list[float] = []
     ious_matched: list[float] = []
     totals = {"map": 0, "true": 0, "centre": 0, "footprint": 0, "ignored": 0, "ignored_strict": 0}
+    pairs: dict[int, int] = {}  # map id -> true id, the centre rule's matches
+    ignored_ids: set[int] = set()
     for c in classes:
         g = [o for o in gts if o["label"] == c]
         m: list[MapObject] = [o for o in smap.objects if o.label == c]
@@ -210,6 +216,8 @@ def evaluate_map(
             [(_rect_distance(m[i].world_rect, tuple(uo["centre"][:2])), i, j) for i in free for j, uo in enumerate(u)],
             lambda d: d <= radius_m,
         )
+        pairs.update((m[i].id, g[j]["id"]) for i, j in matched)
+        ignored_ids.update(m[i].id for i, _ in ignored)
         for i, j in matched:
             cx, cy = m[i].centre_m
             errors.append(math.hypot(cx - g[j]["centre"][0], cy - g[j]["centre"][1]))
@@ -275,13 +283,15 @@ def evaluate_map(
             },
         },
     }
+    result["errors"] = diagnose(smap, truth, seen_ids, pairs, ignored_ids, records, max_range_m, radius_m)
     if frame_eval:
         result["frames"] = _frame_scores(truth, frame_eval)
     return result
 
 
-def frame_eval_from(jsonl: Path, classes: tuple[str, ...]) -> list[dict[str, Any]]:
-    """Per frame, the fresh and the merged boxes, read back from ``detections.jsonl``."""
+def frame_eval_from(jsonl: Path | list[dict[str, Any]], classes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Per frame, the fresh and the merged boxes, read back from ``detections.jsonl`` (or from its
+    lines, already read)."""
 
     def dets(items: list[dict[str, Any]], propagated: bool) -> Detections:
         n = len(items)
@@ -295,7 +305,7 @@ def frame_eval_from(jsonl: Path, classes: tuple[str, ...]) -> list[dict[str, Any
 
     return [
         {"stamp_ns": r["stamp_ns"], "fresh": dets(r["fresh"], False), "merged": dets(r["boxes"], True)}
-        for r in read_detections_jsonl(jsonl, classes)
+        for r in (jsonl if isinstance(jsonl, list) else read_detections_jsonl(jsonl, classes))
     ]
 
 
@@ -363,8 +373,9 @@ def evaluate_run(run_dir: str | Path, truth_file: str | Path | None = None, seen
     if not isinstance(fusion, dict):
         raise InputError(f"{run_file}: config.fusion is not an object")
     max_range = number(fusion.get("max_range_m", 4.5), f"{run_file}: config.fusion.max_range_m")
-    frame_eval = frame_eval_from(jsonl, classes) if jsonl.exists() else None
-    ev = evaluate_map(smap, truth, frame_eval, max_range_m=max_range, seen=seen)
+    records = read_detections_jsonl(jsonl, classes) if jsonl.exists() else None
+    frame_eval = frame_eval_from(records, classes) if records is not None else None
+    ev = evaluate_map(smap, truth, frame_eval, max_range_m=max_range, seen=seen, records=records)
     ev["truth_file"] = str(tf.resolve())
     ev["run"] = str(run_dir.resolve())
     return ev

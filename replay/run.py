@@ -34,6 +34,7 @@ from toolkit.pipelined import ThreadBudget, apply_thread_budget, keep_freed_memo
 from toolkit.provenance import BackgroundChecksum, git_commit, path_checksum, peak_rss_mb, rss_mb
 from toolkit.recorded import RecordedDetector
 from toolkit.records import Frame
+from toolkit.runfiles import read_detections_jsonl
 from toolkit.semantic_map import SemanticMap
 from toolkit.session.reader import open_session
 from toolkit.session.sync import FrameIterator, ResumePoint
@@ -280,8 +281,9 @@ def replay(
         session_s = (span[1] - span[0]) / 1e9 * used / (used - 1) if used > 1 else 0.0
         evaluation = None
         if truth is not None:
+            records = read_detections_jsonl(out / "detections.jsonl", classes)
             evaluation = evaluate_map(
-                smap, truth, frame_eval_from(out / "detections.jsonl", classes), max_range_m=cfg.fusion.max_range_m
+                smap, truth, frame_eval_from(records, classes), max_range_m=cfg.fusion.max_range_m, records=records
             )
             atomic_write_text(out / "evaluation.json", json.dumps(evaluation, indent=1) + "\n")
             files.append("evaluation.json")

@@ -107,6 +107,8 @@ DOCUMENTS: dict[str, tuple[str, ...]] = {
         "/frames/without_mgp/recall?",
         "/frames/without_mgp/tp?",
         "/frames/without_mgp/fn?",
+        "/errors?",
+        *(f"/errors/{kind}/*/{k}?" for kind in ("missed", "false") for k in ("id", "label", "cause", "why", "centre/*")),
     ),
     "semantic_map": (
         "/objects",

@@ -66,6 +66,21 @@ def map_section(ctx: BuildContext) -> Section | None:
                 [Cell(NA)] * 6 + [num(ev, "/mean_position_error_m", ".3f", optional=True)] + [Cell(NA)] * 3,
             )
             s.blocks.append(t)
+            errors = ev.get("/errors", None) or {}
+            if errors.get("missed") or errors.get("false"):
+                t = ctx.table(
+                    f"What the map of {r.name} gets wrong",
+                    ["error", "id", "label", "x m", "y m", "cause", "why"],
+                    note="Missed: a true object seen that no map object matches; false: a map object that matches no "
+                    "true object. The cause is the first that applies, traced through the run's detections.jsonl "
+                    "(semmap eval map lists the same).",
+                )
+                for kind, what in (("missed", "missed"), ("false", "false")):
+                    for k, _ in enumerate(errors.get(kind) or []):
+                        b = pointer("errors", kind, k)
+                        t.add(what, [num(ev, b + "/id", "d"), num(ev, b + "/label"), num(ev, b + "/centre/0", ".2f"),
+                                     num(ev, b + "/centre/1", ".2f"), num(ev, b + "/cause"), num(ev, b + "/why")])  # fmt: skip
+                s.blocks.append(t)
         else:
             s.blocks.append(Para(f"{r.name}: no evaluation.json (the session had no ground truth).", note=True))
     return s

@@ -148,6 +148,12 @@ def test_paper_tables_equal_their_sources(paper: dict[str, Any]) -> None:
         if v["true_objects"] or v["map_objects"]:
             start = f"| {c} | {v['true_objects']} | {v['map_objects']} | {v['ignored']} | {v['matched']} |"
             assert any(line.startswith(start) for line in md.splitlines()), start
+    # and, when it has any, what the map gets wrong, object by object, with the cause the evaluation found
+    errs = ev["errors"]
+    assert ("What the map of apartment_mgp gets wrong" in md) == bool(errs["missed"] or errs["false"])
+    for kind in ("missed", "false"):
+        for e in errs[kind]:
+            assert f"| {kind} | {e['id']} | {e['label']} |" in md and e["cause"] in md
     bd = json.loads((out / "work" / "bench_detect.json").read_text())["models"]
     row = next(line for line in md.splitlines() if line.startswith("| Light_L · semmap torch · CPU |"))
     assert (
