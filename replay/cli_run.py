@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -98,4 +99,12 @@ def run_replay(session: str, cfg: PipelineConfig, req: ReplayRequest) -> None:
             click.echo(
                 f"  frame recall {a['recall']:.3f} -> {b['recall']:.3f} with MGP, precision {a['precision']:.3f} -> {b['precision']:.3f}"
             )
+        errors = ev.get("errors") or {}
+        parts = []
+        for kind in ("missed", "false"):
+            causes = Counter(e["cause"] for e in errors.get(kind) or [])
+            if causes:
+                parts.append(f"{sum(causes.values())} {kind} ({', '.join(f'{n} {c}' for c, n in causes.most_common())})")
+        if parts:
+            click.echo(f"  errors: {'; '.join(parts)} (semmap eval map {out} says which)")
     click.echo(f"wrote {out}/ ({', '.join(res.files)})")

@@ -234,6 +234,12 @@ def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
     r = run(cli, ["replay", str(sim), "--detector", "truth", "--out", str(out), "--limit", "60", "--no-mgp"])
     assert r.exit_code == 0, r.output
     assert "replayed 60 of 60 frames" in r.output
+    ev = json.loads((out / "evaluation.json").read_text())
+    n_missed, n_false = len(ev["errors"]["missed"]), len(ev["errors"]["false"])
+    # the summary counts the errors by cause when there are any (60 frames leave some objects unmapped)
+    assert ("  errors: " in r.output) == bool(n_missed or n_false)
+    if n_missed:
+        assert f"{n_missed} missed (" in r.output
     rj = json.loads((out / "run.json").read_text())
     assert rj["detector"] == {"kind": "truth"} and rj["limit"] == 60 and rj["mgp"] is None
     assert rj["truth_file"] == str(truth_path(sim).resolve()) and rj["session"] == str(sim.resolve())
