@@ -195,12 +195,13 @@ def demo(out_dir: str, config_path: str | None, frames: int) -> None:
 @click.argument("truth_file", required=False, type=click.Path(exists=True, dir_okay=False))
 @click.option(
     "--seen",
-    type=click.Choice(["in_view", "glimpsed"]),
+    type=click.Choice(["in_view", "glimpsed", "in_depth_view"]),
     default="in_view",
     show_default=True,
     help="Which true objects count: in_view, at least 30 % of the object and 150 px in view in some frame within the "
     "depth range (the frame evaluation's rule); glimpsed, also those of which only 3,000 px were ever in view (the "
-    "rule before 2026-12-18).",
+    "rule before 2026-12-18); in_depth_view, in_view inside the depth camera's field of view (what a map built from "
+    "depth can place at all).",
 )
 @json_out_options
 def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool, out: str | None) -> None:
@@ -221,6 +222,7 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool,
       semmap eval map runs/replay/apartment
       semmap eval map runs/replay/apartment sim.bag.truth.json --json
       semmap eval map runs/replay/apartment --seen glimpsed   # the rule before 2026-12-18
+      semmap eval map runs/replay/apartment --seen in_depth_view   # only what the depth camera saw
     """
     import json
 
@@ -240,6 +242,11 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool,
         f"  true objects: those seen ({ev['seen_rule']}: {ev['seen']})"
         + (f"; {len(glimpsed)} only glimpsed are left out ({', '.join(o['label'] for o in glimpsed)})" if glimpsed else "")
     )
+    outside = ev.get("outside_depth_view") or []
+    if outside:
+        names = ", ".join(f"{o['label']} #{o['id']}" for o in outside)
+        verb = "are left out" if ev["seen_rule"] == "in_depth_view" else "count, though a map from depth cannot place them"
+        click.echo(f"  {len(outside)} never in the depth camera's field of view {verb} ({names})")
     click.echo(f"  {'class':8s} {'true':>4s} {'map':>4s} {'centre':>6s} {'F1':>5s} {'IoU>=.25':>8s} {'F1':>5s} {'IoU':>5s}")
     for name, v in ev["per_class"].items():
         if v["true_objects"] or v["map_objects"]:

@@ -32,7 +32,7 @@ import numpy as np
 from toolkit.semantic_map import MapObject, SemanticMap
 from toolkit.sim.oracle import in_frame_truth
 
-__all__ = ["depth_view_share", "diagnose"]
+__all__ = ["camera_pair", "depth_view_share", "diagnose", "in_depth_view"]
 
 _IOU = 0.5  # a box covers an object: IoU with its visible box, as in the frame-level evaluation
 
@@ -45,7 +45,7 @@ def _iou(a: list[float], b: list[float]) -> float:
     return inter / union if union > 0 else 0.0
 
 
-def _cameras(truth: dict[str, Any]) -> tuple[Any, ...] | None:
+def camera_pair(truth: dict[str, Any]) -> tuple[Any, ...] | None:
     """``(K_color, K_depth, T_color_depth, depth width, depth height)`` from the truth, or ``None``."""
     cams = truth.get("cameras")
     try:
@@ -82,6 +82,13 @@ def depth_view_share(obj: dict[str, Any], cams: tuple[Any, ...]) -> float:
     return float(obj["visible_fraction"]) * inside / area
 
 
+def in_depth_view(obj: dict[str, Any], cams: tuple[Any, ...]) -> bool:
+    """Whether at least 30 % of a frame's true object and 150 of its pixels are in view inside the
+    depth camera's field of view (the frame-level rule, applied to the depth camera)."""
+    share = depth_view_share(obj, cams)
+    return share >= 0.3 and float(obj["pixels"]) * share / max(float(obj["visible_fraction"]), 1e-9) >= 150
+
+
 def _distance_to_rect(rect: tuple[float, float, float, float], x: float, y: float) -> float:
     dx = max(rect[0] - x, 0.0, x - rect[2])
     dy = max(rect[1] - y, 0.0, y - rect[3])
@@ -105,7 +112,7 @@ def _trace(
     radius_m: float,
 ) -> dict[int, dict[str, Any]]:
     """Per missed object id, the counts its cause is read from."""
-    cams = _cameras(truth)
+    cams = camera_pair(truth)
     by_stamp = {int(r["stamp_ns"]): r for r in records} if records is not None else {}
     out: dict[int, dict[str, Any]] = {
         i: {
@@ -126,7 +133,7 @@ def _trace(
             if t is None or o.get("distance_m", 0.0) > max_range_m or not in_frame_truth(o):
                 continue
             t["in_view"] += 1
-            if cams is not None and depth_view_share(o, cams) >= 0.3:
+            if cams is not None and in_depth_view(o, cams):
                 t["depth_view"] += 1
             if rec is None:
                 continue

@@ -9,7 +9,12 @@ The true objects that count are those the camera saw within the depth range (``m
   sets, which mark less visible objects ``difficult``;
 - ``glimpsed`` (the rule before 2026-12-18, kept for comparison): also an object of which only
   3,000 pixels were ever in view, however small a share of it (:func:`toolkit.sim.oracle.detectable`):
-  a sliver of a sofa at the image's edge counts.
+  a sliver of a sofa at the image's edge counts;
+- ``in_depth_view`` (for analysis): ``in_view`` inside the depth camera's field of view
+  (:func:`replay.diagnose.depth_view_share`), the objects a map built from depth can place at all.
+  The Kinect v2's color camera sees 84 degrees across and its depth camera 71; an object only ever
+  seen in the color image's outer strips is left out. A truth that does not describe both cameras
+  gives the ``in_view`` set.
 
 Two rules match map objects to them, one to one, greedily:
 
@@ -33,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.diagnose import diagnose
+from replay.diagnose import camera_pair, diagnose, in_depth_view
 from toolkit.errors import InputError, UsageError
 from toolkit.records import Detections
 from toolkit.runfiles import number, read_detections_jsonl, read_json_object, read_semantic_map
@@ -46,6 +51,8 @@ __all__ = ["SEEN_RULES", "evaluate_map", "evaluate_run", "footprint_polygon", "f
 SEEN_RULES: dict[str, str] = {
     "in_view": "in some frame within the depth range, at least 30 % of the object and 150 pixels in view",
     "glimpsed": "in some frame within the depth range, 150 pixels and either 30 % of the object or 3,000 pixels in view",
+    "in_depth_view": "in some frame within the depth range, at least 30 % of the object and 150 pixels in view inside "
+    "the depth camera's field of view",
 }
 
 
@@ -58,12 +65,15 @@ def _seen_by_rule(truth: dict[str, Any], max_range_m: float) -> dict[str, set[in
     """Per rule of :data:`SEEN_RULES`, the ids it counts, in one pass over the frames (an object
     ``in_view`` in a frame is also ``detectable`` there)."""
     out: dict[str, set[int]] = {name: set() for name in SEEN_RULES}
+    cams = camera_pair(truth)
     for f in truth["frames"]:
         for o in f["objects"]:
             if o.get("distance_m", 0.0) <= max_range_m and detectable(o):
                 out["glimpsed"].add(o["id"])
                 if in_frame_truth(o):
                     out["in_view"].add(o["id"])
+                    if o["id"] not in out["in_depth_view"] and (cams is None or in_depth_view(o, cams)):
+                        out["in_depth_view"].add(o["id"])
     return out
 
 
@@ -186,7 +196,8 @@ def evaluate_map(
     seen_ids = by_rule[seen]
     # Objects the camera only glimpsed: they count under "glimpsed" but not under "in_view" (where a
     # map object on one is ignored, like one on an object never seen).
-    glimpsed = by_rule["glimpsed"] - seen_ids
+    glimpsed = by_rule["glimpsed"] - by_rule["in_view"] if seen != "glimpsed" else set()
+    outside_depth = by_rule["in_view"] - by_rule["in_depth_view"]
     gts = [o for o in truth["world"]["objects"] if o["label"] and o["id"] in seen_ids]
     unseen = [o for o in truth["world"]["objects"] if o["label"] and o["id"] not in seen_ids]
     classes = list(truth["classes"])
@@ -256,6 +267,9 @@ def evaluate_map(
         "seen_rule": seen,
         "seen": SEEN_RULES[seen],
         "glimpsed_only": [{"id": o["id"], "label": o["label"]} for o in truth["world"]["objects"] if o["id"] in glimpsed],
+        "outside_depth_view": [
+            {"id": o["id"], "label": o["label"]} for o in truth["world"]["objects"] if o["id"] in outside_depth and o["label"]
+        ],
         "rule": (
             f"same class, true centre within {radius_m} m of the map rectangle, greedy one-to-one; true objects the camera saw "
             "(a map object on one it did not see is ignored)"

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from replay.diagnose import _cameras, depth_view_share, diagnose
+from replay.diagnose import camera_pair, depth_view_share, diagnose
 from replay.evaluate import evaluate_map
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
@@ -59,14 +59,14 @@ def _map_object(i: int, label: str, x: float, y: float, frames: int = 10) -> Map
     )
 
 
-def test_the_depth_cameras_view_is_the_middle_of_the_color_image() -> None:
-    cams = _cameras({"cameras": CAMERAS})
+def test_the_depthcamera_pair_view_is_the_middle_of_the_color_image() -> None:
+    cams = camera_pair({"cameras": CAMERAS})
     assert cams is not None
     assert depth_view_share(_seen(1, INSIDE), cams) == pytest.approx(0.9)
     assert depth_view_share(_seen(1, EDGE), cams) == 0.0
     half = depth_view_share(_seen(1, [800.0, 200.0, 900.0, 340.0]), cams)
     assert 0.2 < half < 0.7  # the depth image ends about 850 px from the color image's left edge at 2 m
-    assert _cameras({"cameras": {"color": CAMERAS["color"]}}) is None  # no depth camera described: no verdict
+    assert camera_pair({"cameras": {"color": CAMERAS["color"]}}) is None  # no depth camera described: no verdict
 
 
 def test_every_missed_and_false_object_gets_its_cause() -> None:
@@ -157,3 +157,27 @@ def test_every_missed_and_false_object_gets_its_cause() -> None:
     # Without the run's records only what the truth alone tells is said.
     bare = diagnose(smap, truth, {1, 2, 3}, {1: 5, 3: 8}, set())
     assert [(e["id"], e["cause"]) for e in bare["missed"]] == [(1, "outside depth"), (2, "unknown"), (3, "unknown")]
+
+
+def test_the_depth_view_rule_leaves_out_what_only_the_color_camera_saw() -> None:
+    world = [_truth_object(1, "chair", 1.0, 1.0), _truth_object(2, "chair", 3.0, 1.0)]
+    truth: dict[str, Any] = {
+        "classes": ["chair"],
+        "cameras": CAMERAS,
+        "world": {"objects": world},
+        "frames": [{"stamp_ns": 0, "objects": [_seen(1, EDGE), _seen(2, INSIDE)]}],
+    }
+    smap = SemanticMap((_map_object(1, "chair", 3.0, 1.0),), 0.05, (0, 0, 0), 10, 10)
+    color, depth = evaluate_map(smap, truth), evaluate_map(smap, truth, seen="in_depth_view")
+    assert color["outside_depth_view"] == depth["outside_depth_view"] == [{"id": 1, "label": "chair"}]
+    assert color["per_class"]["chair"]["true_objects"] == 2 and color["mean_f1"] == pytest.approx(2 / 3)
+    assert depth["per_class"]["chair"]["true_objects"] == 1 and depth["mean_f1"] == 1.0
+    assert depth["seen_rule"] == "in_depth_view" and "depth camera's field of view" in depth["seen"]
+    assert [e["cause"] for e in color["errors"]["missed"]] == ["outside depth"] and depth["errors"]["missed"] == []
+    # 150 pixels inside the depth view are needed too: a big share of a tiny object is not enough
+    truth["frames"][0]["objects"][1]["pixels"] = 100
+    assert evaluate_map(smap, truth, seen="in_depth_view")["per_class"]["chair"]["true_objects"] == 0
+    # without a description of both cameras the rule cannot tell, and counts what in_view counts
+    del truth["cameras"]
+    truth["frames"][0]["objects"][1]["pixels"] = 5000
+    assert evaluate_map(smap, truth, seen="in_depth_view")["per_class"]["chair"]["true_objects"] == 2
