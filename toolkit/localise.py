@@ -138,12 +138,16 @@ def segment_object(
     front_m: float = 0.3,
     min_share: float = 0.15,
     bin_m: float = 0.05,
+    relative: float = 0.5,
 ) -> NDArray[np.bool_]:
     """Which of a box's depth points (``(N, 3)`` camera frame, metres) belong to its object.
 
     The floor (below ``floor_m`` in the map) and what hangs above ``ceiling_m`` go first. The object's
     depth is the nearest depth mode (``bin_m`` bins, smoothed over three) that holds ``min_share``
-    of the box's ``central`` points (all points when not given); from it the object reaches back
+    of the box's ``central`` points (all points when not given) and at least ``relative`` of the
+    strongest mode's (so that an occluder reaching into the box does not win over the object; 0 for
+    an object seen through, whose few points lie in front of a stronger mode behind it); from it the
+    object reaches back
     along depth while the histogram has no empty gap of ``gap_m`` or more, at most ``depth_m``
     behind the mode, and forward in the same way up to ``front_m``. The wall behind a chair or the
     desk behind a monitor is cut off at the gap; a sofa seen along its length stays whole.
@@ -162,9 +166,9 @@ def segment_object(
     edges = np.arange(lo0, float(zk.max()) + 2 * bin_m, bin_m)
     hist_all, _ = np.histogram(zk, bins=edges)
     nb = len(hist_all)
-    # The nearest depth mode that is at least half as strong as the strongest one (and holds
-    # min_share of the points): an occluder reaching into the box does not win over the object.
-    mode = _nearest_mode(ref, edges, min_share, relative=0.5)
+    # The nearest depth mode that is at least ``relative`` (half) as strong as the strongest one (and
+    # holds min_share of the points): an occluder reaching into the box does not win over the object.
+    mode = _nearest_mode(ref, edges, min_share, relative=relative)
     max_gap = max(1, round(gap_m / bin_m))
 
     def reach(step: int, limit_bins: int) -> int:

@@ -13,7 +13,8 @@
    and it holds ``localise.min_points`` valid points. With ``mapping.extent`` (the default) its
    points are segmented from floor and background (:func:`toolkit.localise.segment_object`; the
    depth mode of a class in ``mapping.mode_from_top_classes``, the tv, from the upper half of the
-   box's centre, above the chair's back that hides a monitor's lower half) and
+   box's centre, above the chair's back that hides a monitor's lower half; a class in
+   ``mapping.see_through_classes`` takes the nearest mode even when a stronger one lies behind) and
    the object's **footprint** is their cells extended away from the camera by the class's typical
    depth (:func:`toolkit.localise.footprint_cells`); without it, the paper's one cell per box
    (the centroid of its valid points, eq. 5).
@@ -267,6 +268,7 @@ class MapBuilder:
         self._stands_on = stands_on(list(m.stands_on))
         self._own_heights = class_view_heights(list(self.cfg.fusion.class_view_heights_m), self.classes)
         self._from_top = {self.classes.index(c) for c in m.mode_from_top_classes if c in self.classes}
+        self._see_through = {self.classes.index(c) for c in m.see_through_classes if c in self.classes}
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -398,9 +400,10 @@ class MapBuilder:
             upper = central & (v < y0 + 2 * qy)
             central = upper if upper.sum() >= lc.min_points // 4 else central
         depth_prior = float(self.depths[label])
-        mask = segment_object(pts, frame.T_map_cam, central, depth_prior, mc.floor_m, mc.ceiling_m, mc.gap_m, mc.front_m) & (
-            pts[:, 2] <= fc.max_range_m
-        )
+        relative = 0.0 if label in self._see_through else 0.5
+        mask = segment_object(
+            pts, frame.T_map_cam, central, depth_prior, mc.floor_m, mc.ceiling_m, mc.gap_m, mc.front_m, relative=relative
+        ) & (pts[:, 2] <= fc.max_range_m)
         if int(mask.sum()) < max(3, lc.min_points // 4):
             return None
         obj = pts[mask]

@@ -166,6 +166,26 @@ def test_segment_object_drops_floor_and_the_wall_behind() -> None:
     assert not keep[300:].any()
 
 
+def test_a_class_seen_through_takes_the_nearest_mode_though_a_stronger_one_lies_behind() -> None:
+    """A chair's back and legs (few points) in front of the desk it stands at (many): the default keeps
+    the desk's stronger mode (an occluder must not win), a see-through class the chair's."""
+    T = _camera(0.0, 0.0, 0.0)
+    rng = np.random.default_rng(1)
+    chair = np.stack([rng.uniform(-0.2, 0.2, 80), rng.uniform(-0.3, 0.3, 80), rng.uniform(1.9, 2.0, 80)], 1)
+    desk = np.stack([rng.uniform(-0.5, 0.5, 320), rng.uniform(-0.3, 0.1, 320), rng.uniform(2.6, 2.7, 320)], 1)
+    pts = np.concatenate([chair, desk])  # the chair holds 20 % of the central points, the desk 80 %
+    default = segment_object(pts, T, None, depth_m=0.55)
+    through = segment_object(pts, T, None, depth_m=0.55, relative=0.0)
+    assert not default[:80].any() and default[80:].mean() > 0.95
+    assert through[:80].all() and not through[80:].any()  # the desk lies 0.6 m behind, past the gap
+
+
+def test_see_through_classes_reach_the_map_builder() -> None:
+    cfg = PipelineConfig(mapping=MappingConfig(see_through_classes=["chair", "piano"]))  # a class the session lacks is left out
+    assert MapBuilder(CLASSES, cfg)._see_through == {CLASSES.index("chair")}
+    assert MapBuilder(CLASSES, PipelineConfig())._see_through == set()
+
+
 def test_footprint_grows_away_from_the_camera_and_stops_at_a_wall() -> None:
     g = _grid(0.0, (0.0, 0.0), size=100)
     face = np.stack([np.full(50, 2.0), np.linspace(1.0, 2.0, 50), np.full(50, 0.4)], 1)  # a face at x = 2, y 1..2

@@ -315,6 +315,12 @@ class MappingConfig:
         "classes whose depth mode is taken from the upper half of their box's centre (a chair's back in front of a "
         "desk hides the lower half of the monitor on it)",
     )
+    see_through_classes: list[str] = param(
+        [],
+        "classes seen through (a chair's back and legs show the desk behind them): their depth mode is the nearest "
+        "one holding enough of the box's central points, even when a stronger one lies behind it; for other classes a "
+        "nearer mode must be at least half as strong, so that an occluder does not win",
+    )
     stands_on: list[str] = param(
         ["tv=desk,cabinet"],
         "what an object of a class stands on, as class=support,support: one that lies on none of them in the map "
