@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import random
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -47,6 +48,10 @@ from training.data import (
 from training.evaluate import DetectionSet, coco_map, pr_curve, voc_ap
 
 __all__ = ["TrainSpec", "evaluate_model", "predict_split", "train"]
+
+
+#: Seconds between two progress lines of an epoch when stderr is not a terminal (a log file).
+_LINE_EVERY_S = 10.0
 
 
 class NonFiniteLossError(SemmapError):
@@ -282,7 +287,12 @@ def train(
         t0 = time.perf_counter()
         sums = {"loss": 0.0, "loss_cls": 0.0, "loss_box": 0.0}
         n = 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{spec.epochs}", unit="batch", leave=False, dynamic_ncols=True)
+        # A bar on a terminal; in a log, a plain line at most every _LINE_EVERY_S seconds instead.
+        tty = sys.stderr.isatty()
+        bar = tqdm(
+            loader, desc=f"epoch {epoch + 1}/{spec.epochs}", unit="batch", leave=False, dynamic_ncols=True, disable=not tty
+        )
+        last_line = time.monotonic()
         for images, targets in bar:
             lr = _lr_at(it, epoch, spec)
             for g in opt.param_groups:
@@ -305,6 +315,9 @@ def train(
             sums["loss_cls"] += float(losses["classification"].detach())
             sums["loss_box"] += float(losses["bbox_regression"].detach())
             bar.set_postfix(loss=f"{sums['loss'] / n:.3f}", lr=f"{lr:.2g}")
+            if not tty and progress and time.monotonic() - last_line >= _LINE_EVERY_S:
+                last_line = time.monotonic()
+                progress(f"epoch {epoch + 1}/{spec.epochs}: batch {n}/{bar.total}, loss {sums['loss'] / n:.3f}, lr {lr:.2g}")
         bar.close()
         ev = evaluate_model(predict_split(model, val_samples, spec.size, dev), classes)
         row = [epoch + 1, it, f"{lr:.6g}"] + [f"{sums[k] / max(n, 1):.5f}" for k in ("loss", "loss_cls", "loss_box")]

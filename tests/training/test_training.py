@@ -270,3 +270,18 @@ def test_train_with_repeat_factor_sampling_from_the_cli(tmp_path: Path) -> None:
 
     ckpt = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     assert ckpt["meta"]["spec"]["repeat_threshold"] == 0.9
+
+
+def test_training_in_a_log_prints_plain_progress_lines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Not on a terminal (a log file, CI), an epoch shows as plain lines, not tqdm's carriage returns."""
+    import training.train as tr
+    from toolkit.sim.dataset import DatasetSpec, simulate_dataset
+
+    monkeypatch.setattr(tr, "_LINE_EVERY_S", 0.0)
+    root = simulate_dataset(tmp_path / "ds", DatasetSpec(images=20, per_world=4, size=(160, 90))).root
+    args = ["train", "--data", str(root), "--out", str(tmp_path / "run"), "--batch", "2", "--workers", "0"]
+    r = CliRunner().invoke(cli, [*args, "--warmup-iters", "2", "--epochs", "1"])
+    assert r.exit_code == 0, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("epoch 1/1: batch ")]
+    assert len(lines) >= 2 and lines[0].startswith("epoch 1/1: batch 1/") and "loss " in lines[0]
+    assert "\r" not in r.output and "batch/s" not in r.output
