@@ -29,20 +29,22 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.geometry import iou_matrix
 from toolkit.semantic_map import MapObject, SemanticMap
 from toolkit.sim.oracle import in_frame_truth
 
-__all__ = ["camera_pair", "depth_view_share", "diagnose", "in_depth_view"]
+__all__ = ["camera_pair", "depth_view_share", "diagnose", "in_depth_view", "rect_distance"]
 
 _IOU = 0.5  # a box covers an object: IoU with its visible box, as in the frame-level evaluation
 
 
-def _iou(a: list[float], b: list[float]) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+def _covering(boxes: list[dict[str, Any]], obj: dict[str, Any]) -> list[dict[str, Any]]:
+    """The boxes (records of ``detections.jsonl``) that cover a frame's true object: IoU >= _IOU with
+    its visible box."""
+    if not boxes:
+        return []
+    iou = iou_matrix(np.array([b["box"] for b in boxes], np.float64), np.array([obj["box"]], np.float64))[:, 0]
+    return [b for b, v in zip(boxes, iou, strict=True) if v >= _IOU]
 
 
 def camera_pair(truth: dict[str, Any]) -> tuple[Any, ...] | None:
@@ -89,10 +91,10 @@ def in_depth_view(obj: dict[str, Any], cams: tuple[Any, ...]) -> bool:
     return share >= 0.3 and float(obj["pixels"]) * share / max(float(obj["visible_fraction"]), 1e-9) >= 150
 
 
-def _distance_to_rect(rect: tuple[float, float, float, float], x: float, y: float) -> float:
-    dx = max(rect[0] - x, 0.0, x - rect[2])
-    dy = max(rect[1] - y, 0.0, y - rect[3])
-    return math.hypot(dx, dy)
+def rect_distance(rect: tuple[float, float, float, float], p: tuple[float, float]) -> float:
+    """Distance from a point to an axis-aligned rectangle ``(x0, y0, x1, y1)`` (0 inside it)."""
+    x0, y0, x1, y1 = rect
+    return math.hypot(max(x0 - p[0], 0.0, p[0] - x1), max(y0 - p[1], 0.0, p[1] - y1))
 
 
 def _distance_to_footprint(obj: dict[str, Any], x: float, y: float) -> float:
@@ -138,14 +140,12 @@ def _trace(
             if rec is None:
                 continue
             label = missed[o["id"]]["label"]
-            fresh = {b["label"] for b in rec.get("fresh", []) if _iou(b["box"], o["box"]) >= _IOU}
+            fresh = {b["label"] for b in _covering(rec.get("fresh", []), o)}
             if label in fresh:
                 t["detected"] += 1
             for other in fresh - {label}:
                 t["confused"][other] += 1
-            for b in rec.get("boxes", []):
-                if b["label"] != label or _iou(b["box"], o["box"]) < _IOU:
-                    continue
+            for b in _covering([b for b in rec.get("boxes", []) if b["label"] == label], o):
                 if b.get("skipped"):
                     t["skipped"][str(b["skipped"])] += 1
                 elif b.get("point_map"):
@@ -181,7 +181,9 @@ def diagnose(
             (
                 m
                 for m in smap.objects
-                if m.label == o["label"] and m.id in matches and _distance_to_rect(m.world_rect, *o["centre"][:2]) <= radius_m
+                if m.label == o["label"]
+                and m.id in matches
+                and rect_distance(m.world_rect, (o["centre"][0], o["centre"][1])) <= radius_m
             ),
             None,
         )
@@ -246,7 +248,9 @@ def _false_object(
     by_id: dict[int, MapObject],
     radius_m: float,
 ) -> dict[str, Any]:
-    near = sorted((d, i) for i, o in objs.items() if (d := _distance_to_rect(m.world_rect, *o["centre"][:2])) <= radius_m)
+    near = sorted(
+        (d, i) for i, o in objs.items() if (d := rect_distance(m.world_rect, (o["centre"][0], o["centre"][1]))) <= radius_m
+    )
     owner = {t: k for k, t in matches.items()}
     cause, why, on = "background", "nothing the truth holds lies under it", None
     for _, i in near:

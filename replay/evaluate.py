@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.diagnose import camera_pair, diagnose, in_depth_view
+from replay.diagnose import camera_pair, diagnose, in_depth_view, rect_distance
 from toolkit.errors import InputError, UsageError
 from toolkit.records import Detections
 from toolkit.runfiles import number, read_detections_jsonl, read_json_object, read_semantic_map
@@ -150,13 +150,6 @@ def _rect_polygon(rect: tuple[float, float, float, float]) -> np.ndarray:
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
 
 
-def _rect_distance(rect: tuple[float, float, float, float], p: tuple[float, float]) -> float:
-    x0, y0, x1, y1 = rect
-    dx = max(x0 - p[0], 0.0, p[0] - x1)
-    dy = max(y0 - p[1], 0.0, p[1] - y1)
-    return math.hypot(dx, dy)
-
-
 def _prf(tp: int, n_map: int, n_true: int) -> dict[str, float]:
     prec = tp / n_map if n_map else (1.0 if not n_true else 0.0)
     rec = tp / n_true if n_true else (1.0 if not n_map else 0.0)
@@ -214,9 +207,7 @@ def evaluate_map(
         m: list[MapObject] = [o for o in smap.objects if o.label == c]
         polys = [footprint_polygon(o) for o in g]
         iou = np.array([[polygon_iou(_rect_polygon(mo.world_rect), p) for p in polys] for mo in m]).reshape(len(m), len(g))
-        near = [
-            (_rect_distance(mo.world_rect, tuple(go["centre"][:2])), i, j) for i, mo in enumerate(m) for j, go in enumerate(g)
-        ]
+        near = [(rect_distance(mo.world_rect, tuple(go["centre"][:2])), i, j) for i, mo in enumerate(m) for j, go in enumerate(g)]
         matched = _greedy(near, lambda d: d <= radius_m)
         # A map object on a true object of its class that the camera never saw well enough to count
         # is not an error either: it is left out of both sides (VOC's "difficult" objects).
@@ -224,7 +215,7 @@ def evaluate_map(
         u_polys = [footprint_polygon(o) for o in u]
         free = [i for i in range(len(m)) if i not in {a for a, _ in matched}]
         ignored = _greedy(
-            [(_rect_distance(m[i].world_rect, tuple(uo["centre"][:2])), i, j) for i in free for j, uo in enumerate(u)],
+            [(rect_distance(m[i].world_rect, tuple(uo["centre"][:2])), i, j) for i in free for j, uo in enumerate(u)],
             lambda d: d <= radius_m,
         )
         pairs.update((m[i].id, g[j]["id"]) for i, j in matched)

@@ -127,6 +127,11 @@ def localise(
     return pts[keep].mean(0)
 
 
+#: :func:`segment_object`'s default: a nearer depth mode must hold this share of the strongest one's
+#: points to be the object, so that an occluder reaching into the box does not win.
+OCCLUDER_RELATIVE = 0.5
+
+
 def segment_object(
     points_cam: NDArray[np.float64],
     T_map_cam: NDArray[np.float64],
@@ -138,7 +143,7 @@ def segment_object(
     front_m: float = 0.3,
     min_share: float = 0.15,
     bin_m: float = 0.05,
-    relative: float = 0.5,
+    relative: float = OCCLUDER_RELATIVE,
 ) -> NDArray[np.bool_]:
     """Which of a box's depth points (``(N, 3)`` camera frame, metres) belong to its object.
 

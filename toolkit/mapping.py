@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
-from toolkit.localise import box_pixels, footprint_cells, localise, quantile, segment_object, to_cell, to_map
+from toolkit.localise import OCCLUDER_RELATIVE, box_pixels, footprint_cells, localise, quantile, segment_object, to_cell, to_map
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
@@ -400,7 +400,7 @@ class MapBuilder:
             upper = central & (v < y0 + 2 * qy)
             central = upper if upper.sum() >= lc.min_points // 4 else central
         depth_prior = float(self.depths[label])
-        relative = 0.0 if label in self._see_through else 0.5
+        relative = 0.0 if label in self._see_through else OCCLUDER_RELATIVE
         mask = segment_object(
             pts, frame.T_map_cam, central, depth_prior, mc.floor_m, mc.ceiling_m, mc.gap_m, mc.front_m, relative=relative
         ) & (pts[:, 2] <= fc.max_range_m)

@@ -75,10 +75,10 @@ def map_section(ctx: BuildContext) -> Section | None:
                     "true object. The cause is the first that applies, traced through the run's detections.jsonl "
                     "(semmap eval map lists the same).",
                 )
-                for kind, what in (("missed", "missed"), ("false", "false")):
+                for kind in ("missed", "false"):
                     for k, _ in enumerate(errors.get(kind) or []):
                         b = pointer("errors", kind, k)
-                        t.add(what, [num(ev, b + "/id", "d"), num(ev, b + "/label"), num(ev, b + "/centre/0", ".2f"),
+                        t.add(kind, [num(ev, b + "/id", "d"), num(ev, b + "/label"), num(ev, b + "/centre/0", ".2f"),
                                      num(ev, b + "/centre/1", ".2f"), num(ev, b + "/cause"), num(ev, b + "/why")])  # fmt: skip
                 s.blocks.append(t)
         else:
