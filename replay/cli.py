@@ -43,6 +43,7 @@ from toolkit.config import load_config
     exists=True,
 )
 @device_option(None)
+@runtime_option(None)
 @click.option("--detect-every", type=click.IntRange(min=1), default=None, help="Override detector.detect_every.")
 @click.option(
     "--mgp",
@@ -66,7 +67,9 @@ from toolkit.config import load_config
     help="Override compute.workers: threads beside the main one (0 = one stage after another; 2 = reading, "
     "detection and mapping overlap; 3 = the depth's repair and registration get a thread too). The map is the same.",
 )
-def replay(session: str, config_path: str | None, mgp_direction: str | None, workers: int | None, **rest: Any) -> None:
+def replay(
+    session: str, config_path: str | None, mgp_direction: str | None, workers: int | None, runtime: str | None, **rest: Any
+) -> None:
     """Replay a session through repair, detection, MGP, localisation and Bayes fusion into a semantic map.
 
     Writes semantic_map.png / semantic_map_raw.png, semantic_map.txt (id label x y w h in cells) and
@@ -79,11 +82,14 @@ def replay(session: str, config_path: str | None, mgp_direction: str | None, wor
       semmap replay run.bag --out runs/replay/lab --detect-every 3
       semmap replay sim.bag --detector truth
       semmap replay sim.bag --detect-every 3 --mgp both
+      semmap replay sim.bag --runtime onnxruntime-int8
       semmap replay sim.bag --detections runs/replay/sim --config other.yaml --out runs/replay/sim-b
     """
     from replay.cli_run import ReplayRequest, run_replay
 
     cfg = load_config(config_path)
+    if runtime is not None:
+        cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, runtime=runtime))
     if mgp_direction is not None:
         cfg = dataclasses.replace(cfg, mgp=dataclasses.replace(cfg.mgp, direction=mgp_direction))
     if workers is not None:

@@ -370,5 +370,6 @@ def _detector_record(detector: Any) -> dict[str, Any]:
         "weights_checksum": path_checksum(weights),
         "base_net": getattr(detector, "meta", {}).get("base_net"),
         "runtime": getattr(detector, "runtime", None),
+        "precision": getattr(detector, "precision", None),
         "score_threshold": getattr(detector, "score_threshold", None),
     }

@@ -122,7 +122,8 @@ def make_detector(
     from toolkit.detector import Detector
 
     model = Detector.from_config(cfg, weights, threads)
-    return model, f"Light_L ({cfg.runtime} on {model.device})"
+    precision = "" if model.precision == "float32" else f" {model.precision}"
+    return model, f"Light_L ({model.runtime}{precision} on {model.device})"
 
 
 @dataclass(frozen=True)

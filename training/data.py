@@ -34,6 +34,7 @@ __all__ = [
     "eval_transform",
     "has_split",
     "load_split",
+    "read_rgb",
     "repeat_factors",
     "ssd_train_transform",
 ]
@@ -182,6 +183,18 @@ def load_split(root: str | Path, split: str) -> tuple[list[str], list[Sample], s
     return classes, samples, h.hexdigest()[:16]
 
 
+def read_rgb(path: Path) -> np.ndarray:
+    """A dataset image as a contiguous RGB ``uint8`` array.
+
+    Raises:
+        UsageError: the file cannot be read as an image.
+    """
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise UsageError(f"{path}: cannot read image")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
 def ssd_train_transform(size: int = 300, mean: list[float] | None = None) -> v2.Compose:
     """SSD's augmentation: zoom-out, IoU crop, horizontal flip, resize, photometric distortion.
 
@@ -222,10 +235,7 @@ class DetectionDataset(torch.utils.data.Dataset[tuple[Any, dict[str, Any]]]):
 
     def __getitem__(self, i: int) -> tuple[Any, dict[str, Any]]:
         s = self.samples[i]
-        bgr = cv2.imread(str(s.image), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise UsageError(f"{s.image}: cannot read image")
-        img = torch.from_numpy(np.ascontiguousarray(bgr[..., ::-1])).permute(2, 0, 1)
+        img = torch.from_numpy(read_rgb(s.image)).permute(2, 0, 1)
         keep = np.ones(len(s.labels), bool) if self.keep_difficult else ~s.difficult
         h, w = img.shape[-2:]
         target = {

@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-import cv2
 import numpy as np
 
 from toolkit.cli.options import write_json_or_echo
@@ -14,7 +13,7 @@ from toolkit.detector import BUNDLED_WEIGHTS, Detector
 from toolkit.devices import resolve_device
 from toolkit.errors import UsageError
 from toolkit.records import Detections
-from training.data import load_split
+from training.data import load_split, read_rgb
 from training.evaluate import DetectionSet, pr_curve
 from training.plots import draw_detections, plot_confusion, plot_pr_curves
 from training.train import evaluate_model
@@ -24,17 +23,10 @@ __all__ = ["evaluate_detector", "run_eval", "score_split"]
 Raw = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def _read(p: Path) -> np.ndarray:
-    im = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if im is None:
-        raise UsageError(f"{p}: cannot read image")
-    return np.ascontiguousarray(im[..., ::-1])
-
-
 def _run(det: Detector, paths: list[Path]) -> list[Raw]:
     res = []
     for start in range(0, len(paths), 8):
-        res.extend(det.candidates([_read(p) for p in paths[start : start + 8]]))
+        res.extend(det.candidates([read_rgb(p) for p in paths[start : start + 8]]))
     return res
 
 
@@ -117,7 +109,7 @@ def run_eval(
             raise UsageError(f"{images_dir}: no .jpg or .png images")
         raws = _run(det, paths)
         target = Path(draw_path or "detections.png")
-        draw_detections([_read(p) for p in paths], [_as_dets(det, r, score) for r in raws], target, [p.name for p in paths])
+        draw_detections([read_rgb(p) for p in paths], [_as_dets(det, r, score) for r in raws], target, [p.name for p in paths])
         click.echo(f"wrote {target} ({len(paths)} images, score >= {score})")
         return
     assert data is not None
@@ -130,7 +122,7 @@ def run_eval(
     if draw_path:
         n = min(12, len(samples))
         dets = [_as_dets(det, r, score) for r in raws[:n]]
-        draw_detections([_read(s.image) for s in samples[:n]], dets, Path(draw_path), [s.image.name for s in samples[:n]])
+        draw_detections([read_rgb(s.image) for s in samples[:n]], dets, Path(draw_path), [s.image.name for s in samples[:n]])
     if as_json or out:
         write_json_or_echo(rep, out, as_json)
         return

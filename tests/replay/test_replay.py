@@ -16,6 +16,7 @@ import pytest
 from replay.evaluate import seen_objects
 from replay.run import TruthDetector, evaluate_map, replay
 from toolkit.config import PipelineConfig, config_from_dict
+from toolkit.detector.constants import BUNDLED_WEIGHTS
 from toolkit.errors import SyncError, UsageError
 from toolkit.semantic_map import MapObject, SemanticMap
 from toolkit.session import open_session
@@ -255,6 +256,26 @@ def test_replay_and_query_from_the_cli(sim: Path, tmp_path: Path) -> None:
     assert bad.exit_code == 2 and "not a replay run folder" in bad.output
     nomodel = run(cli, ["replay", str(sim), "--weights", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x")])
     assert nomodel.exit_code == 2 and "no such checkpoint" in nomodel.output
+    # --runtime onnxruntime-int8: the bundled model's 8-bit export, recorded as such
+    r = run(cli, ["replay", str(sim), "--runtime", "onnxruntime-int8", "--out", str(tmp_path / "q8"), "--limit", "4"])
+    assert r.exit_code == 0, r.output
+    det = json.loads((tmp_path / "q8" / "run.json").read_text())["detector"]
+    assert (det["kind"], det["runtime"], det["precision"]) == ("model", "onnxruntime", "int8")
+    (tmp_path / "own.pt").write_bytes(BUNDLED_WEIGHTS.read_bytes())  # a checkpoint without an 8-bit export
+    r = run(
+        cli,
+        [
+            "replay",
+            str(sim),
+            "--runtime",
+            "onnxruntime-int8",
+            "--weights",
+            str(tmp_path / "own.pt"),
+            "--out",
+            str(tmp_path / "q"),
+        ],
+    )
+    assert r.exit_code == 2 and "own.int8.onnx: no 8-bit export of" in r.output and "semmap export" in r.output
 
 
 class _KilledError(Exception):

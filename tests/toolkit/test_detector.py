@@ -237,3 +237,96 @@ def test_batchnorm_folding_keeps_the_outputs() -> None:
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
     for a, b in zip(ref, got, strict=True):
         assert (a - b).abs().max() < 1e-3
+
+
+def test_int8_export_keeps_the_first_convolutions_float_and_runs_like_an_export(tmp_path: Path) -> None:
+    import onnx
+
+    from toolkit.detector import Detector, preprocess
+    from toolkit.detector.quantize import quantize_onnx
+
+    torch.manual_seed(0)
+    model = build_model(6, "light_l")
+    save_checkpoint(tmp_path / "m.pt", model, {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"})
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (270, 480, 3), dtype=np.uint8) for _ in range(6)]
+    q = quantize_onnx(tmp_path / "m.pt", tmp_path / "m.int8.onnx", images[:4])
+    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(q.float_convolutions) == sum(c.in_channels < 16 for c in convs) == 2  # over 3 and 8 channels
+    assert q.integer_convolutions == len(convs) - 2 and q.calibration_images == 4
+    graph = onnx.load(str(q.path)).graph
+    made_by = {out: node.op_type for node in graph.node for out in node.output}
+    conv_nodes = [n for n in graph.node if n.op_type == "Conv"]
+    assert len(conv_nodes) == len(convs)
+    for node in conv_nodes:  # an integer convolution's weights and input come through DequantizeLinear
+        integer = made_by.get(node.input[1]) == "DequantizeLinear" and made_by.get(node.input[0]) == "DequantizeLinear"
+        assert integer == (node.name not in q.float_convolutions), node.name
+    det8 = Detector(q.path, "cpu", 0.0, "onnxruntime")
+    det32 = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime")
+    assert (det8.precision, det32.precision) == ("int8", "float32")
+    assert det8.classes == list("abcdef") and np.array_equal(det8.anchors, det32.anchors)
+    assert det8.meta["quantization"]["float_convolutions"] == list(q.float_convolutions)
+    x = preprocess(images[4:], 300, det32.mean, det32.std)  # images the calibration did not see
+    (l8, r8), (l32, r32) = det8.session.run(None, {"images": x}), det32.session.run(None, {"images": x})
+    assert not np.allclose(l8, l32, atol=1e-5)  # integer arithmetic, not the float network
+    assert np.corrcoef(l8.ravel(), l32.ravel())[0, 1] > 0.98 and np.corrcoef(r8.ravel(), r32.ravel())[0, 1] > 0.98
+    assert len(det8.candidates(images[4:5])[0][0]) > 10
+    # refusals, each in one line naming the file
+    with pytest.raises(UsageError, match="runs with --runtime onnxruntime"):
+        Detector(q.path, "cpu", 0.0, "torch")
+    with pytest.raises(UsageError, match="calibration needs at least one image"):
+        quantize_onnx(tmp_path / "m.pt", tmp_path / "none.onnx", [])
+    assert not (tmp_path / "none.onnx").exists()
+    bare = onnx.load(str(q.path))
+    del bare.metadata_props[:]
+    onnx.save(bare, str(tmp_path / "bare.onnx"))
+    with pytest.raises(UsageError, match=r"bare\.onnx: not a semmap export"):
+        Detector(tmp_path / "bare.onnx", "cpu", 0.0, "onnxruntime")
+    (tmp_path / "cut.onnx").write_bytes(q.path.read_bytes()[:3000])
+    with pytest.raises(UsageError, match=r"cut\.onnx: ONNX Runtime cannot load it"):
+        Detector(tmp_path / "cut.onnx", "cpu", 0.0, "onnxruntime")
+    with pytest.raises(UsageError, match=r"gone\.onnx: no such export"):
+        Detector(tmp_path / "gone.onnx", "cpu", 0.0, "onnxruntime")
+    # --runtime onnxruntime-int8 on a checkpoint runs <weights>.int8.onnx, made from these very weights
+    own = Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime-int8")
+    assert (own.runtime, own.precision) == ("onnxruntime", "int8")
+    assert all(np.array_equal(a, b) for a, b in zip(own.candidates(images[4:5])[0], det8.candidates(images[4:5])[0], strict=True))
+    with pytest.raises(UsageError, match=r"a float32 export; the onnxruntime-int8 runtime runs 8-bit ones"):
+        Detector(tmp_path / "m.onnx", "cpu", 0.0, "onnxruntime-int8")  # the float export written above
+    save_checkpoint(
+        tmp_path / "m.pt", build_model(6, "light_l"), {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"}
+    )
+    with pytest.raises(
+        UsageError, match=r"m\.int8\.onnx: made from another checkpoint than .*m\.pt; make it again with: semmap export"
+    ):
+        Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime-int8")
+    q.path.unlink()
+    with pytest.raises(UsageError, match=r"m\.int8\.onnx: no 8-bit export of .*m\.pt; make one with: semmap export --weights"):
+        Detector(tmp_path / "m.pt", "cpu", 0.0, "onnxruntime-int8")
+
+
+def test_the_bundled_8bit_export_is_made_from_the_bundled_weights() -> None:
+    import hashlib
+
+    from toolkit.detector import BUNDLED_WEIGHTS, Detector
+
+    det = Detector(None, "cpu", 0.5, "onnxruntime-int8")  # refused if made from other weights
+    quant = det.meta["quantization"]
+    assert det.precision == "int8" and quant["checkpoint_sha256"] == hashlib.sha256(BUNDLED_WEIGHTS.read_bytes()).hexdigest()
+    assert quant["calibration_images"] == 200 and len(quant["float_convolutions"]) == 2
+    assert det.classes == Detector(BUNDLED_WEIGHTS, "cpu", 0.5, "torch").classes
+
+
+def test_preprocess_is_the_plain_normalisation() -> None:
+    """The per-plane normalisation gives the same floats as the one-line formula."""
+    import cv2
+
+    from toolkit.detector import IMAGE_MEAN, IMAGE_STD, preprocess
+
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 256, (90, 160, 3), dtype=np.uint8), rng.integers(0, 256, (540, 960, 3), dtype=np.uint8)]
+    got = preprocess(images, 300, IMAGE_MEAN, IMAGE_STD)
+    m, sd = np.float32(255.0) * np.array(IMAGE_MEAN, np.float32), np.float32(255.0) * np.array(IMAGE_STD, np.float32)
+    for k, im in enumerate(images):
+        r = cv2.resize(im, (300, 300), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        assert np.array_equal(got[k], ((r - m) / sd).transpose(2, 0, 1))

@@ -204,7 +204,8 @@ def test_bench_detect_times_a_checkpoint_at_its_own_input_size(tmp_path: Path) -
     assert "268x268" in small["input"] and "300x300" in full["input"]
     # Convolution work scales with the input's area (the last maps are 1x1 at both sizes).
     assert a["gflops"] / b["gflops"] == pytest.approx((268 / 300) ** 2, rel=0.03)
-    assert a["semmap_onnxruntime_cpu_batch1_fps"] > 0
+    assert a["semmap_onnxruntime_cpu_batch1_fps"] > 0 and a["semmap_onnxruntime_int8_cpu_batch1_fps"] > 0
+    assert any(name.startswith("Light_L ONNX Runtime (8-bit export)") for name in full["goals"])
 
 
 def _sample(labels: list[int], difficult: list[bool] | None = None) -> object:
@@ -285,3 +286,33 @@ def test_training_in_a_log_prints_plain_progress_lines(tmp_path: Path, monkeypat
     lines = [ln for ln in r.output.splitlines() if ln.startswith("epoch 1/1: batch ")]
     assert len(lines) >= 2 and lines[0].startswith("epoch 1/1: batch 1/") and "loss " in lines[0]
     assert "\r" not in r.output and "batch/s" not in r.output
+
+
+def test_export_int8_calibrates_on_a_dataset_split(tmp_path: Path) -> None:
+    import onnx
+
+    from toolkit.detector import build_model, save_checkpoint
+    from toolkit.sim.dataset import DatasetSpec, simulate_dataset
+
+    root = simulate_dataset(tmp_path / "ds", DatasetSpec(images=12, per_world=4, size=(160, 90))).root
+    classes, samples, _ = load_split(root, "train")
+    save_checkpoint(
+        tmp_path / "m.pt", build_model(len(classes), "light_l"), {"classes": classes, "input_size": 300, "base_net": "light_l"}
+    )
+    run = CliRunner().invoke
+    args = ["export", "--weights", str(tmp_path / "m.pt"), "--int8", "--calibration", str(root), "--calibration-split", "train"]
+    r = run(cli, [*args, "--calibration-images", "3"])
+    assert r.exit_code == 0, r.output
+    assert f"calibrated on 3 train images of {root}" in r.output and "float: 2 convolutions" in r.output
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "m.int8.onnx")).metadata_props}
+    info = json.loads(meta["semmap"])
+    assert info["precision"] == "int8" and info["quantization"]["calibration_images"] == 3 < len(samples)
+    assert info["classes"] == classes
+    # the bad asks, each refused in one line with exit code 2 and nothing written
+    r = run(cli, [*args[:4], "--int8", "--out", str(tmp_path / "x.onnx")])
+    assert r.exit_code == 2 and "--int8 needs --calibration" in r.output
+    r = run(cli, [*args[:3], "--calibration", str(root), "--out", str(tmp_path / "x.onnx")])
+    assert r.exit_code == 2 and "--calibration calibrates --int8" in r.output
+    r = run(cli, [*args[:-1], "nosuch", "--out", str(tmp_path / "x.onnx")])
+    assert r.exit_code == 2 and "nosuch" in r.output
+    assert not (tmp_path / "x.onnx").exists()

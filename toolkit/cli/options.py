@@ -133,10 +133,12 @@ def device_option(default: str | None = "auto", help: str | None = None) -> Deco
 
 
 def runtime_option(default: str | None = "torch", help: str | None = None) -> Decorator:
-    """``--runtime torch|onnxruntime`` (``None`` as default: keep the config's)."""
+    """``--runtime torch|onnxruntime|onnxruntime-int8`` (``None`` as default: keep the config's)."""
+    from toolkit.detector.constants import RUNTIMES
+
     return click.option(
         "--runtime",
-        type=click.Choice(["torch", "onnxruntime"]),
+        type=click.Choice(list(RUNTIMES)),
         default=default,
         show_default=default is not None,
         help=help or ("Override detector.runtime." if default is None else "Inference runtime."),

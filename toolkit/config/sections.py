@@ -114,7 +114,11 @@ class DetectorConfig:
     """Light_L SSD detector."""
 
     weights: str | None = param(None, "checkpoint file; null = the bundled model")
-    runtime: str = param("torch", "inference runtime", choices=("torch", "onnxruntime"))
+    runtime: str = param(
+        "torch",
+        "inference runtime (onnxruntime-int8: the checkpoint's 8-bit export)",
+        choices=("torch", "onnxruntime", "onnxruntime-int8"),
+    )
     device: str = param("auto", "torch device", choices=("auto", "cpu", "cuda"))
     score_threshold: float = share(0.5, "minimum class score of a kept box")
     nms_iou: float = share(0.45, "IoU above which same-class boxes are suppressed")

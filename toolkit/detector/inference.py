@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.config import DetectorConfig
-from toolkit.detector.constants import BUNDLED_WEIGHTS, IMAGE_MEAN, IMAGE_STD
+from toolkit.detector.constants import BUNDLED_WEIGHTS, IMAGE_MEAN, IMAGE_STD, RUNTIMES
 from toolkit.devices import resolve_device
 from toolkit.errors import UsageError
 from toolkit.geometry import nms
@@ -35,8 +35,12 @@ def preprocess(images: list[np.ndarray], size: int, mean: list[float], std: list
     sd = np.array(std, np.float32) * 255.0
     out = np.empty((len(images), 3, size, size), np.float32)
     for k, im in enumerate(images):
-        r = cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR).astype(np.float32)
-        out[k] = ((r - m) / sd).transpose(2, 0, 1)
+        r = cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR)
+        # One channel plane at a time: numpy broadcasting a 3-vector over the last axis runs an
+        # inner loop of 3 (1.5 ms a frame); per plane the same float32 arithmetic is 6x faster.
+        for c in range(3):
+            np.subtract(r[:, :, c], m[c], out=out[k, c], dtype=np.float32)
+            np.divide(out[k, c], sd[c], out=out[k, c])
     return out
 
 
@@ -84,10 +88,17 @@ def postprocess(
     anc = np.asarray(anchors, np.float32)
     out: list[Candidates] = []
     for regs, logits, (h, w) in zip(regs_all, logits_all, sizes, strict=True):
-        e = np.exp(logits - logits.max(1, keepdims=True))
-        fg = (e / e.sum(1, keepdims=True))[:, 1:]
-        a_idx, c_idx = np.nonzero(fg > score_thresh)
-        sc = fg[a_idx, c_idx]
+        # The softmax over classes with classes as rows: numpy reduces over 7 contiguous values per
+        # anchor slowly (an inner loop of 7), over whole rows fast. The sum adds the rows left to
+        # right, as numpy sums 7 values, so the scores are the same to the bit.
+        lt = np.ascontiguousarray(logits.T)
+        e = np.exp(lt - lt.max(0))
+        total = e[0].copy()
+        for row in e[1:]:
+            total += row
+        fg = e[1:] / total
+        a_idx, c_idx = np.nonzero((fg > score_thresh).T)  # anchor-major, as before
+        sc = fg[c_idx, a_idx]
         counts = np.bincount(c_idx, minlength=fg.shape[1])
         if (counts > topk).any():  # torchvision keeps the top-k candidates of each class
             keep_mask = np.ones(len(sc), bool)
@@ -172,8 +183,11 @@ class Detector:
 
     ``runtime = torch`` runs :class:`SSDCore` in torch (channels-last); ``onnxruntime`` runs its ONNX
     export on the CPU (written next to the checkpoint as ``<weights>.onnx`` when missing, older than
-    the checkpoint, damaged or without its default boxes; a fresh export loads without torch). Pre-
-    and post-processing are shared, so the two differ only by the network's arithmetic.
+    the checkpoint, damaged or without its default boxes; a fresh export loads without torch);
+    ``onnxruntime-int8`` runs its 8-bit export ``<weights>.int8.onnx`` (``semmap export --int8``;
+    :attr:`runtime` is then ``onnxruntime`` and :attr:`precision` ``int8``). ``weights`` may also
+    name an export (``.onnx``) to run as it is. Pre- and post-processing are shared, so the runtimes
+    differ only by the network's arithmetic.
     """
 
     def __init__(
@@ -194,8 +208,13 @@ class Detector:
         self.nms_iou, self.max_detections = nms_iou, max_detections
         self.runtime = runtime
         self.threads = 0
+        int8 = runtime == "onnxruntime-int8"
+        if int8:
+            self.runtime = runtime = "onnxruntime"  # the runtime; the precision is recorded apart
+        if path.suffix == ".onnx" and runtime != "onnxruntime":
+            raise UsageError(f"{path}: an ONNX export runs with --runtime onnxruntime (detector.runtime), not {runtime}")
         if runtime == "onnxruntime":
-            self._load_onnx(path, device, threads)
+            self._load_onnx(path, device, threads, int8)
         elif runtime == "torch":
             import torch
 
@@ -208,26 +227,32 @@ class Detector:
             core = fuse_batchnorm(SSDCore(model).eval())
             self.core = core.to(self.device).to(memory_format=torch.channels_last)
         else:
-            raise UsageError(f"unknown runtime {runtime!r}; choose torch or onnxruntime")
+            raise UsageError(f"unknown runtime {runtime!r}; choose {', '.join(RUNTIMES)}")
 
     def _describe(self, meta: dict[str, Any]) -> None:
         self.meta = meta
+        self.precision: str = str(meta.get("precision", "float32"))
         self.classes: list[str] = list(meta["classes"])
         self.size = int(meta["input_size"])
         self.mean, self.std = list(meta.get("mean", IMAGE_MEAN)), list(meta.get("std", IMAGE_STD))
 
-    def _load_onnx(self, path: Path, device: str, threads: int) -> None:
+    def _load_onnx(self, path: Path, device: str, threads: int, int8: bool = False) -> None:
         """ONNX Runtime on ``<weights>.onnx``, exported first (with torch) when it is missing, older
         than the checkpoint, damaged or without its default boxes; otherwise the export's own
-        metadata is all it reads (no torch, no ``onnx`` package).
+        metadata is all it reads (no torch, no ``onnx`` package). ``int8``: on the checkpoint's
+        8-bit export ``<weights>.int8.onnx`` instead (made by ``semmap export --int8``, never here:
+        it needs calibration images), refused when it was made from another checkpoint. ``weights``
+        may be an export itself (``.onnx``): it is run as it is, never written.
 
         Raises:
-            UsageError: no such checkpoint, or not a device name.
+            UsageError: no such checkpoint or export, not a device name, an export without
+                semmap's metadata or that ONNX Runtime cannot load, or (``int8``) no 8-bit export of
+                this checkpoint.
         """
         import onnxruntime as ort
 
         if not path.exists():
-            raise UsageError(f"{path}: no such checkpoint")
+            raise UsageError(f"{path}: no such {'export' if path.suffix == '.onnx' else 'checkpoint'}")
         if device not in ("auto", "cpu") and not device.startswith("cuda"):
             raise UsageError(f"detector device {device!r}: not a device (auto, cpu, cuda or cuda:N)")
         self.device = "cpu"  # whatever was asked: this runtime's session runs on the CPU provider
@@ -239,21 +264,44 @@ class Detector:
         self.threads = threads
         onnx_path = path.with_suffix(".onnx")
 
-        def load() -> tuple[Any, tuple[dict[str, Any], np.ndarray] | None]:
-            session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        def load(file: Path) -> tuple[Any, tuple[dict[str, Any], np.ndarray] | None]:
+            session = ort.InferenceSession(str(file), opts, providers=["CPUExecutionProvider"])
             return session, _export_info(dict(session.get_modelmeta().custom_metadata_map))
 
-        session, export = None, None
-        if onnx_path.exists() and onnx_path.stat().st_mtime >= path.stat().st_mtime:
+        given = path if path.suffix == ".onnx" else path.with_suffix(".int8.onnx") if int8 else None
+        if given is not None:
+            make = f"semmap export --weights {path} --int8 --calibration DATASET"
+            if not given.exists():
+                raise UsageError(f"{given}: no 8-bit export of {path}; make one with: {make}")
             try:
-                session, export = load()
-            except Exception:  # ONNX Runtime's InvalidProtobuf/Fail on a damaged file: written again below
-                session = None
-        if session is None or export is None:
-            export_onnx(path, onnx_path)
-            session, export = load()
+                session, export = load(given)
+            except Exception as exc:  # InvalidProtobuf / Fail / InvalidGraph: not an ONNX model ONNX Runtime can run
+                raise UsageError(f"{given}: ONNX Runtime cannot load it ({str(exc).splitlines()[0][:160]})") from None
             if export is None:
-                raise UsageError(f"{onnx_path}: the export lacks semmap's metadata")
+                raise UsageError(f"{given}: not a semmap export (no classes, input size or default boxes in its metadata)")
+            info = export[0]
+            if int8 and info.get("precision") != "int8":
+                raise UsageError(
+                    f"{given}: a {info.get('precision', 'float32')} export; the onnxruntime-int8 runtime runs 8-bit ones"
+                )
+            if path.suffix != ".onnx":  # the checkpoint's own 8-bit export: made from these weights?
+                import hashlib
+
+                made_from = info.get("quantization", {}).get("checkpoint_sha256")
+                if made_from != hashlib.sha256(path.read_bytes()).hexdigest():
+                    raise UsageError(f"{given}: made from another checkpoint than {path}; make it again with: {make}")
+        else:
+            session, export = None, None
+            if onnx_path.exists() and onnx_path.stat().st_mtime >= path.stat().st_mtime:
+                try:
+                    session, export = load(onnx_path)
+                except Exception:  # ONNX Runtime's InvalidProtobuf/Fail on a damaged file: written again below
+                    session = None
+            if session is None or export is None:
+                export_onnx(path, onnx_path)
+                session, export = load(onnx_path)
+                if export is None:
+                    raise UsageError(f"{onnx_path}: the export lacks semmap's metadata")
         self.session = session
         info, self.anchors = export
         self._describe(info)
