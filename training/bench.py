@@ -18,6 +18,7 @@ import torch
 from toolkit.bench import Goal, envelope
 from toolkit.bench.timing import seconds_per_call
 from toolkit.detector import build_model, load_checkpoint, model_stats
+from toolkit.detector.constants import RUNTIMES
 
 __all__ = ["bench_detect"]
 
@@ -35,9 +36,18 @@ def _fps(model: Any, frames: list[np.ndarray], device: torch.device, batch: int,
 
 
 def bench_detect(
-    weights: str | Path | None = None, batch: int = 8, min_s: float = 3.0, vgg: bool = True, threads: int | None = None
+    weights: str | Path | None = None,
+    batch: int = 8,
+    min_s: float = 3.0,
+    vgg: bool = True,
+    threads: int | None = None,
+    rounds: int = 1,
 ) -> dict[str, Any]:
     """Frames/s per model, runtime, device and batch size, with parameter counts and GFLOPs.
+
+    ``rounds`` > 1 times semmap's three CPU runtimes that many times, interleaved (torch, ONNX
+    Runtime, 8-bit, then again), and reports each figure's median with every round's value beside
+    it (``<key>_rounds``): on a shared machine a slow spell then hits every runtime alike.
 
     Light_L runs through semmap's :class:`~toolkit.detector.Detector` (the path replay uses) with the
     torch and ONNX Runtime back ends, ONNX Runtime on the float and on the 8-bit export
@@ -71,11 +81,16 @@ def bench_detect(
         # The 8-bit export is calibrated on the bench's own frames: integer arithmetic takes the same
         # time whatever the ranges, so the figure is the speed of any int8 export of these weights.
         quantize_onnx(path, Path(tmp) / "model.int8.onnx", frames)
-        for runtime in ("torch", "onnxruntime", "onnxruntime-int8"):
-            key = runtime.replace("-", "_")
-            det = Detector(path, "cpu", 0.5, runtime)
-            entry[f"semmap_{key}_cpu_batch1_fps"] = round(_fps_det(det, frames, 1, min_s), 2)
-            entry[f"semmap_{key}_cpu_batch{batch}_fps"] = round(_fps_det(det, frames, batch, min_s), 2)
+        dets = {runtime.replace("-", "_"): Detector(path, "cpu", 0.5, runtime) for runtime in RUNTIMES}
+        timed: dict[str, list[float]] = {}
+        for _ in range(rounds):
+            for key, det in dets.items():
+                for b in sorted({1, batch}):
+                    timed.setdefault(f"semmap_{key}_cpu_batch{b}_fps", []).append(round(_fps_det(det, frames, b, min_s), 2))
+        for name, values in timed.items():
+            entry[name] = float(np.median(values))
+            if rounds > 1:
+                entry[f"{name}_rounds"] = values
         entry["torchvision_ssd_cpu_batch1_fps"] = round(_fps(light.eval(), frames, torch.device("cpu"), 1, min_s), 2)
         if torch.cuda.is_available():
             det = Detector(path, "cuda", 0.5, "torch")

@@ -124,8 +124,17 @@ def eval_cmd(**opts: Any) -> None:
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(min=1), help="Batched case size.")
 @min_seconds_option(3.0)
 @click.option("--no-vgg", is_flag=True, help="Skip the VGG16 baseline.")
+@click.option(
+    "--rounds",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Time semmap's runtimes this many times, interleaved; each figure is the median (for a shared machine).",
+)
 @json_out_options
-def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bool, as_json: bool, out: str | None) -> None:
+def bench_detect(
+    weights: str | None, batch: int, min_seconds: float, no_vgg: bool, rounds: int, as_json: bool, out: str | None
+) -> None:
     """Frames/s of Light_L and the VGG16 baseline (whole model), batch 1 and batched, with params and GFLOPs.
 
     \b
@@ -134,7 +143,7 @@ def bench_detect(weights: str | None, batch: int, min_seconds: float, no_vgg: bo
     """
     from training.bench import bench_detect as run
 
-    write_json_or_echo(run(weights, batch, min_seconds, not no_vgg), out, as_json)
+    write_json_or_echo(run(weights, batch, min_seconds, not no_vgg, rounds=rounds), out, as_json)
 
 
 @click.command("export", context_settings=CONTEXT)

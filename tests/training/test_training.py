@@ -197,7 +197,7 @@ def test_bench_detect_times_a_checkpoint_at_its_own_input_size(tmp_path: Path) -
 
     meta = {"classes": ["sofa", "chair", "desk", "cabinet", "bed", "tv"], "input_size": 268, "base_net": "light_l"}
     save_checkpoint(tmp_path / "s268.pt", build_model(6, "light_l", 268), meta)
-    small = bench_detect(tmp_path / "s268.pt", batch=1, min_s=0.01, vgg=False)
+    small = bench_detect(tmp_path / "s268.pt", batch=1, min_s=0.01, vgg=False, rounds=3)
     full = bench_detect(None, batch=1, min_s=0.01, vgg=False)
     a, b = small["models"]["light_l"], full["models"]["light_l"]
     assert a["input_size"] == 268 and b["input_size"] == 300
@@ -206,6 +206,11 @@ def test_bench_detect_times_a_checkpoint_at_its_own_input_size(tmp_path: Path) -
     assert a["gflops"] / b["gflops"] == pytest.approx((268 / 300) ** 2, rel=0.03)
     assert a["semmap_onnxruntime_cpu_batch1_fps"] > 0 and a["semmap_onnxruntime_int8_cpu_batch1_fps"] > 0
     assert any(name.startswith("Light_L ONNX Runtime (8-bit export)") for name in full["goals"])
+    # three interleaved rounds: each figure is the median of its rounds, listed beside it
+    for key in ("semmap_torch_cpu_batch1_fps", "semmap_onnxruntime_int8_cpu_batch1_fps"):
+        values = a[f"{key}_rounds"]
+        assert len(values) == 3 and a[key] == sorted(values)[1]
+    assert "semmap_torch_cpu_batch1_fps_rounds" not in b  # one round: no list
 
 
 def _sample(labels: list[int], difficult: list[bool] | None = None) -> object:
