@@ -372,4 +372,5 @@ def _detector_record(detector: Any) -> dict[str, Any]:
         "runtime": getattr(detector, "runtime", None),
         "precision": getattr(detector, "precision", None),
         "score_threshold": getattr(detector, "score_threshold", None),
+        "flip_tta": getattr(detector, "flip_tta", None),
     }

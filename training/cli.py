@@ -102,6 +102,7 @@ def train(data: tuple[str, ...], resume: bool, **opts: Any) -> None:
     type=click.FloatRange(0, 1),
     help="Score threshold for --draw and the confusion matrix.",
 )
+@click.option("--flip-tta", is_flag=True, help="Also detect on each mirror image and merge the boxes (detector.flip_tta).")
 @json_out_options
 def eval_cmd(**opts: Any) -> None:
     """Evaluate a detector: VOC mAP@0.5 (all-point and VOC07 11-point) per class and COCO mAP@[.5:.95].

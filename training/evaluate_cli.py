@@ -58,6 +58,7 @@ def score_split(
         {
             "weights": str(weights),
             "runtime": runtime,
+            "flip_tta": det.flip_tta,
             "data": str(data),
             "split": split,
             "images": len(samples),
@@ -97,12 +98,13 @@ def run_eval(
     score: float,
     as_json: bool,
     out: str | None,
+    flip_tta: bool = False,
 ) -> None:
     """See ``semmap eval detect --help``."""
     if (data is None) == (images_dir is None):
         raise UsageError("give exactly one of --data (score a dataset) or --images (draw on unlabelled images)")
     path = weights or str(BUNDLED_WEIGHTS)
-    det = Detector(path, resolve_device(device, "--device"), 0.0, runtime)
+    det = Detector(path, resolve_device(device, "--device"), 0.0, runtime, flip_tta=flip_tta)
     if images_dir is not None:
         paths = sorted(p for p in Path(images_dir).rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))[:12]
         if not paths:

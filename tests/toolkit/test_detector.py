@@ -330,3 +330,38 @@ def test_preprocess_is_the_plain_normalisation() -> None:
     for k, im in enumerate(images):
         r = cv2.resize(im, (300, 300), interpolation=cv2.INTER_LINEAR).astype(np.float32)
         assert np.array_equal(got[k], ((r - m) / sd).transpose(2, 0, 1))
+
+
+def test_flip_tta_merges_the_mirror_images_boxes_flipped_back(tmp_path: Path) -> None:
+    from toolkit.detector import Detector
+    from toolkit.geometry import iou_matrix
+
+    torch.manual_seed(0)
+    model = build_model(6, "light_l")
+    with torch.no_grad():  # spread the class scores a little, so that some boxes pass the threshold
+        for m in model.head.classification_head.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.mul_(4.0)
+    save_checkpoint(tmp_path / "m.pt", model, {"classes": list("abcdef"), "input_size": 300, "base_net": "light_l"})
+    im = np.random.default_rng(5).integers(0, 256, (270, 480, 3), dtype=np.uint8)
+    mirror = np.ascontiguousarray(im[:, ::-1])
+
+    def flip(boxes: np.ndarray) -> np.ndarray:
+        return np.stack([480 - boxes[:, 2], boxes[:, 1], 480 - boxes[:, 0], boxes[:, 3]], 1)
+
+    plain = Detector(tmp_path / "m.pt", "cpu", 0.995, "torch", max_detections=1000)
+    tta = Detector(tmp_path / "m.pt", "cpu", 0.995, "torch", max_detections=1000, flip_tta=True)
+    a, b = tta([im])[0], tta([mirror])[0]
+    p0, p1 = plain([im])[0], plain([mirror])[0]
+    assert 3 < len(p0) < len(a) < 300
+    # the image's and the mirror's are mirror images of each other: each box has its twin
+    twins = flip(b.boxes_xyxy)
+    for box, lab, sc in zip(a.boxes_xyxy, a.labels, a.scores, strict=True):
+        near = (b.labels == lab) & (np.abs(b.scores - sc) < 1e-4) & (np.abs(twins - box).max(1) < 0.05)
+        assert near.any()
+    assert len(a) == len(b)
+    # every box of the plain pass, and of the mirror's flipped back, is kept or lies under a kept box of its class
+    for boxes, labels in ((p0.boxes_xyxy, p0.labels), (flip(p1.boxes_xyxy), p1.labels)):
+        for box, lab in zip(boxes, labels, strict=True):
+            same = a.boxes_xyxy[a.labels == lab]
+            assert len(same) and iou_matrix(box[None], same).max() > 0.45 - 1e-6

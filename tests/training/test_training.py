@@ -144,7 +144,24 @@ def test_train_resume_and_eval_from_the_cli(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert set(rep["per_class"]) == {"sofa", "chair", "desk", "cabinet", "bed", "tv"}
-    assert 0.0 <= rep["voc_map"] <= 1.0
+    assert 0.0 <= rep["voc_map"] <= 1.0 and rep["flip_tta"] is False
+    r = run(
+        cli,
+        [
+            "eval",
+            "detect",
+            "--weights",
+            str(tmp_path / "run" / "last.pt"),
+            "--data",
+            str(root),
+            "--split",
+            "test",
+            "--json",
+            "--flip-tta",
+        ],
+    )
+    flipped = json.loads(r.output)
+    assert r.exit_code == 0 and flipped["flip_tta"] is True and flipped["images"] == rep["images"]
     for name in ("losses.png", "pr_val.png", "confusion_val.png"):
         assert (tmp_path / "run" / "plots" / name).read_bytes()[:4] == b"\x89PNG"
     weights = str(tmp_path / "run" / "best.pt")

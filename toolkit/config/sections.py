@@ -123,6 +123,9 @@ class DetectorConfig:
     score_threshold: float = share(0.5, "minimum class score of a kept box")
     nms_iou: float = share(0.45, "IoU above which same-class boxes are suppressed")
     max_detections: int = param(100, "boxes kept per image", min=1, max=10000)
+    flip_tta: bool = param(
+        False, "also detect on the mirror image and merge both sets of boxes by NMS (twice the network's work)"
+    )
     detect_every: int = param(1, "run the detector every N frames (MGP fills the rest)", min=1, max=1000)
 
 

@@ -187,7 +187,8 @@ class Detector:
     ``onnxruntime-int8`` runs its 8-bit export ``<weights>.int8.onnx`` (``semmap export --int8``;
     :attr:`runtime` is then ``onnxruntime`` and :attr:`precision` ``int8``). ``weights`` may also
     name an export (``.onnx``) to run as it is. Pre- and post-processing are shared, so the runtimes
-    differ only by the network's arithmetic.
+    differ only by the network's arithmetic. ``flip_tta``: each image is also detected mirrored (in
+    the same batch), and the two sets of boxes merged by the class-wise NMS.
     """
 
     def __init__(
@@ -199,6 +200,7 @@ class Detector:
         nms_iou: float = 0.45,
         max_detections: int = 200,
         threads: int = 0,
+        flip_tta: bool = False,
     ) -> None:
         path = Path(weights) if weights else BUNDLED_WEIGHTS
         if weights is None and not path.exists():
@@ -208,6 +210,7 @@ class Detector:
         self.nms_iou, self.max_detections = nms_iou, max_detections
         self.runtime = runtime
         self.threads = 0
+        self.flip_tta = flip_tta
         int8 = runtime == "onnxruntime-int8"
         if int8:
             self.runtime = runtime = "onnxruntime"  # the runtime; the precision is recorded apart
@@ -310,14 +313,27 @@ class Detector:
     def from_config(cls, cfg: DetectorConfig, weights: str | Path | None = None, threads: int = 0) -> Detector:
         """The detector a pipeline config describes; ``weights`` overrides ``cfg.weights``; ``threads``:
         ONNX Runtime's intra-op threads (0 = its default)."""
-        return cls(weights or cfg.weights, cfg.device, cfg.score_threshold, cfg.runtime, cfg.nms_iou, cfg.max_detections, threads)
+        return cls(
+            weights or cfg.weights,
+            cfg.device,
+            cfg.score_threshold,
+            cfg.runtime,
+            cfg.nms_iou,
+            cfg.max_detections,
+            threads,
+            cfg.flip_tta,
+        )
 
     def candidates(self, images: list[np.ndarray], min_score: float = 0.01) -> list[Candidates]:
         """Candidates after NMS (score > ``min_score``) as numpy arrays: boxes in image pixels, labels
-        1-based, scores.
+        1-based, scores; with :attr:`flip_tta`, those of each image and of its mirror image merged.
 
         Dropping candidates below a threshold before NMS keeps the same boxes above it (a box only
         suppresses lower-scored ones), so :meth:`__call__` filters first and saves the NMS work."""
+        return self._flipped_too(images, min_score) if self.flip_tta else self._network_candidates(images, min_score)
+
+    def _network_candidates(self, images: list[np.ndarray], min_score: float) -> list[Candidates]:
+        """One network call on ``images`` (a batch) and the post-processing."""
         x = preprocess(images, self.size, self.mean, self.std)
         if self.runtime == "torch":
             import torch
@@ -337,6 +353,19 @@ class Detector:
     def detect_many(self, frames: list[Frame]) -> list[Detections]:
         """The boxes of several frames in one network call (a batch; images of any sizes)."""
         return self([f.color for f in frames])
+
+    def _flipped_too(self, images: list[np.ndarray], min_score: float) -> list[Candidates]:
+        """Candidates of each image and of its mirror image (in one batch), the mirror's boxes
+        flipped back, merged by the same class-wise NMS."""
+        both = self._network_candidates([*images, *(np.ascontiguousarray(im[:, ::-1]) for im in images)], min_score)
+        out = []
+        for im, (b0, l0, s0), (b1, l1, s1) in zip(images, both[: len(images)], both[len(images) :], strict=True):
+            w = float(im.shape[1])
+            b1 = np.stack([w - b1[:, 2], b1[:, 1], w - b1[:, 0], b1[:, 3]], 1).astype(np.float32) if len(b1) else b1
+            b, lab, sc = np.concatenate([b0, b1]), np.concatenate([l0, l1]), np.concatenate([s0, s1])
+            keep = nms(b, sc, self.nms_iou, lab)[: self.max_detections]
+            out.append((b[keep], lab[keep], sc[keep]))
+        return out
 
     def __call__(self, images: list[np.ndarray]) -> list[Detections]:
         """Detections at or above the score threshold (labels index :attr:`classes`)."""
