@@ -178,8 +178,9 @@ def export(
     ONNX Runtime path (--runtime onnxruntime) adds the same pre- and post-processing as torch.
 
     With --int8 the convolutions run on 8-bit integers (the first ones, over 3 and 8 channels, stay
-    float): about 1.4x the float export's frames/s on a 2-core CPU. Run it with --weights X.int8.onnx
-    --runtime onnxruntime. Calibrate on images like the robot's, not on the ones you evaluate on.
+    float): about 1.4x the float export's frames/s on a 2-core CPU. --runtime onnxruntime-int8 runs a
+    checkpoint's <weights>.int8.onnx (--weights X.int8.onnx --runtime onnxruntime any export as it
+    is). Calibrate on images like the robot's, not on the ones you evaluate on.
 
     \b
     Example:
