@@ -17,6 +17,7 @@ from toolkit.cli.options import (
     json_option,
     json_out_options,
     path_option,
+    rounds_option,
     runtime_option,
     weights_option,
 )
@@ -313,13 +314,7 @@ def eval_map_cmd(run_dir: str, truth_file: str | None, seen: str, as_json: bool,
 )
 @runtime_option(None)
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Replay at most this many frames per case.")
-@click.option(
-    "--rounds",
-    type=click.IntRange(min=1),
-    default=1,
-    show_default=True,
-    help="Run every case this many times, the cases interleaved; each row is its median round (for a shared machine).",
-)
+@rounds_option("Run every case this many times, the cases interleaved; each row is its median round (for a shared machine).")
 @json_out_options
 def bench_replay_cmd(
     session: str | None,

@@ -15,6 +15,7 @@ from toolkit.cli.options import (
     json_out_options,
     min_seconds_option,
     path_option,
+    rounds_option,
     runtime_option,
     weights_option,
     write_json_or_echo,
@@ -125,13 +126,7 @@ def eval_cmd(**opts: Any) -> None:
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(min=1), help="Batched case size.")
 @min_seconds_option(3.0)
 @click.option("--no-vgg", is_flag=True, help="Skip the VGG16 baseline.")
-@click.option(
-    "--rounds",
-    type=click.IntRange(min=1),
-    default=1,
-    show_default=True,
-    help="Time semmap's runtimes this many times, interleaved; each figure is the median (for a shared machine).",
-)
+@rounds_option("Time semmap's runtimes this many times, interleaved; each figure is the median (for a shared machine).")
 @json_out_options
 def bench_detect(
     weights: str | None, batch: int, min_seconds: float, no_vgg: bool, rounds: int, as_json: bool, out: str | None

@@ -34,6 +34,7 @@ __all__ = [
     "min_seconds_option",
     "path_option",
     "realdata_option",
+    "rounds_option",
     "runtime_option",
     "weights_option",
     "write_json_or_echo",
@@ -97,6 +98,11 @@ def min_seconds_option(default: float) -> Decorator:
         type=click.FloatRange(min=0.01, max=3600.0),
         help="Time each case for at least this long.",
     )
+
+
+def rounds_option(help: str) -> Decorator:
+    """``--rounds N`` (default 1): how many interleaved rounds a benchmark runs, for a shared machine."""
+    return click.option("--rounds", type=click.IntRange(min=1), default=1, show_default=True, help=help)
 
 
 def json_option(help: str = "Print the summary as JSON.") -> Decorator:

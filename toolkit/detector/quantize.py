@@ -91,7 +91,7 @@ def quantize_onnx(
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from toolkit.detector.inference import ONNX_META_KEY, export_onnx, preprocess, read_onnx_export
+    from toolkit.detector.inference import ONNX_META_KEY, _export_info, export_onnx, preprocess
     from toolkit.files import atomic_output
 
     if not images:
@@ -100,7 +100,8 @@ def quantize_onnx(
     digest = hashlib.sha256()
     with tempfile.TemporaryDirectory(prefix="semmap-quantize-") as tmp:
         fp32 = export_onnx(weights, Path(tmp) / "fp32.onnx", opset)
-        exported = read_onnx_export(fp32)
+        src = {p.key: p.value for p in onnx.load(str(fp32), load_external_data=False).metadata_props}
+        exported = _export_info(src)
         if exported is None:  # export_onnx always writes them; a guard for the type checker and for changes
             raise InputError(f"{fp32}: the float export lacks semmap's metadata")
         info, _ = exported
@@ -133,7 +134,6 @@ def quantize_onnx(
             nodes_to_exclude=keep,
         )
         proto = onnx.load(str(quantized))
-        src = {p.key: p.value for p in onnx.load(str(fp32), load_external_data=False).metadata_props}
         source = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
         result = QuantizedExport(target, source, tuple(keep), n_int, len(images), digest.hexdigest()[:16])
         meta = json.loads(src[ONNX_META_KEY])
