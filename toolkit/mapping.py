@@ -30,8 +30,10 @@
    ``mapping.min_viewpoint_spread_m`` (off by default), with ``mapping.min_detected`` fresh
    detections, and, for a class ``mapping.min_top_m`` names, with points reaching that high on
    average (a desk's top, a sofa's back) unless its detections scored ``mapping.low_min_score``
-   on average; a region much smaller than another of its class holding the same instance is a
-   fragment of that object and goes, and an object lying inside an object of another class seen in
+   on average. A region is split in two when fresh boxes of its class say it holds two objects
+   (two boxes far apart landed in it in ``mapping.split_min_frames`` frames, and it is longer than
+   one object of its class can be: :meth:`MapBuilder.split`). A region much smaller than another
+   of its class holding the same instance is a fragment of that object and goes, and an object lying inside an object of another class seen in
    many more frames is a confusion of the detector and goes (:func:`without_confusions`); an object
    of a class that stands on others (``mapping.stands_on``: a tv on a desk or a cabinet) lying on
    none of them needs a high mean score, and one lying on one must reach ``mapping.rise_above_m``
@@ -46,10 +48,11 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -59,7 +62,7 @@ from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_ce
 from toolkit.localise import OCCLUDER_RELATIVE, box_pixels, footprint_cells, localise, quantile, segment_object, to_cell, to_map
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
-from toolkit.semantic_map import ObjectSupport, SemanticMap, extract_objects
+from toolkit.semantic_map import ObjectSupport, SemanticMap, evidence_core, extract_objects
 
 __all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "min_tops", "object_depths", "stands_on"]
 
@@ -265,6 +268,9 @@ class MapBuilder:
         m = self.cfg.mapping
         self.depths = object_depths(list(m.object_depth_m), self.classes, m.default_depth_m)
         self.min_tops = min_tops(list(m.min_top_m), self.classes)
+        self._split_longer = _class_metres(
+            "mapping.split_longer_than_m", "length", "desk=1.8", list(m.split_longer_than_m), self.classes, 0.0
+        )
         self._stands_on = stands_on(list(m.stands_on))
         self._own_heights = class_view_heights(list(self.cfg.fusion.class_view_heights_m), self.classes)
         self._from_top = {self.classes.index(c) for c in m.mode_from_top_classes if c in self.classes}
@@ -272,6 +278,9 @@ class MapBuilder:
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
+        # Fresh placed boxes: frame index, class, footprint centre x, y in the map (metres), for splitting regions.
+        self._placed = np.zeros((0, 4), np.float64)
+        self._n_placed = 0
         self._source: OccupancyGrid | None = None  # the last grid a frame brought (the map's is its known window)
         self.timings = {"localise": 0.0, "fusion": 0.0}  # seconds: placing boxes and visibility; the Bayes update
 
@@ -361,6 +370,7 @@ class MapBuilder:
             inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc), top)
             if not pr:
                 detected.append(inst)
+                self._record_placed(frame.index, k, cells, grid)
             obs.append(Observation(k, float(sc), bool(pr), box, p_cam, p_map, cell, int(cells.size), inst))
         if detector_ran:
             self._count_looked(visible, detected)
@@ -486,6 +496,50 @@ class MapBuilder:
         owner[free] = inst + 1
         return inst
 
+    def _record_placed(self, index: int, label: int, cells: NDArray[np.int64], grid: OccupancyGrid) -> None:
+        """Remember where a fresh box's footprint lies (its cells' mean, in the map frame)."""
+        if self._n_placed == len(self._placed):
+            grown = np.zeros((max(64, 2 * len(self._placed)), 4), np.float64)
+            grown[: self._n_placed] = self._placed[: self._n_placed]
+            self._placed = grown
+        mean_cr = np.array([[float((cells % grid.width).mean()), float((cells // grid.width).mean())]])
+        x, y = grid.cell_to_world(mean_cr)[0]
+        self._placed[self._n_placed] = (index, label, x, y)
+        self._n_placed += 1
+
+    def split(self, label: int, region: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+        """``region`` (a ``(H, W)`` mask of class ``label``) as the objects it holds: itself, or its
+        parts around two groups of fresh box positions when it is two objects (see
+        :class:`_SplitRule`; each part is split again the same way)."""
+        m = self.cfg.mapping
+        grid = self.fusion.grid
+        if m.split_min_frames <= 0 or grid is None or self._n_placed == 0:
+            return [region]
+        rows = self._placed[: self._n_placed]
+        rows = rows[rows[:, 1] == label]
+        if len(rows) < 2 * m.split_min_frames:
+            return [region]
+        f = self.fusion
+        counts = f.hits[label] + f.hits_propagated[label]
+        share, top = self.cfg.postprocess.min_evidence_share, int(counts[region].max())
+        rule = _SplitRule(
+            m.split_min_frames,
+            m.split_separation_m,
+            float(self._split_longer[label]),
+            m.split_min_balance,
+            lambda part: evidence_core(part, counts, share, top),
+        )
+        if not rule.long(region, grid):
+            return [region]
+        # A box's footprint centre lies on its object's region or just beside it (a desk's face is
+        # often placed on the chair in front of it): the region grown by a third of the separation.
+        near = _grown(region, max(1, round(m.split_separation_m / 3 / grid.resolution_m)))
+        cr = grid.world_to_cell(rows[:, 2:4])
+        ok = grid.contains(cr)
+        inside = np.zeros(len(rows), bool)
+        inside[ok] = near[cr[ok, 1], cr[ok, 0]]
+        return _split_region(region, rows[inside, 0], rows[inside, 2:4], grid, rule)
+
     def _count_looked(self, visible: tuple[NDArray[np.int64], NDArray[np.int64]], detected: list[int]) -> None:
         """One more look for every instance with a cell in ``visible`` or a fresh detection this frame."""
         if self._n_inst == 0:
@@ -562,7 +616,15 @@ class MapBuilder:
         if f.grid is None:
             raise UsageError("MapBuilder.finish: no frame was observed")
         smap = extract_objects(
-            f.labelled(), f.probabilities(), f.grid, self.classes, self.cfg.postprocess, f.hits, f.hits_propagated, self._emit
+            f.labelled(),
+            f.probabilities(),
+            f.grid,
+            self.classes,
+            self.cfg.postprocess,
+            f.hits,
+            f.hits_propagated,
+            self._emit,
+            self.split,
         )
         m = self.cfg.mapping
         if m.one_object_per_instance:
@@ -581,6 +643,7 @@ class MapBuilder:
         st = {f"fusion_{k}": v for k, v in self.fusion.state().items()}
         st["owner"] = self._owner.copy()
         st["instances"] = self._inst[: self._n_inst].copy()
+        st["placed"] = self._placed[: self._n_placed].copy()
         return st
 
     def restore(self, st: Mapping[str, Any]) -> None:
@@ -593,3 +656,124 @@ class MapBuilder:
         # States written before _LOOKED / _SCORE / _TOP have 9 / 10 / 11 columns; the missing ones stay 0
         # (an instance without tops gets no verdict from mapping.min_top_m).
         self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = inst
+        # States written before the placed boxes were kept have none: no region of them is split.
+        placed = np.asarray(st["placed"], np.float64).reshape(-1, 4) if "placed" in st else np.zeros((0, 4))
+        self._n_placed = len(placed)
+        self._placed = np.zeros((max(64, len(placed)), 4), np.float64)
+        self._placed[: len(placed)] = placed
+
+
+def _grown(region: NDArray[np.bool_], cells: int) -> NDArray[np.bool_]:
+    """``region`` dilated by a square of ``cells`` cells each way (computed on its bounding window)."""
+    rr, cc = np.nonzero(region)
+    out = np.zeros_like(region)
+    if rr.size == 0:
+        return out
+    r0, c0 = max(0, int(rr.min()) - cells), max(0, int(cc.min()) - cells)
+    r1, c1 = min(region.shape[0], int(rr.max()) + cells + 1), min(region.shape[1], int(cc.max()) + cells + 1)
+    k = np.ones((2 * cells + 1, 2 * cells + 1), np.uint8)
+    out[r0:r1, c0:c1] = cv2.dilate(region[r0:r1, c0:c1].astype(np.uint8), k) > 0
+    return out
+
+
+def _longer_side_m(region: NDArray[np.bool_], grid: OccupancyGrid) -> float:
+    """The longer side of a region's cell rectangle, metres."""
+    rr, cc = np.nonzero(region)
+    if rr.size == 0:
+        return 0.0
+    return float(max(rr.max() - rr.min(), cc.max() - cc.min()) + 1) * grid.resolution_m
+
+
+def _two_groups(xy: NDArray[np.float64], frames: NDArray[np.float64], sep: float) -> tuple[NDArray[np.intp], int]:
+    """Which of two groups each point joins (Lloyd's iterations from the farthest pair of points seen
+    in one frame, taken at that frame's median distance), and in how many frames two points at least
+    ``sep`` apart were seen."""
+    order = np.argsort(frames, kind="stable")
+    f_sorted = frames[order]
+    starts = np.flatnonzero(np.r_[True, f_sorted[1:] != f_sorted[:-1]])
+    ends = np.r_[starts[1:], len(order)]
+    pairs: list[tuple[float, int, int]] = []
+    for a, b in zip(starts, ends, strict=True):
+        if b - a < 2:
+            continue
+        idx = order[a:b]
+        d = np.linalg.norm(xy[idx, None, :] - xy[None, idx, :], axis=-1)
+        pi, pj = np.unravel_index(int(np.argmax(d)), d.shape)
+        if d[pi, pj] >= sep:
+            pairs.append((float(d[pi, pj]), int(idx[pi]), int(idx[pj])))
+    if not pairs:
+        return np.zeros(len(xy), np.intp), 0
+    pairs.sort()
+    _, i, j = pairs[len(pairs) // 2]
+    centres = xy[[i, j]].copy()
+    group = np.zeros(len(xy), np.intp)
+    for _ in range(20):
+        d = np.linalg.norm(xy[:, None, :] - centres[None, :, :], axis=-1)
+        new = np.argmin(d, axis=1)
+        if (new == 0).all() or (new == 1).all():
+            break
+        centres = np.stack([xy[new == g].mean(0) for g in (0, 1)])
+        if np.array_equal(new, group):
+            break
+        group = new
+    return group, len(pairs)
+
+
+@dataclass(frozen=True)
+class _SplitRule:
+    """When a region of labelled cells is two objects (``mapping.split_*``): in at least
+    ``min_frames`` frames two fresh boxes of its class whose footprints' centres lie ``separation_m``
+    apart both landed in it; the core of its cells (``core``: what its rectangle would bound) is
+    longer than one object of its class can be (``longer_m``: the two boxes of one long sofa seen
+    close are two halves of it); the two groups of box positions each hold ``min_frames`` boxes and
+    their means lie ``separation_m`` apart; and the weaker part's core holds at least ``balance`` of
+    the stronger one's cells (a desk whose boxes mostly fell on the chair in front of it leaves a
+    few stray cells, not an object)."""
+
+    min_frames: int
+    separation_m: float
+    longer_m: float
+    balance: float
+    core: Callable[[NDArray[np.bool_]], NDArray[np.bool_]]
+
+    def long(self, region: NDArray[np.bool_], grid: OccupancyGrid) -> bool:
+        return _longer_side_m(self.core(region), grid) > self.longer_m
+
+
+def _split_region(
+    region: NDArray[np.bool_],
+    frames: NDArray[np.float64],
+    xy: NDArray[np.float64],
+    grid: OccupancyGrid,
+    rule: _SplitRule,
+    depth: int = 0,
+) -> list[NDArray[np.bool_]]:
+    """See :meth:`MapBuilder.split`: ``frames`` and ``xy`` are the fresh boxes that landed in ``region``."""
+    if len(xy) < 2 * rule.min_frames or depth >= 3 or (depth and not rule.long(region, grid)):
+        return [region]
+    group, n_pairs = _two_groups(xy, frames, rule.separation_m)
+    if n_pairs < rule.min_frames:
+        return [region]
+    sizes = np.bincount(group, minlength=2)
+    if sizes.min() < rule.min_frames:
+        return [region]
+    centres = np.stack([xy[group == g].mean(0) for g in (0, 1)])
+    if float(np.linalg.norm(centres[0] - centres[1])) < rule.separation_m:
+        return [region]
+    # Every cell goes to the nearer of the two groups' mean positions.
+    rr, cc = np.nonzero(region)
+    cells_xy = grid.cell_to_world(np.stack([cc, rr], axis=1))
+    nearest = np.argmin(((cells_xy[:, None, :] - centres[None, :, :]) ** 2).sum(-1), axis=1)
+    halves = []
+    for g in (0, 1):
+        part = np.zeros_like(region)
+        part[rr[nearest == g], cc[nearest == g]] = True
+        halves.append(part)
+    cores = sorted(int(rule.core(h).sum()) for h in halves)
+    if cores[0] < rule.balance * cores[1]:
+        return [region]
+    parts: list[NDArray[np.bool_]] = []
+    for g, part in enumerate(halves):
+        mine = group == g
+        parts.extend(_split_region(part, frames[mine], xy[mine], grid, rule, depth + 1))
+    return parts

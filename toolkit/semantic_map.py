@@ -22,7 +22,7 @@ from toolkit.config import PostprocessConfig
 from toolkit.errors import UsageError
 from toolkit.records import OccupancyGrid
 
-__all__ = ["MapObject", "ObjectSupport", "SemanticMap", "extract_objects"]
+__all__ = ["MapObject", "ObjectSupport", "SemanticMap", "evidence_core", "extract_objects"]
 
 
 @dataclass(frozen=True)
@@ -206,6 +206,21 @@ class SemanticMap:
         return [o for o in self.objects if o.label == label]
 
 
+def evidence_core(
+    region: NDArray[np.bool_], counts: NDArray[np.integer], share: float, top: int | None = None
+) -> NDArray[np.bool_]:
+    """A region's core: its cells observed at least ``share`` as often as its most observed cell
+    (shadows cast from one viewpoint only fall away), or as ``top`` when given (a part of a region
+    split between objects is measured against the whole region's); the whole region when none was
+    observed that often."""
+    if top is None:
+        top = int(counts[region].max()) if region.any() else 0
+    if top <= 0 or share <= 0:
+        return region
+    core = region & (counts >= share * top)
+    return core if core.any() else region
+
+
 def extract_objects(
     labelled: NDArray[np.bool_],
     probabilities: NDArray[np.float32],
@@ -215,12 +230,14 @@ def extract_objects(
     hits: NDArray[np.int32] | None = None,
     hits_propagated: NDArray[np.int32] | None = None,
     emit: Callable[[int, NDArray[np.bool_]], ObjectSupport | None] | None = None,
+    split: Callable[[int, NDArray[np.bool_]], list[NDArray[np.bool_]]] | None = None,
 ) -> SemanticMap:
     """Rectangles of the labelled regions of every class (``labelled`` and ``probabilities`` are ``(C, H, W)``).
 
     ``emit(class, region)``: the support of a region (a ``(H, W)`` mask), or ``None`` to drop it (not
     enough observations). World rectangles are the bounds of the cell rectangle's corners in the map
-    (the grid's origin yaw included)."""
+    (the grid's origin yaw included). ``split(class, region)``: the parts of a region that are
+    objects of their own (``[region]`` when it is one), each dropped, emitted and bounded as a region."""
     cfg = cfg or PostprocessConfig()
     k = np.ones((cfg.closing_kernel_cells, cfg.closing_kernel_cells), np.uint8)
     res = grid.resolution_m
@@ -231,11 +248,23 @@ def extract_objects(
             continue
         closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k) if cfg.closing_kernel_cells > 1 else mask
         n, lab, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=cfg.connectivity)
+        counts = None if hits is None else hits[c] + (hits_propagated[c] if hits_propagated is not None else 0)
+        regions: list[
+            tuple[NDArray[np.bool_], int | None]
+        ] = []  # a region, and the most observed cell of the one it was split from
         for j in range(1, n):
-            x, y, w, h, area = (int(v) for v in stats[j])
+            if int(stats[j][4]) < cfg.min_area_cells:
+                continue
+            whole = lab == j
+            parts = split(c, whole) if split is not None else [whole]
+            top = int(counts[whole].max()) if counts is not None and len(parts) > 1 else None
+            regions.extend((p, top) for p in parts)
+        for region, top in regions:
+            area = int(region.sum())
             if area < cfg.min_area_cells:
                 continue
-            region = lab == j
+            rr, cc = np.nonzero(region)
+            x, y, w, h = int(cc.min()), int(rr.min()), int(cc.max() - cc.min() + 1), int(rr.max() - rr.min() + 1)
             support = emit(c, region) if emit is not None else None
             if emit is not None and support is None:
                 continue
@@ -245,12 +274,9 @@ def extract_objects(
                 else float(probabilities[c][region].mean())
             )
             if hits is not None and cfg.min_evidence_share > 0:
-                # The object is the region's core: cells observed at least this share as often as
-                # its most observed cell (shadows cast from one viewpoint only fall away).
-                counts = hits[c] + (hits_propagated[c] if hits_propagated is not None else 0)
-                top = int(counts[region].max())
-                core = region & (counts >= cfg.min_evidence_share * top) if top > 0 else region
-                if core.any() and not np.array_equal(core, region):
+                assert counts is not None
+                core = evidence_core(region, counts, cfg.min_evidence_share, top)
+                if not np.array_equal(core, region):
                     rr, cc = np.nonzero(core)
                     x, y, w, h = int(cc.min()), int(rr.min()), int(cc.max() - cc.min() + 1), int(rr.max() - rr.min() + 1)
                     region, area = core, int(core.sum())

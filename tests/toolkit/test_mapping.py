@@ -361,6 +361,54 @@ def test_a_class_with_its_own_view_heights_takes_its_misses_there() -> None:
     assert [o.label for o in high.finish().objects] == ["sofa"]
 
 
+def _two_faces(index: int, grid: OccupancyGrid, both: bool = True) -> tuple[Frame, Detections]:
+    """A camera 4 m from a face at x = 5 that two sofa boxes share side by side (2.4 m of face, the
+    boxes 2 px apart, so their footprints make one region); ``both=False``: the right box only."""
+    T = _camera(1.0, 1.0 + 0.03 * index, 0.0)
+    depth = _wall_depth(T, 5.0, (20, 20, 140, 100))
+    frame = Frame(1000 + index, np.zeros((H, W, 3), np.uint8), depth, K, T, grid, index)
+    boxes = [(20, 20, 79, 100), (81, 20, 140, 100)] if both else [(81, 20, 140, 100)]
+    n = len(boxes)
+    dets = Detections(np.array(boxes, np.float32), np.zeros(n, np.int64), np.full(n, 0.9, np.float32), np.zeros(n, bool), CLASSES)
+    return frame, dets
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.5])
+def test_a_region_two_boxes_share_in_many_frames_is_split_when_longer_than_one_object(yaw: float) -> None:
+    grid = _grid(yaw, (-1.0, -2.0) if yaw == 0 else (0.0, -3.0), size=160)
+
+    def mapped(frames: int = 12, partner: int = 12, **mapping: object) -> SemanticMap:
+        b = MapBuilder(CLASSES, _cfg(**mapping))
+        for i in range(frames):
+            b.observe(*_two_faces(i, grid, both=i < partner))
+        return b.finish()
+
+    one = mapped(split_min_frames=0)
+    assert [o.label for o in one.objects] == ["sofa"]  # the two footprints touch: one region
+    # 2.4 m of face is one sofa by default (a sofa can be 2.6 m long) ...
+    assert mapped() == one
+    # ... and two objects of a class no longer than 1.8 m, one on each box's side.
+    two = mapped(split_longer_than_m=["sofa=1.8"])
+    assert [o.label for o in two.objects] == ["sofa", "sofa"]
+    ys = sorted(o.centre_m[1] for o in two.objects)
+    lo, hi = sorted((1.0 + 0.165 - 0.6, 1.0 + 0.165 + 0.6))  # the boxes' centres, 0.6 m either side of the camera's mean y
+    assert abs(ys[0] - lo) < 0.3 and abs(ys[1] - hi) < 0.3 and ys[1] - ys[0] > 0.8
+    assert sum(o.cells for o in two.objects) <= sum(o.cells for o in one.objects)
+    with pytest.raises(ConfigError, match=r"mapping.split_longer_than_m: 'sofa' is not class=length"):
+        MapBuilder(CLASSES, _cfg(split_longer_than_m=["sofa"]))
+    # Two boxes in fewer than split_min_frames frames say nothing.
+    assert len(mapped(partner=4, split_longer_than_m=["sofa=1.8"]).objects) == 1
+    # Resuming keeps the boxes the split needs.
+    first = MapBuilder(CLASSES, _cfg(split_longer_than_m=["sofa=1.8"]))
+    for i in range(9):  # the 3 frames after the resume alone would not split it
+        first.observe(*_two_faces(i, grid))
+    again = MapBuilder(CLASSES, _cfg(split_longer_than_m=["sofa=1.8"]))
+    again.restore({k: np.array(v) for k, v in first.state().items()})
+    for i in range(9, 12):
+        again.observe(*_two_faces(i, grid))
+    assert again.finish() == two
+
+
 def test_state_restores_to_the_identical_map() -> None:
     grid = _grid(0.4, (-0.5, -2.5), size=160)
     full = MapBuilder(CLASSES, _cfg())

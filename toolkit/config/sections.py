@@ -310,6 +310,24 @@ class MappingConfig:
     association_overlap: float = share(
         0.2, "an observation joins the object instance that owns at least this share of its footprint cells"
     )
+    split_min_frames: int = param(
+        5,
+        "a region is two objects when in at least this many frames two fresh boxes of its class, placed at least "
+        "split_separation_m apart, both land in it (desks end to end, chairs side by side); it is split between "
+        "them (0 = never)",
+        min=0,
+        max=100000,
+    )
+    split_separation_m: float = param(0.6, "... apart: the centres of their footprints, metres", min=0.05, max=100.0)
+    split_longer_than_m: list[str] = param(
+        ["sofa=2.6", "chair=0.8", "desk=1.8", "cabinet=2.0", "bed=2.4", "tv=1.5"],
+        "... and only a region whose rectangle is longer than one object of its class can be, as class=metres "
+        "(the two boxes of one long sofa seen close are two halves of it); a class not named: any length",
+    )
+    split_min_balance: float = share(
+        0.25,
+        "... and only into two parts whose cores (the cells their rectangles bound) hold at least this share of each other's cells",
+    )
     confusion_support_share: float = share(
         0.3,
         "an object whose rectangle lies inside one of another class seen in many more frames (this share or less of "
