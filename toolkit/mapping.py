@@ -507,6 +507,39 @@ class MapBuilder:
         self._placed[self._n_placed] = (index, label, x, y)
         self._n_placed += 1
 
+    def regroup(self, label: int, regions: list[NDArray[np.bool_]]) -> list[tuple[NDArray[np.bool_], int | None]]:
+        """The objects the regions of class ``label`` hold (see :func:`extract_objects`): each region
+        as :meth:`split` gives it (a part's core measured against the whole region's most observed
+        cell), then two parts that are one object joined (:meth:`join`)."""
+        f = self.fusion
+        counts = f.hits[label] + f.hits_propagated[label]
+        parts: list[tuple[NDArray[np.bool_], int | None]] = []
+        for region in regions:
+            pieces = self.split(label, region)
+            top = int(counts[region].max()) if len(pieces) > 1 else None
+            parts.extend((p, top) for p in pieces)
+        return self.join(label, parts)
+
+    def _boxes_near(self, label: int) -> tuple[NDArray[np.float64], NDArray[np.int64], int]:
+        """The fresh placed boxes of class ``label`` (frame index, map x, y), their cells ``(col,
+        row)`` and how far (cells) from a region a box's footprint centre may lie and still count."""
+        grid = self.fusion.grid
+        assert grid is not None
+        rows = self._placed[: self._n_placed]
+        rows = rows[rows[:, 1] == label]
+        reach = max(1, round(self.cfg.mapping.split_separation_m / 3 / grid.resolution_m))
+        return rows, grid.world_to_cell(rows[:, 2:4]), reach
+
+    def _landed(self, region: NDArray[np.bool_], cells: NDArray[np.int64], reach: int) -> NDArray[np.bool_]:
+        """Which boxes (their cells) landed in ``region`` or within ``reach`` cells of it."""
+        grid = self.fusion.grid
+        assert grid is not None
+        near = _grown(region, reach)
+        ok = grid.contains(cells)
+        inside = np.zeros(len(cells), bool)
+        inside[ok] = near[cells[ok, 1], cells[ok, 0]]
+        return inside
+
     def split(self, label: int, region: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
         """``region`` (a ``(H, W)`` mask of class ``label``) as the objects it holds: itself, or its
         parts around two groups of fresh box positions when it is two objects (see
@@ -515,8 +548,7 @@ class MapBuilder:
         grid = self.fusion.grid
         if m.split_min_frames <= 0 or grid is None or self._n_placed == 0:
             return [region]
-        rows = self._placed[: self._n_placed]
-        rows = rows[rows[:, 1] == label]
+        rows, cells, reach = self._boxes_near(label)
         if len(rows) < 2 * m.split_min_frames:
             return [region]
         f = self.fusion
@@ -533,12 +565,55 @@ class MapBuilder:
             return [region]
         # A box's footprint centre lies on its object's region or just beside it (a desk's face is
         # often placed on the chair in front of it): the region grown by a third of the separation.
-        near = _grown(region, max(1, round(m.split_separation_m / 3 / grid.resolution_m)))
-        cr = grid.world_to_cell(rows[:, 2:4])
-        ok = grid.contains(cr)
-        inside = np.zeros(len(rows), bool)
-        inside[ok] = near[cr[ok, 1], cr[ok, 0]]
+        inside = self._landed(region, cells, reach)
         return _split_region(region, rows[inside, 0], rows[inside, 2:4], grid, rule)
+
+    def join(self, label: int, parts: list[tuple[NDArray[np.bool_], int | None]]) -> list[tuple[NDArray[np.bool_], int | None]]:
+        """Two regions of class ``label`` that are one object, joined (``mapping.join_one_object``):
+        they hold an instance in common, neither is a fragment of the other (each core holds at
+        least ``mapping.fragment_share`` of the other's cells; smaller pieces go to
+        :func:`without_fragments`), their cores together are no longer than one object of the class
+        (``mapping.split_longer_than_m``), and fresh boxes did not see them as two (fewer than
+        ``mapping.split_min_frames`` frames had boxes ``mapping.split_separation_m`` apart in both):
+        one desk whose evidence the chair in front cut in two."""
+        m = self.cfg.mapping
+        grid = self.fusion.grid
+        if not m.join_one_object or len(parts) < 2 or grid is None or self._n_inst == 0:
+            return parts
+        f = self.fusion
+        counts = f.hits[label] + f.hits_propagated[label]
+        share = self.cfg.postprocess.min_evidence_share
+        owner = self._owner[label]
+        rows, cells, reach = self._boxes_near(label)
+        items = [(p, t, evidence_core(p, counts, share, t)) for p, t in parts]
+        while True:
+            best: tuple[float, int, int] | None = None
+            for i in range(len(items)):
+                for j in range(i + 1, len(items)):
+                    (pi, _, ci), (pj, _, cj) = items[i], items[j]
+                    ni, nj = int(ci.sum()), int(cj.sum())
+                    if min(ni, nj) < m.fragment_share * max(ni, nj):
+                        continue
+                    if _longer_side_m(ci | cj, grid) > self._split_longer[label]:
+                        continue
+                    oi, oj = owner[pi], owner[pj]
+                    ri = set(self._find(oi[oi > 0].astype(np.int64) - 1).tolist()) if oi.any() else set()
+                    rj = set(self._find(oj[oj > 0].astype(np.int64) - 1).tolist()) if oj.any() else set()
+                    if not ri & rj:
+                        continue
+                    if _frames_apart(
+                        rows, self._landed(pi, cells, reach), self._landed(pj, cells, reach), m.split_separation_m
+                    ) >= max(1, m.split_min_frames):
+                        continue
+                    if best is None or ni + nj > best[0]:
+                        best = (float(ni + nj), i, j)
+            if best is None:
+                return [(p, t) for p, t, _ in items]
+            _, i, j = best
+            union = items[i][0] | items[j][0]
+            top = None if items[i][1] is None and items[j][1] is None else int(counts[union].max())
+            items[i] = (union, top, evidence_core(union, counts, share, top))
+            del items[j]
 
     def _count_looked(self, visible: tuple[NDArray[np.int64], NDArray[np.int64]], detected: list[int]) -> None:
         """One more look for every instance with a cell in ``visible`` or a fresh detection this frame."""
@@ -624,7 +699,7 @@ class MapBuilder:
             f.hits,
             f.hits_propagated,
             self._emit,
-            self.split,
+            self.regroup,
         )
         m = self.cfg.mapping
         if m.one_object_per_instance:
@@ -682,6 +757,19 @@ def _longer_side_m(region: NDArray[np.bool_], grid: OccupancyGrid) -> float:
     if rr.size == 0:
         return 0.0
     return float(max(rr.max() - rr.min(), cc.max() - cc.min()) + 1) * grid.resolution_m
+
+
+def _frames_apart(rows: NDArray[np.float64], in_a: NDArray[np.bool_], in_b: NDArray[np.bool_], sep: float) -> int:
+    """In how many frames a box that landed in one region and a box that landed in the other lay at
+    least ``sep`` apart (``rows``: frame index, x, y of each box)."""
+    n = 0
+    fa, fb = rows[in_a, 0], rows[in_b, 0]
+    for f in np.intersect1d(fa, fb):
+        a = rows[in_a & (rows[:, 0] == f), 2:4]
+        b = rows[in_b & (rows[:, 0] == f), 2:4]
+        if float(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1).max()) >= sep:
+            n += 1
+    return n
 
 
 def _two_groups(xy: NDArray[np.float64], frames: NDArray[np.float64], sep: float) -> tuple[NDArray[np.intp], int]:

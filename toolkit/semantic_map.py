@@ -230,14 +230,16 @@ def extract_objects(
     hits: NDArray[np.int32] | None = None,
     hits_propagated: NDArray[np.int32] | None = None,
     emit: Callable[[int, NDArray[np.bool_]], ObjectSupport | None] | None = None,
-    split: Callable[[int, NDArray[np.bool_]], list[NDArray[np.bool_]]] | None = None,
+    regroup: Callable[[int, list[NDArray[np.bool_]]], list[tuple[NDArray[np.bool_], int | None]]] | None = None,
 ) -> SemanticMap:
     """Rectangles of the labelled regions of every class (``labelled`` and ``probabilities`` are ``(C, H, W)``).
 
     ``emit(class, region)``: the support of a region (a ``(H, W)`` mask), or ``None`` to drop it (not
     enough observations). World rectangles are the bounds of the cell rectangle's corners in the map
-    (the grid's origin yaw included). ``split(class, region)``: the parts of a region that are
-    objects of their own (``[region]`` when it is one), each dropped, emitted and bounded as a region."""
+    (the grid's origin yaw included). ``regroup(class, regions)``: the objects a class's regions hold,
+    each a mask with the count its core is measured against (``None``: its own most observed cell):
+    a region split between two objects, two regions of one object joined; each is then dropped,
+    emitted and bounded as a region."""
     cfg = cfg or PostprocessConfig()
     k = np.ones((cfg.closing_kernel_cells, cfg.closing_kernel_cells), np.uint8)
     res = grid.resolution_m
@@ -249,16 +251,8 @@ def extract_objects(
         closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k) if cfg.closing_kernel_cells > 1 else mask
         n, lab, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=cfg.connectivity)
         counts = None if hits is None else hits[c] + (hits_propagated[c] if hits_propagated is not None else 0)
-        regions: list[
-            tuple[NDArray[np.bool_], int | None]
-        ] = []  # a region, and the most observed cell of the one it was split from
-        for j in range(1, n):
-            if int(stats[j][4]) < cfg.min_area_cells:
-                continue
-            whole = lab == j
-            parts = split(c, whole) if split is not None else [whole]
-            top = int(counts[whole].max()) if counts is not None and len(parts) > 1 else None
-            regions.extend((p, top) for p in parts)
+        whole = [lab == j for j in range(1, n) if int(stats[j][4]) >= cfg.min_area_cells]
+        regions = regroup(c, whole) if regroup is not None else [(r, None) for r in whole]
         for region, top in regions:
             area = int(region.sum())
             if area < cfg.min_area_cells:

@@ -409,6 +409,33 @@ def test_a_region_two_boxes_share_in_many_frames_is_split_when_longer_than_one_o
     assert again.finish() == two
 
 
+def test_two_regions_of_one_object_that_boxes_never_saw_apart_are_joined() -> None:
+    """One box a frame on a face whose depth has a 20 px hole in the middle (4 cells at 2 m): the
+    face's two halves make two regions of one instance, and they are one object."""
+    grid = _grid(0.3, (-1.0, -2.0), size=160)
+
+    def mapped(**mapping: object) -> SemanticMap:
+        b = MapBuilder(CLASSES, _cfg(**mapping))
+        for i in range(12):
+            frame, dets = _frame(i, (1.0, 1.0, 0.0), grid, box=(20, 20, 140, 100))
+            holed = frame.depth_m.copy()
+            holed[:, 70:90] = 0.0
+            frame = dataclasses.replace(frame, depth_m=holed)
+            b.observe(frame, dets)
+        return b.finish()
+
+    apart = mapped(join_one_object=False)
+    assert [o.label for o in apart.objects] == ["sofa", "sofa"]
+    assert {o.support.instances for o in apart.objects if o.support is not None} == {(0,)}
+    one = mapped()
+    assert [o.label for o in one.objects] == ["sofa"]
+    o = one.objects[0]
+    assert o.cells == sum(p.cells for p in apart.objects)
+    assert all(o.x <= p.x and p.x + p.w <= o.x + o.w and o.y <= p.y and p.y + p.h <= o.y + o.h for p in apart.objects)
+    # Not when the two would be longer than one object of the class can be.
+    assert len(mapped(split_longer_than_m=["sofa=0.8"]).objects) == 2
+
+
 def test_state_restores_to_the_identical_map() -> None:
     grid = _grid(0.4, (-0.5, -2.5), size=160)
     full = MapBuilder(CLASSES, _cfg())
