@@ -62,7 +62,7 @@ from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_ce
 from toolkit.localise import OCCLUDER_RELATIVE, box_pixels, footprint_cells, localise, quantile, segment_object, to_cell, to_map
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
-from toolkit.semantic_map import ObjectSupport, SemanticMap, evidence_core, extract_objects
+from toolkit.semantic_map import ObjectSupport, Regions, SemanticMap, evidence_core, extract_objects
 
 __all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "min_tops", "object_depths", "stands_on"]
 
@@ -507,18 +507,24 @@ class MapBuilder:
         self._placed[self._n_placed] = (index, label, x, y)
         self._n_placed += 1
 
-    def regroup(self, label: int, regions: list[NDArray[np.bool_]]) -> list[tuple[NDArray[np.bool_], int | None]]:
-        """The objects the regions of class ``label`` hold (see :func:`extract_objects`): each region
-        as :meth:`split` gives it (a part's core measured against the whole region's most observed
-        cell), then two parts that are one object joined (:meth:`join`)."""
+    def regroup(self, label: int, lab: NDArray[np.int32], ids: list[int]) -> Regions:
+        """The objects the regions ``ids`` of class ``label`` (in the connected-components image
+        ``lab``) hold, for :func:`extract_objects`: each region as :meth:`split` gives it (a part's
+        core measured against the whole region's most observed cell), then two that are one object
+        joined (:meth:`join`). A region left as it was stays its id, so that only one full-grid mask
+        of an untouched region exists at a time."""
         f = self.fusion
         counts = f.hits[label] + f.hits_propagated[label]
-        parts: list[tuple[NDArray[np.bool_], int | None]] = []
-        for region in regions:
+        parts: Regions = []
+        for j in ids:
+            region = lab == j
             pieces = self.split(label, region)
-            top = int(counts[region].max()) if len(pieces) > 1 else None
-            parts.extend((p, top) for p in pieces)
-        return self.join(label, parts)
+            if len(pieces) == 1:
+                parts.append((j, None))
+            else:
+                top = int(counts[region].max())
+                parts.extend((p, top) for p in pieces)
+        return self.join(label, lab, parts)
 
     def _boxes_near(self, label: int) -> tuple[NDArray[np.float64], NDArray[np.int64], int]:
         """The fresh placed boxes of class ``label`` (frame index, map x, y), their cells ``(col,
@@ -568,14 +574,15 @@ class MapBuilder:
         inside = self._landed(region, cells, reach)
         return _split_region(region, rows[inside, 0], rows[inside, 2:4], grid, rule)
 
-    def join(self, label: int, parts: list[tuple[NDArray[np.bool_], int | None]]) -> list[tuple[NDArray[np.bool_], int | None]]:
+    def join(self, label: int, lab: NDArray[np.int32], parts: Regions) -> Regions:
         """Two regions of class ``label`` that are one object, joined (``mapping.join_one_object``):
         they hold an instance in common, neither is a fragment of the other (each core holds at
         least ``mapping.fragment_share`` of the other's cells; smaller pieces go to
         :func:`without_fragments`), their cores together are no longer than one object of the class
         (``mapping.split_longer_than_m``), and fresh boxes did not see them as two (fewer than
         ``mapping.split_min_frames`` frames had boxes ``mapping.split_separation_m`` apart in both):
-        one desk whose evidence the chair in front cut in two."""
+        one desk whose evidence the chair in front cut in two. ``parts`` as :meth:`regroup` makes
+        them (a region id in ``lab``, or a mask)."""
         m = self.cfg.mapping
         grid = self.fusion.grid
         if not m.join_one_object or len(parts) < 2 or grid is None or self._n_inst == 0:
@@ -585,34 +592,40 @@ class MapBuilder:
         share = self.cfg.postprocess.min_evidence_share
         owner = self._owner[label]
         rows, cells, reach = self._boxes_near(label)
-        items = [(p, t, evidence_core(p, counts, share, t)) for p, t in parts]
+        limit = float(self._split_longer[label])
+
+        def summary(item: NDArray[np.bool_] | int, top: int | None) -> _Summary:
+            mask = lab == item if isinstance(item, int) else item
+            rr, cc = np.nonzero(evidence_core(mask, counts, share, top))
+            held = owner[mask]
+            roots = frozenset(self._find(held[held > 0].astype(np.int64) - 1).tolist()) if held.any() else frozenset()
+            bbox = (int(rr.min()), int(cc.min()), int(rr.max()), int(cc.max())) if rr.size else (0, 0, -1, -1)
+            return _Summary(int(rr.size), bbox, roots, self._landed(mask, cells, reach))
+
+        items = [(item, top, summary(item, top)) for item, top in parts]
         while True:
-            best: tuple[float, int, int] | None = None
+            best: tuple[int, int, int] | None = None
             for i in range(len(items)):
+                si = items[i][2]
                 for j in range(i + 1, len(items)):
-                    (pi, _, ci), (pj, _, cj) = items[i], items[j]
-                    ni, nj = int(ci.sum()), int(cj.sum())
-                    if min(ni, nj) < m.fragment_share * max(ni, nj):
+                    sj = items[j][2]
+                    if min(si.cells, sj.cells) < m.fragment_share * max(si.cells, sj.cells) or not si.roots & sj.roots:
                         continue
-                    if _longer_side_m(ci | cj, grid) > self._split_longer[label]:
+                    r0, c0 = min(si.bbox[0], sj.bbox[0]), min(si.bbox[1], sj.bbox[1])
+                    r1, c1 = max(si.bbox[2], sj.bbox[2]), max(si.bbox[3], sj.bbox[3])
+                    if (max(r1 - r0, c1 - c0) + 1) * grid.resolution_m > limit:
                         continue
-                    oi, oj = owner[pi], owner[pj]
-                    ri = set(self._find(oi[oi > 0].astype(np.int64) - 1).tolist()) if oi.any() else set()
-                    rj = set(self._find(oj[oj > 0].astype(np.int64) - 1).tolist()) if oj.any() else set()
-                    if not ri & rj:
+                    if _frames_apart(rows, si.landed, sj.landed, m.split_separation_m) >= max(1, m.split_min_frames):
                         continue
-                    if _frames_apart(
-                        rows, self._landed(pi, cells, reach), self._landed(pj, cells, reach), m.split_separation_m
-                    ) >= max(1, m.split_min_frames):
-                        continue
-                    if best is None or ni + nj > best[0]:
-                        best = (float(ni + nj), i, j)
+                    if best is None or si.cells + sj.cells > best[0]:
+                        best = (si.cells + sj.cells, i, j)
             if best is None:
-                return [(p, t) for p, t, _ in items]
+                return [(item, top) for item, top, _ in items]
             _, i, j = best
-            union = items[i][0] | items[j][0]
+            a, b = items[i][0], items[j][0]
+            union = (lab == a if isinstance(a, int) else a) | (lab == b if isinstance(b, int) else b)
             top = None if items[i][1] is None and items[j][1] is None else int(counts[union].max())
-            items[i] = (union, top, evidence_core(union, counts, share, top))
+            items[i] = (union, top, summary(union, top))
             del items[j]
 
     def _count_looked(self, visible: tuple[NDArray[np.int64], NDArray[np.int64]], detected: list[int]) -> None:
@@ -805,6 +818,18 @@ def _two_groups(xy: NDArray[np.float64], frames: NDArray[np.float64], sep: float
             break
         group = new
     return group, len(pairs)
+
+
+@dataclass(frozen=True)
+class _Summary:
+    """What :meth:`MapBuilder.join` compares of a region: its core's cells and bounding box (rows
+    and columns, inclusive), the object instances (roots) owning its cells, and which fresh boxes
+    landed in or beside it."""
+
+    cells: int
+    bbox: tuple[int, int, int, int]
+    roots: frozenset[int]
+    landed: NDArray[np.bool_]
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from toolkit.config import PostprocessConfig
 from toolkit.errors import UsageError
 from toolkit.records import OccupancyGrid
 
-__all__ = ["MapObject", "ObjectSupport", "SemanticMap", "evidence_core", "extract_objects"]
+__all__ = ["MapObject", "ObjectSupport", "Regions", "SemanticMap", "evidence_core", "extract_objects"]
 
 
 @dataclass(frozen=True)
@@ -206,6 +206,12 @@ class SemanticMap:
         return [o for o in self.objects if o.label == label]
 
 
+Regions = list[tuple[NDArray[np.bool_] | int, int | None]]
+"""The objects of one class's regions: each a region id of the connected-components image, or a
+mask (a part of a region, or regions joined), with the count its core is measured against (``None``:
+its own most observed cell; a part of a split region is measured against the whole region's)."""
+
+
 def evidence_core(
     region: NDArray[np.bool_], counts: NDArray[np.integer], share: float, top: int | None = None
 ) -> NDArray[np.bool_]:
@@ -230,16 +236,16 @@ def extract_objects(
     hits: NDArray[np.int32] | None = None,
     hits_propagated: NDArray[np.int32] | None = None,
     emit: Callable[[int, NDArray[np.bool_]], ObjectSupport | None] | None = None,
-    regroup: Callable[[int, list[NDArray[np.bool_]]], list[tuple[NDArray[np.bool_], int | None]]] | None = None,
+    regroup: Callable[[int, NDArray[np.int32], list[int]], Regions] | None = None,
 ) -> SemanticMap:
     """Rectangles of the labelled regions of every class (``labelled`` and ``probabilities`` are ``(C, H, W)``).
 
     ``emit(class, region)``: the support of a region (a ``(H, W)`` mask), or ``None`` to drop it (not
     enough observations). World rectangles are the bounds of the cell rectangle's corners in the map
-    (the grid's origin yaw included). ``regroup(class, regions)``: the objects a class's regions hold,
-    each a mask with the count its core is measured against (``None``: its own most observed cell):
-    a region split between two objects, two regions of one object joined; each is then dropped,
-    emitted and bounded as a region."""
+    (the grid's origin yaw included). ``regroup(class, lab, ids)``: the objects the class's regions
+    ``ids`` of the connected-components image ``lab`` hold (:data:`Regions`): a region split between
+    two objects, two regions of one object joined; each is then dropped, emitted and bounded as a
+    region."""
     cfg = cfg or PostprocessConfig()
     k = np.ones((cfg.closing_kernel_cells, cfg.closing_kernel_cells), np.uint8)
     res = grid.resolution_m
@@ -251,9 +257,10 @@ def extract_objects(
         closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k) if cfg.closing_kernel_cells > 1 else mask
         n, lab, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=cfg.connectivity)
         counts = None if hits is None else hits[c] + (hits_propagated[c] if hits_propagated is not None else 0)
-        whole = [lab == j for j in range(1, n) if int(stats[j][4]) >= cfg.min_area_cells]
-        regions = regroup(c, whole) if regroup is not None else [(r, None) for r in whole]
-        for region, top in regions:
+        ids = [j for j in range(1, n) if int(stats[j][4]) >= cfg.min_area_cells]
+        regions: Regions = regroup(c, np.asarray(lab, np.int32), ids) if regroup is not None else [(j, None) for j in ids]
+        for item, top in regions:
+            region = lab == item if isinstance(item, int) else item
             area = int(region.sum())
             if area < cfg.min_area_cells:
                 continue
