@@ -572,7 +572,11 @@ class MapBuilder:
         # A box's footprint centre lies on its object's region or just beside it (a desk's face is
         # often placed on the chair in front of it): the region grown by a third of the separation.
         inside = self._landed(region, cells, reach)
-        return _split_region(region, rows[inside, 0], rows[inside, 2:4], grid, rule)
+        parts = _split_region(region, rows[inside, 0], rows[inside, 2:4], grid, rule)
+        # An object is not lost to a split: when the region is one, so must each part be.
+        if len(parts) > 1 and self._emit(label, region) is not None and any(self._emit(label, p) is None for p in parts):
+            return [region]
+        return parts
 
     def join(self, label: int, lab: NDArray[np.int32], parts: Regions) -> Regions:
         """Two regions of class ``label`` that are one object, joined (``mapping.join_one_object``):
@@ -603,12 +607,15 @@ class MapBuilder:
             return _Summary(int(rr.size), bbox, roots, self._landed(mask, cells, reach))
 
         items = [(item, top, summary(item, top)) for item, top in parts]
+        refused: set[tuple[int, int]] = set()  # pairs (by summary id) whose union would be no object
         while True:
             best: tuple[int, int, int] | None = None
             for i in range(len(items)):
                 si = items[i][2]
                 for j in range(i + 1, len(items)):
                     sj = items[j][2]
+                    if (id(si), id(sj)) in refused:
+                        continue
                     if min(si.cells, sj.cells) < m.fragment_share * max(si.cells, sj.cells) or not si.roots & sj.roots:
                         continue
                     r0, c0 = min(si.bbox[0], sj.bbox[0]), min(si.bbox[1], sj.bbox[1])
@@ -625,7 +632,14 @@ class MapBuilder:
             a, b = items[i][0], items[j][0]
             union = (lab == a if isinstance(a, int) else a) | (lab == b if isinstance(b, int) else b)
             top = None if items[i][1] is None and items[j][1] is None else int(counts[union].max())
-            items[i] = (union, top, summary(union, top))
+            joined = summary(union, top)
+            # Joined, they must make an object whose core is no smaller than the larger one's: the
+            # desk boxes that fell on the chair in front of a desk make a hot spot that would shrink
+            # the desk's core to itself, or pull its height under the desk's min_top_m.
+            if joined.cells < max(items[i][2].cells, items[j][2].cells) or self._emit(label, union) is None:
+                refused.add((id(items[i][2]), id(items[j][2])))
+                continue
+            items[i] = (union, top, joined)
             del items[j]
 
     def _count_looked(self, visible: tuple[NDArray[np.int64], NDArray[np.int64]], detected: list[int]) -> None:

@@ -320,7 +320,7 @@ class MappingConfig:
     )
     split_separation_m: float = param(0.6, "... apart: the centres of their footprints, metres", min=0.05, max=100.0)
     split_longer_than_m: list[str] = param(
-        ["sofa=2.6", "chair=0.8", "desk=2.0", "cabinet=2.0", "bed=2.4", "tv=1.5"],
+        ["sofa=2.6", "chair=0.8", "desk=1.8", "cabinet=2.0", "bed=2.4", "tv=1.5"],
         "... and only a region whose rectangle is longer than one object of its class can be, as class=metres "
         "(the two boxes of one long sofa seen close are two halves of it); a class not named: any length",
     )
