@@ -436,6 +436,29 @@ def test_two_regions_of_one_object_that_boxes_never_saw_apart_are_joined() -> No
     assert len(mapped(split_longer_than_m=["sofa=0.8"]).objects) == 2
 
 
+def test_a_join_that_would_shrink_the_object_to_a_hot_spot_is_refused() -> None:
+    """The face's right part (30 px of 120) is also boxed alone in 40 more frames: joined, the core
+    (cells observed at least 30 % as often as the most observed one) would be that part alone,
+    smaller than the left part's core, so the two stay apart."""
+    grid = _grid(0.0, (-1.0, -2.0), size=160)
+
+    def mapped(extra: int) -> SemanticMap:
+        b = MapBuilder(CLASSES, _cfg())
+        for i in range(12 + extra):
+            box = (20, 20, 140, 100) if i < 12 else (112, 20, 140, 100)
+            frame, dets = _frame(i, (1.0, 1.0, 0.0), grid, box=(20, 20, 140, 100))
+            holed = frame.depth_m.copy()
+            holed[:, 90:110] = 0.0
+            frame = dataclasses.replace(frame, depth_m=holed)
+            b.observe(frame, dataclasses.replace(dets, boxes_xyxy=np.array([box], np.float32)))
+        return b.finish()
+
+    assert len(mapped(0).objects) == 1  # evenly observed: joined
+    apart = mapped(40)
+    assert [o.label for o in apart.objects] == ["sofa", "sofa"]
+    assert {o.support.instances for o in apart.objects if o.support is not None} == {(0,)}
+
+
 def test_state_restores_to_the_identical_map() -> None:
     grid = _grid(0.4, (-0.5, -2.5), size=160)
     full = MapBuilder(CLASSES, _cfg())
