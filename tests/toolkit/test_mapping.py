@@ -396,6 +396,11 @@ def test_a_region_two_boxes_share_in_many_frames_is_split_when_longer_than_one_o
     assert sum(o.cells for o in two.objects) <= sum(o.cells for o in one.objects)
     with pytest.raises(ConfigError, match=r"mapping.split_longer_than_m: 'sofa' is not class=length"):
         MapBuilder(CLASSES, _cfg(split_longer_than_m=["sofa"]))
+    # A split loses no object: with the right box in 5 frames its half is no object of its own
+    # (mapping.min_frames 6), so the region stays whole.
+    whole = mapped(partner=5, split_min_frames=0)
+    kept = mapped(partner=5, split_longer_than_m=["sofa=1.8"])
+    assert len(kept.objects) == 1 and kept.objects[0].cells == whole.objects[0].cells
     # Two boxes in fewer than split_min_frames frames say nothing.
     assert len(mapped(partner=4, split_longer_than_m=["sofa=1.8"]).objects) == 1
     # Resuming keeps the boxes the split needs.
