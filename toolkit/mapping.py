@@ -606,15 +606,17 @@ class MapBuilder:
             bbox = (int(rr.min()), int(cc.min()), int(rr.max()), int(cc.max())) if rr.size else (0, 0, -1, -1)
             return _Summary(int(rr.size), bbox, roots, self._landed(mask, cells, reach))
 
-        items = [(item, top, summary(item, top)) for item, top in parts]
-        refused: set[tuple[int, int]] = set()  # pairs (by summary id) whose union would be no object
+        # Each entry: a serial number (refusals are remembered by it), the region, its top, its summary.
+        items = [(k, item, top, summary(item, top)) for k, (item, top) in enumerate(parts)]
+        serial = len(items)
+        refused: set[tuple[int, int]] = set()  # pairs whose union would be no object, or a smaller one
         while True:
             best: tuple[int, int, int] | None = None
             for i in range(len(items)):
-                si = items[i][2]
+                ki, si = items[i][0], items[i][3]
                 for j in range(i + 1, len(items)):
-                    sj = items[j][2]
-                    if (id(si), id(sj)) in refused:
+                    kj, sj = items[j][0], items[j][3]
+                    if (ki, kj) in refused:
                         continue
                     if min(si.cells, sj.cells) < m.fragment_share * max(si.cells, sj.cells) or not si.roots & sj.roots:
                         continue
@@ -627,19 +629,20 @@ class MapBuilder:
                     if best is None or si.cells + sj.cells > best[0]:
                         best = (si.cells + sj.cells, i, j)
             if best is None:
-                return [(item, top) for item, top, _ in items]
+                return [(item, top) for _, item, top, _ in items]
             _, i, j = best
-            a, b = items[i][0], items[j][0]
+            (ki, a, ta, sa), (kj, b, tb, sb) = items[i], items[j]
             union = (lab == a if isinstance(a, int) else a) | (lab == b if isinstance(b, int) else b)
-            top = None if items[i][1] is None and items[j][1] is None else int(counts[union].max())
+            top = None if ta is None and tb is None else int(counts[union].max())
             joined = summary(union, top)
             # Joined, they must make an object whose core is no smaller than the larger one's: the
             # desk boxes that fell on the chair in front of a desk make a hot spot that would shrink
             # the desk's core to itself, or pull its height under the desk's min_top_m.
-            if joined.cells < max(items[i][2].cells, items[j][2].cells) or self._emit(label, union) is None:
-                refused.add((id(items[i][2]), id(items[j][2])))
+            if joined.cells < max(sa.cells, sb.cells) or self._emit(label, union) is None:
+                refused.add((ki, kj))
                 continue
-            items[i] = (union, top, joined)
+            items[i] = (serial, union, top, joined)
+            serial += 1
             del items[j]
 
     def _count_looked(self, visible: tuple[NDArray[np.int64], NDArray[np.int64]], detected: list[int]) -> None:
