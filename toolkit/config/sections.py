@@ -324,14 +324,15 @@ class MappingConfig:
         "... and only a region whose rectangle is longer than one object of its class can be, as class=metres "
         "(the two boxes of one long sofa seen close are two halves of it); a class not named: any length",
     )
-    join_one_object: bool = param(
-        True,
-        "two regions of a class holding an instance in common, of similar size, together no longer than one object "
-        "of the class (split_longer_than_m), that fresh boxes did not see as two (split_min_frames), are one object",
-    )
     split_min_balance: float = share(
         0.25,
-        "... and only into two parts whose cores (the cells their rectangles bound) hold at least this share of each other's cells",
+        "... and only into two parts the weaker of whose cores (the cells their rectangles bound) holds at least this share of the other's cells",
+    )
+    join_one_object: bool = param(
+        True,
+        "two regions of a class holding an instance in common, of similar size (fragment_share), together no longer than one "
+        "object of the class (split_longer_than_m), that fresh boxes did not see apart (split_min_frames), are one object "
+        "if, joined, they make an object whose core is no smaller than the larger region's",
     )
     confusion_support_share: float = share(
         0.3,
