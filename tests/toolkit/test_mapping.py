@@ -183,7 +183,8 @@ def test_a_class_seen_through_takes_the_nearest_mode_though_a_stronger_one_lies_
 def test_see_through_classes_reach_the_map_builder() -> None:
     cfg = PipelineConfig(mapping=MappingConfig(see_through_classes=["chair", "piano"]))  # a class the session lacks is left out
     assert MapBuilder(CLASSES, cfg)._see_through == {CLASSES.index("chair")}
-    assert MapBuilder(CLASSES, PipelineConfig())._see_through == set()
+    assert MapBuilder(CLASSES, PipelineConfig())._see_through == {CLASSES.index("chair")}  # the default
+    assert MapBuilder(CLASSES, PipelineConfig(mapping=MappingConfig(see_through_classes=[])))._see_through == set()
 
 
 def test_footprint_grows_away_from_the_camera_and_stops_at_a_wall() -> None:

@@ -347,7 +347,7 @@ class MappingConfig:
         "desk hides the lower half of the monitor on it)",
     )
     see_through_classes: list[str] = param(
-        [],
+        ["chair"],
         "classes seen through (a chair's back and legs show the desk behind them): their depth mode is the nearest "
         "one holding enough of the box's central points, even when a stronger one lies behind it; for other classes a "
         "nearer mode must be at least half as strong, so that an occluder does not win",
