@@ -513,28 +513,29 @@ class MapBuilder:
         core measured against the whole region's most observed cell), then two that are one object
         joined (:meth:`join`). A region left as it was stays its id, so that only one full-grid mask
         of an untouched region exists at a time."""
-        f = self.fusion
-        counts = f.hits[label] + f.hits_propagated[label]
+        ev = self._class_evidence(label)
         parts: Regions = []
         for j in ids:
             region = lab == j
-            pieces = self.split(label, region)
+            pieces = self.split(label, region, ev)
             if len(pieces) == 1:
                 parts.append((j, None))
             else:
-                top = int(counts[region].max())
+                top = int(ev.counts[region].max())
                 parts.extend((p, top) for p in pieces)
-        return self.join(label, lab, parts)
+        return self.join(label, lab, parts, ev)
 
-    def _boxes_near(self, label: int) -> tuple[NDArray[np.float64], NDArray[np.int64], int]:
-        """The fresh placed boxes of class ``label`` (frame index, map x, y), their cells ``(col,
-        row)`` and how far (cells) from a region a box's footprint centre may lie and still count."""
-        grid = self.fusion.grid
+    def _class_evidence(self, label: int) -> _ClassEvidence:
+        """What :meth:`split` and :meth:`join` read of class ``label``, gathered once per class."""
+        f = self.fusion
+        grid = f.grid
         assert grid is not None
         rows = self._placed[: self._n_placed]
         rows = rows[rows[:, 1] == label]
+        # A box's footprint centre lies on its object's region or just beside it (a desk's face is
+        # often placed on the chair in front of it): within a third of the separation.
         reach = max(1, round(self.cfg.mapping.split_separation_m / 3 / grid.resolution_m))
-        return rows, grid.world_to_cell(rows[:, 2:4]), reach
+        return _ClassEvidence(f.hits[label] + f.hits_propagated[label], rows, grid.world_to_cell(rows[:, 2:4]), reach)
 
     def _landed(self, region: NDArray[np.bool_], cells: NDArray[np.int64], reach: int) -> NDArray[np.bool_]:
         """Which boxes (their cells) landed in ``region`` or within ``reach`` cells of it."""
@@ -546,19 +547,15 @@ class MapBuilder:
         inside[ok] = near[cells[ok, 1], cells[ok, 0]]
         return inside
 
-    def split(self, label: int, region: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+    def split(self, label: int, region: NDArray[np.bool_], ev: _ClassEvidence) -> list[NDArray[np.bool_]]:
         """``region`` (a ``(H, W)`` mask of class ``label``) as the objects it holds: itself, or its
         parts around two groups of fresh box positions when it is two objects (see
-        :class:`_SplitRule`; each part is split again the same way)."""
+        :class:`_SplitRule`; each part is split again the same way). ``ev``: the class's evidence."""
         m = self.cfg.mapping
         grid = self.fusion.grid
-        if m.split_min_frames <= 0 or grid is None or self._n_placed == 0:
+        if m.split_min_frames <= 0 or grid is None or len(ev.rows) < 2 * m.split_min_frames:
             return [region]
-        rows, cells, reach = self._boxes_near(label)
-        if len(rows) < 2 * m.split_min_frames:
-            return [region]
-        f = self.fusion
-        counts = f.hits[label] + f.hits_propagated[label]
+        counts = ev.counts
         share, top = self.cfg.postprocess.min_evidence_share, int(counts[region].max())
         rule = _SplitRule(
             m.split_min_frames,
@@ -569,16 +566,14 @@ class MapBuilder:
         )
         if not rule.long(region, grid):
             return [region]
-        # A box's footprint centre lies on its object's region or just beside it (a desk's face is
-        # often placed on the chair in front of it): the region grown by a third of the separation.
-        inside = self._landed(region, cells, reach)
-        parts = _split_region(region, rows[inside, 0], rows[inside, 2:4], grid, rule)
+        inside = self._landed(region, ev.cells, ev.reach)
+        parts = _split_region(region, ev.rows[inside, 0], ev.rows[inside, 2:4], grid, rule)
         # An object is not lost to a split: when the region is one, so must each part be.
         if len(parts) > 1 and self._emit(label, region) is not None and any(self._emit(label, p) is None for p in parts):
             return [region]
         return parts
 
-    def join(self, label: int, lab: NDArray[np.int32], parts: Regions) -> Regions:
+    def join(self, label: int, lab: NDArray[np.int32], parts: Regions, ev: _ClassEvidence) -> Regions:
         """Two regions of class ``label`` that are one object, joined (``mapping.join_one_object``):
         they hold an instance in common, neither is a fragment of the other (each core holds at
         least ``mapping.fragment_share`` of the other's cells; smaller pieces go to
@@ -586,16 +581,14 @@ class MapBuilder:
         (``mapping.split_longer_than_m``), and fresh boxes did not see them as two (fewer than
         ``mapping.split_min_frames`` frames had boxes ``mapping.split_separation_m`` apart in both):
         one desk whose evidence the chair in front cut in two. ``parts`` as :meth:`regroup` makes
-        them (a region id in ``lab``, or a mask)."""
+        them (a region id in ``lab``, or a mask); ``ev``: the class's evidence."""
         m = self.cfg.mapping
         grid = self.fusion.grid
         if not m.join_one_object or len(parts) < 2 or grid is None or self._n_inst == 0:
             return parts
-        f = self.fusion
-        counts = f.hits[label] + f.hits_propagated[label]
+        counts, rows, cells, reach = ev.counts, ev.rows, ev.cells, ev.reach
         share = self.cfg.postprocess.min_evidence_share
         owner = self._owner[label]
-        rows, cells, reach = self._boxes_near(label)
         limit = float(self._split_longer[label])
 
         def summary(item: NDArray[np.bool_] | int, top: int | None) -> _Summary:
@@ -835,6 +828,18 @@ def _two_groups(xy: NDArray[np.float64], frames: NDArray[np.float64], sep: float
             break
         group = new
     return group, len(pairs)
+
+
+@dataclass(frozen=True)
+class _ClassEvidence:
+    """One class's evidence for :meth:`MapBuilder.split` and :meth:`MapBuilder.join`: its hit counts
+    (detected and propagated), its fresh placed boxes (frame index, class, map x, y), their cells
+    ``(col, row)``, and how many cells beside a region a box may land and still count for it."""
+
+    counts: NDArray[np.int32]
+    rows: NDArray[np.float64]
+    cells: NDArray[np.int64]
+    reach: int
 
 
 @dataclass(frozen=True)
