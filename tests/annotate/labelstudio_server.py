@@ -110,7 +110,8 @@ def start_server(exe: Path, workdir: Path) -> LabelStudioServer:
         "--username",
         "labeller@example.com",
         "--password",
-        secrets.token_urlsafe(12),
+        # hex, not token_urlsafe: a password that starts with "-" is read by argparse as an option
+        secrets.token_hex(12),
         "--user-token",
         token,
         "--enable-legacy-api-token",
