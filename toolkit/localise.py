@@ -24,7 +24,17 @@ from numpy.typing import NDArray
 from toolkit.errors import UsageError
 from toolkit.records import OccupancyGrid
 
-__all__ = ["LOCALISERS", "box_pixels", "box_points", "footprint_cells", "localise", "segment_object", "to_cell", "to_map"]
+__all__ = [
+    "LOCALISERS",
+    "bearing_points",
+    "box_pixels",
+    "box_points",
+    "footprint_cells",
+    "localise",
+    "segment_object",
+    "to_cell",
+    "to_map",
+]
 
 LOCALISERS = ("centroid", "cluster")
 
@@ -278,6 +288,55 @@ def footprint_cells(
     else:
         raise ValueError(f"footprint_cells backend {backend!r}: choose numba or numpy")
     return surface, behind
+
+
+def bearing_points(
+    box: NDArray[np.floating],
+    K: NDArray[np.float64],
+    T_map_cam: NDArray[np.float64],
+    grid: OccupancyGrid,
+    max_range_m: float,
+    occupied: int = 65,
+    columns: int = 5,
+    rows: int = 5,
+    min_rays: int = 3,
+    central: bool = True,
+) -> NDArray[np.float64]:
+    """Map-frame points ``(N, 3)`` of a box's object placed by its bearing alone, for a box without
+    measured depth (an object the color camera sees beside the depth camera's narrower view).
+
+    Rays through ``columns`` pixel columns of the box's central half (in the map plane, from the
+    camera) are marched through ``grid`` in half-cell steps up to ``max_range_m``; each stops at its
+    first cell of at least ``occupied`` percent, the object's face as the laser saw it (or what stands
+    behind an object the laser sees through: a desk's wall). Each stopping column gives ``rows``
+    points, the pixels of the box's central half on that column carried along their rays to the
+    stopping distance, so the points keep the heights the box spans. Fewer than ``min_rays`` rays
+    stopping (the bearing runs into unknown or free space only): no points. ``central=False``: the
+    columns span the whole box (a strip of a box, the part of it the depth camera did not see)."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    qx, qy = ((x1 - x0) / 4 if central else 0.0), (y1 - y0) / 4
+    us = np.linspace(x0 + qx, x1 - qx, columns)
+    vs = np.linspace(y0 + qy, y1 - qy, rows)
+    uu, vv = np.meshgrid(us, vs, indexing="ij")  # (columns, rows)
+    rays_cam = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], -1)
+    rays = rays_cam @ T_map_cam[:3, :3].T  # (columns, rows, 3) in the map frame
+    origin = T_map_cam[:3, 3]
+    flat = np.hypot(rays[..., 0], rays[..., 1])  # horizontal length of each ray per unit of depth
+    mid = rays[:, rows // 2, :2] / np.maximum(flat[:, rows // 2, None], 1e-12)  # (columns, 2) unit bearings
+    step = 0.5 * grid.resolution_m
+    t = np.arange(1, int(max_range_m / step) + 1) * step  # (S,) metres along each bearing
+    xy = origin[None, None, :2] + mid[:, None, :] * t[None, :, None]  # (columns, S, 2)
+    cr = grid.world_to_cell(xy.reshape(-1, 2))
+    inside = grid.contains(cr)
+    stops = np.zeros(len(cr), bool)
+    stops[inside] = grid.data[cr[inside, 1], cr[inside, 0]] >= occupied
+    occ = stops.reshape(len(us), len(t))
+    hit = occ.any(1)
+    if int(hit.sum()) < min_rays:
+        return np.zeros((0, 3))
+    dist = t[np.argmax(occ, 1)][hit]  # (H,) horizontal distance to the first occupied cell
+    scale = dist[:, None] / np.maximum(flat[hit], 1e-12)  # (H, rows) depth along each pixel's ray
+    return (origin[None, None, :] + rays[hit] * scale[..., None]).reshape(-1, 3)
 
 
 def to_map(point_cam: NDArray[np.float64], T_map_cam: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -17,7 +17,10 @@
    ``mapping.see_through_classes`` takes the nearest mode even when a stronger one lies behind) and
    the object's **footprint** is their cells extended away from the camera by the class's typical
    depth (:func:`toolkit.localise.footprint_cells`); without it, the paper's one cell per box
-   (the centroid of its valid points, eq. 5).
+   (the centroid of its valid points, eq. 5). A box of a class in ``mapping.bearing_classes`` with
+   no measured depth (the color camera sees wider than the depth camera), or the strip of one beside
+   the depth camera's view, gets its face from its bearing: where rays through it first meet an
+   occupied cell of the grid (:func:`toolkit.localise.bearing_points`).
 3. **Bayes update** (:class:`toolkit.fusion.SemanticFusion`): the footprint cells get a hit of the
    box's class, every other seen cell a miss of each class (only on frames whose boxes are a whole
    detection set: the detector ran, or MGP carried boxes in). A box that could not be placed shields
@@ -59,7 +62,17 @@ from numpy.typing import NDArray
 from toolkit.config import PipelineConfig
 from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import SemanticFusion, move_layers, same_geometry, sector_cells, seen_in_depth, visible_cells
-from toolkit.localise import OCCLUDER_RELATIVE, box_pixels, footprint_cells, localise, quantile, segment_object, to_cell, to_map
+from toolkit.localise import (
+    OCCLUDER_RELATIVE,
+    bearing_points,
+    box_pixels,
+    footprint_cells,
+    localise,
+    quantile,
+    segment_object,
+    to_cell,
+    to_map,
+)
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, Regions, SemanticMap, evidence_core, extract_objects
@@ -225,6 +238,26 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
     return float(valid) / ((r1 - r0) * (c1 - c0))
 
 
+def _unmeasured_strip(depth_m: NDArray[np.float32], box: NDArray[np.floating], min_share: float) -> NDArray[np.float64] | None:
+    """The widest run of a box's columns with less than ``min_share`` valid depth before repair (the
+    strip of it beside the depth camera's narrower view), as a box ``(x0, y0, x1, y1)``; ``None``
+    when it is under a quarter of the box's width."""
+    h, w = depth_m.shape
+    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
+    c1, r1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+    if c1 - c0 < 4 or r1 <= r0:
+        return None
+    bare = (depth_m[r0:r1, c0:c1] > 0).mean(0) < min_share
+    if int(bare.sum()) * 4 < c1 - c0:
+        return None
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], bare.astype(np.int8), [0]])))
+    starts, ends = edges[::2], edges[1::2]
+    j = int(np.argmax(ends - starts))
+    if (ends[j] - starts[j]) * 4 < c1 - c0:
+        return None
+    return np.array([c0 + starts[j], float(box[1]), c0 + ends[j], float(box[3])], np.float64)
+
+
 def _same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
     return a.stamp_ns == b.stamp_ns and a.data.shape == b.data.shape and a.origin_xy_yaw == b.origin_xy_yaw
 
@@ -275,6 +308,7 @@ class MapBuilder:
         self._own_heights = class_view_heights(list(self.cfg.fusion.class_view_heights_m), self.classes)
         self._from_top = {self.classes.index(c) for c in m.mode_from_top_classes if c in self.classes}
         self._see_through = {self.classes.index(c) for c in m.see_through_classes if c in self.classes}
+        self._bearing = {self.classes.index(c) for c in m.bearing_classes if c in self.classes}
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -345,6 +379,9 @@ class MapBuilder:
             elif _raw_fraction(frame.depth_m, b) < lc.min_raw_fraction:
                 skipped = "depth mostly invented by the repair"
             placed = None if skipped else self._place(frame, depth, b, k, xy)
+            if placed is None and skipped != "cut by the image edge" and k in self._bearing and skipped:
+                placed = self._place_by_bearing(frame, b, k, xy)
+                skipped = None if placed is not None else skipped
 
             def shield(reach: float, k: int = k, b: NDArray[np.float32] = b) -> None:
                 """No miss of the box's class in its viewing sector up to ``reach`` metres."""
@@ -421,9 +458,37 @@ class MapBuilder:
         if len(obj) > mc.max_points:  # a fixed stride keeps the replay deterministic
             obj = obj[np.linspace(0, len(obj) - 1, mc.max_points).astype(np.int64)]
         obj_map = obj @ frame.T_map_cam[:3, :3].T + frame.T_map_cam[:3, 3]
+        if label in self._bearing and (strip := _unmeasured_strip(frame.depth_m, box, lc.min_raw_fraction)) is not None:
+            # The part of the box beside the depth camera's view gets its face by bearing.
+            extra = bearing_points(strip, frame.K, frame.T_map_cam, grid, fc.max_range_m, central=False)
+            extra = extra[(extra[:, 2] >= mc.floor_m) & (extra[:, 2] <= mc.ceiling_m)]
+            # Only where the grid's face continues the measured one (a desk's strip, whose rays pass
+            # under it to the wall, would put it at the wall).
+            near = float(np.median(np.hypot(obj_map[:, 0] - cam_xy[0], obj_map[:, 1] - cam_xy[1])))
+            far = np.hypot(extra[:, 0] - cam_xy[0], extra[:, 1] - cam_xy[1])
+            obj_map = np.concatenate([obj_map, extra[np.abs(far - near) <= mc.bearing_agree_m]])
         surface, behind = footprint_cells(obj_map, cam_xy, depth_prior, grid)
         top = quantile(obj_map[:, 2], mc.top_quantile)
         return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind, top
+
+    def _place_by_bearing(
+        self, frame: Frame, box: NDArray[np.floating], label: int, cam_xy: tuple[float, float]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], float] | None:
+        """:meth:`_place` for a box without measured depth (``mapping.bearing_classes``): its face
+        where the rays through it first meet an occupied cell (:func:`toolkit.localise.bearing_points`),
+        between the map's floor and ceiling heights, then the same footprint as a measured face."""
+        mc = self.cfg.mapping
+        grid = self.fusion.grid
+        assert grid is not None
+        assert frame.T_map_cam is not None
+        pts = bearing_points(box, frame.K, frame.T_map_cam, grid, self.cfg.fusion.max_range_m)
+        pts = pts[(pts[:, 2] >= mc.floor_m) & (pts[:, 2] <= mc.ceiling_m)]
+        if len(pts) < 3:
+            return None
+        surface, behind = footprint_cells(pts, cam_xy, float(self.depths[label]), grid)
+        p_map = pts.mean(0)
+        p_cam = frame.T_map_cam[:3, :3].T @ (p_map - frame.T_map_cam[:3, 3])
+        return p_cam, p_map, surface, behind, quantile(pts[:, 2], mc.top_quantile)
 
     # ------------------------------------------------------------------------------------------ grid
     def _adopt(self, source: OccupancyGrid) -> None:

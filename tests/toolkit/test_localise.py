@@ -8,7 +8,7 @@ import pytest
 
 from toolkit.errors import UsageError
 from toolkit.geometry import quat_from_yaw, transform_from_tq
-from toolkit.localise import box_points, localise, to_cell, to_map
+from toolkit.localise import bearing_points, box_points, localise, to_cell, to_map
 from toolkit.records import OccupancyGrid
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
@@ -56,3 +56,46 @@ def test_camera_to_map_to_cell() -> None:
     grid = OccupancyGrid(np.zeros((200, 100), np.int8), 0.05, (-1.0, 0.0, 0.0), "map", 0)
     assert to_cell(p, grid) == (int(4.1 / 0.05), int(2.0 / 0.05))
     assert to_cell(np.array([50.0, 50.0, 0.0]), grid) is None
+
+
+def _level_camera(x: float, y: float, heading: float, z: float = 0.5) -> np.ndarray:
+    optical = [-0.5, 0.5, -0.5, 0.5]  # x forward, z up in the body frame
+    return transform_from_tq([x, y, z], quat_from_yaw(heading)) @ transform_from_tq([0.0, 0.0, 0.0], optical)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.5])
+def test_bearing_points_stand_on_the_first_occupied_cells_the_rays_meet(yaw: float) -> None:
+    """A camera at (1, 2) looking along +x at a wall x = 3.5 .. 3.6 (and a second one behind it): the
+    points of a box in the image centre lie on the first wall's near face, at the heights the box spans,
+    in a grid whose origin is turned."""
+    grid = OccupancyGrid(np.zeros((200, 200), np.int8), 0.05, (-2.0, -3.0, yaw) if yaw else (0.0, 0.0, 0.0), "map", 0)
+    wall = np.array([[x, y] for x in (3.52, 3.57) for y in np.arange(0.5, 3.5, 0.02)])
+    far = np.array([[5.02, y] for y in np.arange(0.5, 3.5, 0.02)])
+    cr = grid.world_to_cell(np.concatenate([wall, far]))
+    cr = cr[grid.contains(cr)]
+    grid.data[cr[:, 1], cr[:, 0]] = 100
+    T = _level_camera(1.0, 2.0, 0.0)
+    box = np.array([270.0, 140.0, 370.0, 340.0])  # rows 140..340 around the horizon row 239.5
+    pts = bearing_points(box, K, T, grid, 4.5)
+    assert pts.shape == (25, 3)
+    assert np.all(np.abs(pts[:, 0] - 3.5) <= 0.05 + 1e-9)  # the first wall, within a cell
+    # Each column's points share one bearing; the heights follow the box's central rows.
+    v = np.linspace(190.0, 290.0, 5)
+    dist = pts[:5, 0] - 1.0
+    assert pts[:5, 2] == pytest.approx(0.5 - (v - K[1, 2]) / K[1, 1] * dist, abs=1e-6)
+    assert np.ptp(pts[:, 1]) > 0.1  # the five columns fan out along the wall
+    assert bearing_points(box, K, T, grid, 2.0).shape == (0, 3)  # the wall lies beyond the range
+
+
+def test_bearing_points_need_enough_rays_to_stop() -> None:
+    grid = OccupancyGrid(np.zeros((100, 100), np.int8), 0.05, (0.0, 0.0, 0.0), "map", 0)
+    T = _level_camera(1.0, 2.0, 0.0)
+    box = np.array([220.0, 140.0, 420.0, 340.0])
+    assert bearing_points(box, K, T, grid, 4.5).shape == (0, 3)  # free space all the way
+    # A post on the middle bearing (a hair to the right of the optical axis: y just below 2) stops
+    # that ray only.
+    c, r = grid.world_to_cell(np.array([[3.0, 1.975]]))[0]
+    grid.data[r, c] = 100
+    assert bearing_points(box, K, T, grid, 4.5).shape == (0, 3)
+    one = bearing_points(box, K, T, grid, 4.5, min_rays=1)
+    assert one.shape == (5, 3) and np.all(np.abs(one[:, 0] - 3.0) <= 0.05)

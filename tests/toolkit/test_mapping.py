@@ -16,7 +16,7 @@ from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cel
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
-from toolkit.mapping import MapBuilder, class_view_heights, known_window, min_tops, object_depths, stands_on
+from toolkit.mapping import MapBuilder, _unmeasured_strip, class_view_heights, known_window, min_tops, object_depths, stands_on
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
@@ -245,6 +245,71 @@ def test_a_sofa_seen_from_several_places_is_mapped_where_it_stands(yaw: float) -
         x0, _, x1, _ = o.world_rect
         assert 2.85 <= x0 <= 3.1 and 3.6 <= x1 <= 4.05
     assert o.support is not None and o.support.frames == 12 and o.support.viewpoint_spread_m > 0.15
+
+
+def _walled(yaw: float) -> OccupancyGrid:
+    """A grid with a laser-seen face: occupied cells along x = 3.0 .. 3.05, y 0 .. 4."""
+    grid = _grid(yaw, (-1.0, -1.0) if yaw == 0 else (-0.5, -2.5), size=160)
+    cr = grid.world_to_cell(np.array([[3.02, y] for y in np.arange(0.0, 4.0, 0.01)]))
+    grid.data[cr[:, 1], cr[:, 0]] = 100
+    return grid
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6])
+def test_a_box_without_measured_depth_is_placed_by_its_bearing_when_its_class_is_named(yaw: float) -> None:
+    """The sofa of the test above, seen where the depth camera does not reach (its depth all 0): by
+    default it is not localised; with ``mapping.bearing_classes`` its face is where the rays through
+    the box meet the occupied cells, and the map holds it where depth would have put it."""
+    grid = _walled(yaw)
+    maps = {}
+    for named in ([], ["sofa"]):
+        b = MapBuilder(CLASSES, _cfg(bearing_classes=named))
+        for i in range(12):
+            frame, dets = _frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid)
+            frame = dataclasses.replace(frame, depth_m=np.zeros_like(frame.depth_m))
+            ob = b.observe(frame, dets).observations[0]
+            assert (ob.skipped is None) == bool(named)
+        maps[bool(named)] = b.finish()
+    assert maps[False].objects == ()
+    assert [o.label for o in maps[True].objects] == ["sofa"]
+    o = maps[True].objects[0]
+    assert 3.3 <= o.centre_m[0] <= 3.6  # the face at x = 3, the sofa's 0.9 m behind it
+    assert abs(o.centre_m[1] - 1.28) < 0.25  # the box's bearings around the cameras' y (1.0 .. 1.55)
+
+
+def test_the_part_of_a_box_beside_the_depth_view_gets_its_face_by_bearing() -> None:
+    """Depth only on the box's right half (the depth camera's view ends at column 80): with the class
+    named, the map object covers the left half's bearings too, unless the grid's face there lies
+    farther than ``mapping.bearing_agree_m`` from the measured one (rays passing under a desk)."""
+    widths = {}
+    for case, named, wall_x in (("off", [], 3.02), ("on", ["sofa"], 3.02), ("far", ["sofa"], 3.52)):
+        grid = _grid(0.0, (-1.0, -1.0), size=160)
+        cr = grid.world_to_cell(np.array([[wall_x, y] for y in np.arange(0.0, 4.0, 0.01)]))
+        grid.data[cr[:, 1], cr[:, 0]] = 100
+        b = MapBuilder(CLASSES, _cfg(bearing_classes=named))
+        for i in range(12):
+            frame, dets = _frame(i, (1.0, 1.25, 0.0), grid)  # from one place: the box's bearings alone give the width
+            depth = frame.depth_m.copy()
+            depth[:, :80] = 0.0
+            b.observe(dataclasses.replace(frame, depth_m=depth), dets)
+        (o,) = b.finish().objects
+        widths[case] = o.world_rect[3] - o.world_rect[1]
+    # The box spans 60 columns at 2 m: 0.6 m of wall; the measured half alone about 0.3 m.
+    assert widths["off"] < 0.45 and 0.55 < widths["on"] < 0.8
+    assert widths["far"] == widths["off"]
+
+
+def test_the_unmeasured_strip_of_a_box_is_its_widest_run_of_bare_columns() -> None:
+    depth = np.ones((H, W), np.float32)
+    depth[:, :60] = 0.0
+    depth[:, 100:104] = 0.0  # a thin gap inside the view is no strip
+    assert _unmeasured_strip(depth, np.array([40.0, 20.0, 120.0, 100.0]), 0.1).tolist() == [40.0, 20.0, 60.0, 100.0]
+    assert _unmeasured_strip(depth, np.array([50.0, 20.0, 120.0, 100.0]), 0.1) is None  # 10 of 70 columns
+    assert _unmeasured_strip(depth, np.array([70.0, 20.0, 150.0, 100.0]), 0.1) is None
+    sparse = depth.copy()
+    sparse[::20, :60] = 1.0  # one row in 20 measured: under the 10 % share, still bare
+    assert _unmeasured_strip(sparse, np.array([40.0, 20.0, 120.0, 100.0]), 0.1) is not None
+    assert _unmeasured_strip(sparse, np.array([40.0, 20.0, 120.0, 100.0]), 0.02) is None
 
 
 def test_one_viewpoint_is_not_enough_when_a_spread_is_asked_for() -> None:

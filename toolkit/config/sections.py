@@ -346,6 +346,19 @@ class MappingConfig:
         "classes whose depth mode is taken from the upper half of their box's centre (a chair's back in front of a "
         "desk hides the lower half of the monitor on it)",
     )
+    bearing_classes: list[str] = param(
+        [],
+        "classes whose boxes without measured depth (outside the depth camera's narrower view, or none before "
+        "repair) are placed by their bearing: rays through the box's central columns, cast in the occupancy grid "
+        "from the camera, put its face on the first occupied cells they meet (within fusion.max_range_m)",
+    )
+    bearing_agree_m: float = param(
+        0.3,
+        "the strip of a box beside the depth camera's view takes the faces its rays meet only within this distance "
+        "of the depth measured in the rest of the box",
+        min=0.0,
+        max=50.0,
+    )
     see_through_classes: list[str] = param(
         ["chair"],
         "classes seen through (a chair's back and legs show the desk behind them): their depth mode is the nearest "
