@@ -19,8 +19,8 @@
    depth (:func:`toolkit.localise.footprint_cells`); without it, the paper's one cell per box
    (the centroid of its valid points, eq. 5). A box of a class in ``mapping.bearing_classes`` with
    no measured depth (the color camera sees wider than the depth camera), or the strip of one beside
-   the depth camera's view, gets its face from its bearing: where rays through it first meet an
-   occupied cell of the grid (:func:`toolkit.localise.bearing_points`).
+   the depth camera's view (``mapping.bearing_strip_classes``), gets its face from its bearing: where
+   rays through it first meet an occupied cell of the grid (:func:`toolkit.localise.bearing_points`).
 3. **Bayes update** (:class:`toolkit.fusion.SemanticFusion`): the footprint cells get a hit of the
    box's class, every other seen cell a miss of each class (only on frames whose boxes are a whole
    detection set: the detector ran, or MGP carried boxes in). A box that could not be placed shields
@@ -309,6 +309,7 @@ class MapBuilder:
         self._from_top = {self.classes.index(c) for c in m.mode_from_top_classes if c in self.classes}
         self._see_through = {self.classes.index(c) for c in m.see_through_classes if c in self.classes}
         self._bearing = {self.classes.index(c) for c in m.bearing_classes if c in self.classes}
+        self._bearing_strip = {self.classes.index(c) for c in m.bearing_strip_classes if c in self.classes}
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -458,7 +459,7 @@ class MapBuilder:
         if len(obj) > mc.max_points:  # a fixed stride keeps the replay deterministic
             obj = obj[np.linspace(0, len(obj) - 1, mc.max_points).astype(np.int64)]
         obj_map = obj @ frame.T_map_cam[:3, :3].T + frame.T_map_cam[:3, 3]
-        if label in self._bearing and (strip := _unmeasured_strip(frame.depth_m, box, lc.min_raw_fraction)) is not None:
+        if label in self._bearing_strip and (strip := _unmeasured_strip(frame.depth_m, box, lc.min_raw_fraction)) is not None:
             # The part of the box beside the depth camera's view gets its face by bearing.
             extra = bearing_points(strip, frame.K, frame.T_map_cam, grid, fc.max_range_m, central=False)
             extra = extra[(extra[:, 2] >= mc.floor_m) & (extra[:, 2] <= mc.ceiling_m)]

@@ -282,11 +282,13 @@ def test_the_part_of_a_box_beside_the_depth_view_gets_its_face_by_bearing() -> N
     named, the map object covers the left half's bearings too, unless the grid's face there lies
     farther than ``mapping.bearing_agree_m`` from the measured one (rays passing under a desk)."""
     widths = {}
-    for case, named, wall_x in (("off", [], 3.02), ("on", ["sofa"], 3.02), ("far", ["sofa"], 3.52)):
+    cases = (("off", {}, 3.02), ("whole boxes only", {"bearing_classes": ["sofa"]}, 3.02))
+    cases += (("on", {"bearing_strip_classes": ["sofa"]}, 3.02), ("far", {"bearing_strip_classes": ["sofa"]}, 3.52))
+    for case, named, wall_x in cases:
         grid = _grid(0.0, (-1.0, -1.0), size=160)
         cr = grid.world_to_cell(np.array([[wall_x, y] for y in np.arange(0.0, 4.0, 0.01)]))
         grid.data[cr[:, 1], cr[:, 0]] = 100
-        b = MapBuilder(CLASSES, _cfg(bearing_classes=named))
+        b = MapBuilder(CLASSES, _cfg(**named))
         for i in range(12):
             frame, dets = _frame(i, (1.0, 1.25, 0.0), grid)  # from one place: the box's bearings alone give the width
             depth = frame.depth_m.copy()
@@ -296,7 +298,7 @@ def test_the_part_of_a_box_beside_the_depth_view_gets_its_face_by_bearing() -> N
         widths[case] = o.world_rect[3] - o.world_rect[1]
     # The box spans 60 columns at 2 m: 0.6 m of wall; the measured half alone about 0.3 m.
     assert widths["off"] < 0.45 and 0.55 < widths["on"] < 0.8
-    assert widths["far"] == widths["off"]
+    assert widths["far"] == widths["off"] == widths["whole boxes only"]
 
 
 def test_the_unmeasured_strip_of_a_box_is_its_widest_run_of_bare_columns() -> None:

@@ -352,6 +352,11 @@ class MappingConfig:
         "repair) are placed by their bearing: rays through the box's central columns, cast in the occupancy grid "
         "from the camera, put its face on the first occupied cells they meet (within fusion.max_range_m)",
     )
+    bearing_strip_classes: list[str] = param(
+        [],
+        "classes whose boxes reaching beside the depth camera's view get that strip's face by bearing the same way, "
+        "beside the measured part's points (within bearing_agree_m of their depth)",
+    )
     bearing_agree_m: float = param(
         0.3,
         "the strip of a box beside the depth camera's view takes the faces its rays meet only within this distance "
