@@ -238,6 +238,9 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
     return float(valid) / ((r1 - r0) * (c1 - c0))
 
 
+_UNMEASURED = "depth mostly invented by the repair"
+
+
 def _unmeasured_strip(depth_m: NDArray[np.float32], box: NDArray[np.floating], min_share: float) -> NDArray[np.float64] | None:
     """The widest run of a box's columns with less than ``min_share`` valid depth before repair (the
     strip of it beside the depth camera's narrower view), as a box ``(x0, y0, x1, y1)``; ``None``
@@ -378,9 +381,9 @@ class MapBuilder:
             if margin >= 0 and (b[0] <= margin or b[1] <= margin or b[2] >= ww - margin or b[3] >= hh - margin):
                 skipped = "cut by the image edge"
             elif _raw_fraction(frame.depth_m, b) < lc.min_raw_fraction:
-                skipped = "depth mostly invented by the repair"
+                skipped = _UNMEASURED
             placed = None if skipped else self._place(frame, depth, b, k, xy)
-            if placed is None and skipped != "cut by the image edge" and k in self._bearing and skipped:
+            if skipped == _UNMEASURED and k in self._bearing:
                 placed = self._place_by_bearing(frame, b, k, xy)
                 skipped = None if placed is not None else skipped
 
