@@ -1,6 +1,6 @@
 """Clean-ups of a finished semantic map: fragments of a better-seen object of the same class,
-detector confusions inside a much better-seen object of another class, objects that stand on
-nothing they could stand on, and glances at a look-alike."""
+detector confusions inside a much better-seen object of another class, and objects that stand on
+nothing they could stand on."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 from toolkit.geometry import iou_matrix
 from toolkit.semantic_map import MapObject, SemanticMap
 
-__all__ = ["without_confusions", "without_fragments", "without_glances", "without_unsupported"]
+__all__ = ["without_confusions", "without_fragments", "without_unsupported"]
 
 
 def _renumbered(smap: SemanticMap, kept: list[MapObject]) -> SemanticMap:
@@ -102,24 +102,3 @@ def without_unsupported(
         if rise_m > 0 and top is not None and floor is not None and top - floor < rise_m:
             gone.add(o.id)
     return _renumbered(smap, [o for o in objs if o.id not in gone]) if gone else smap
-
-
-def without_glances(
-    smap: SemanticMap, classes: tuple[str, ...], max_score: float, max_spread_m: float, max_rate: float
-) -> SemanticMap:
-    """Without the objects of ``classes`` that were only glanced at: seen from one place (their
-    observing camera positions spread less than ``max_spread_m``), detected in fewer than
-    ``max_rate`` of the frames the detector looked at them, with fresh detections scoring under
-    ``max_score`` on average. A bare wall the detector takes for a cabinet for a moment from one
-    spot looks like that; a true cabinet is boxed most times it is in view, or well, or from
-    several places. An object without support counts is kept. Ids are renumbered in order."""
-    gone = {
-        o.id
-        for o in smap.objects
-        if o.label in classes
-        and (s := o.support) is not None
-        and s.mean_score < max_score
-        and s.viewpoint_spread_m < max_spread_m
-        and s.detection_rate < max_rate
-    }
-    return _renumbered(smap, [o for o in smap.objects if o.id not in gone]) if gone else smap

@@ -40,9 +40,7 @@
    many more frames is a confusion of the detector and goes (:func:`without_confusions`); an object
    of a class that stands on others (``mapping.stands_on``: a tv on a desk or a cabinet) lying on
    none of them needs a high mean score, and one lying on one must reach ``mapping.rise_above_m``
-   higher than it (:func:`without_unsupported`). An object of a class in ``mapping.glance_classes``
-   seen only in a glance (from one place, rarely detected when looked at, weakly scored) goes last
-   (:func:`without_glances`).
+   higher than it (:func:`without_unsupported`).
 
 Every world<->cell conversion goes through :class:`~toolkit.records.OccupancyGrid` (origins with a
 yaw included). :meth:`MapBuilder.state` / :meth:`MapBuilder.restore` save and restore everything,
@@ -75,7 +73,7 @@ from toolkit.localise import (
     to_cell,
     to_map,
 )
-from toolkit.map_rules import without_confusions, without_fragments, without_glances, without_unsupported
+from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import ObjectSupport, Regions, SemanticMap, evidence_core, extract_objects
 
@@ -799,10 +797,7 @@ class MapBuilder:
         if m.one_object_per_instance:
             smap = without_fragments(smap, m.fragment_share)
         smap = without_confusions(smap, m.confusion_support_share, m.confusion_overlap, tuple(m.stacked_classes))
-        smap = without_unsupported(smap, self._stands_on, m.support_overlap, m.unsupported_min_score, m.rise_above_m)
-        if not m.glance_classes:
-            return smap
-        return without_glances(smap, tuple(m.glance_classes), m.glance_max_score, m.glance_max_spread_m, m.glance_max_rate)
+        return without_unsupported(smap, self._stands_on, m.support_overlap, m.unsupported_min_score, m.rise_above_m)
 
     @property
     def instances(self) -> int:

@@ -15,7 +15,7 @@ from toolkit.errors import ConfigError, UsageError
 from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cells
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
-from toolkit.map_rules import without_confusions, without_fragments, without_glances, without_unsupported
+from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
 from toolkit.mapping import MapBuilder, _unmeasured_strip, class_view_heights, known_window, min_tops, object_depths, stands_on
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
@@ -390,49 +390,6 @@ def test_an_object_the_detector_rarely_finds_when_it_looks_is_not_emitted() -> N
     skipped = _seen_then_missed(_cfg(min_detection_rate=0.25), 48, detector_ran=False, complete=False)
     assert [o.label for o in skipped.finish().objects] == ["sofa"]
     assert skipped.finish().objects[0].support.looked == 12  # type: ignore[union-attr]
-
-
-def test_only_objects_of_the_named_classes_seen_in_a_glance_go() -> None:
-    def glance(i: int, label: str, score: float = 0.6, spread: float = 0.05, detected: int = 10, looked: int = 40) -> MapObject:
-        return _map_object(i, label, (10 * i, 0, 5, 5), ObjectSupport(detected, detected, spread, (i,), looked, score * detected))
-
-    smap = SemanticMap(
-        (
-            glance(1, "cabinet"),  # gone: one place, a quarter of its looks, 0.6
-            glance(2, "cabinet", score=0.8),  # well scored
-            glance(3, "cabinet", spread=0.3),  # seen from several places
-            glance(4, "cabinet", detected=30),  # boxed in 30 of its 40 looks
-            glance(5, "chair"),  # a class not named
-            glance(6, "cabinet", looked=0),  # never looked at: a rate of 1
-        ),
-        0.05,
-        (0.0, 0.0, 0.0),
-        100,
-        100,
-    )
-    out = without_glances(smap, ("cabinet",), 0.75, 0.15, 0.5)
-    assert [o.id for o in out.objects] == [1, 2, 3, 4, 5]  # renumbered
-    assert [o.support.instances for o in out.objects] == [(2,), (3,), (4,), (5,), (6,)]  # type: ignore[union-attr]
-    assert without_glances(smap, (), 0.75, 0.15, 0.5) is smap
-
-
-def test_the_map_builder_drops_a_cabinet_it_only_glanced_at_when_told() -> None:
-    """A weakly scored box from one place in 12 frames, then 48 looks without one: gone with the
-    class named, kept without."""
-    classes = ("cabinet", "chair")
-    grid = _grid(0.0, (-1.0, -1.0), size=160)
-    kept = {}
-    for named in ([], ["cabinet"]):
-        b = MapBuilder(classes, _cfg(glance_classes=named, min_frames=1))
-        weak = Detections(
-            np.array([(50, 20, 110, 100)], np.float32), np.array([0]), np.array([0.6], np.float32), np.zeros(1, bool), classes
-        )
-        for i in range(12):
-            b.observe(_frame(i, (1.0, 1.0, 0.0), grid)[0], weak)
-        for i in range(12, 60):
-            b.observe(_frame(i, (1.0, 1.0, 0.0), grid)[0], Detections.empty(classes), complete=False)
-        kept[bool(named)] = [o.label for o in b.finish().objects]
-    assert kept == {False: ["cabinet"], True: []}
 
 
 def test_frames_without_a_whole_detection_set_give_no_misses() -> None:

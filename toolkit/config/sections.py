@@ -346,17 +346,6 @@ class MappingConfig:
         "classes whose depth mode is taken from the upper half of their box's centre (a chair's back in front of a "
         "desk hides the lower half of the monitor on it)",
     )
-    glance_classes: list[str] = param(
-        [],
-        "classes whose objects seen only in a glance are dropped at the end: from one place (viewpoint spread under "
-        "glance_max_spread_m), detected in under glance_max_rate of the frames the detector looked at them, scoring "
-        "under glance_max_score on average (the detector's cabinets on bare walls)",
-    )
-    glance_max_score: float = share(0.75, "... a glance: fresh detections scoring under this on average")
-    glance_max_spread_m: float = param(
-        0.15, "... a glance: observing camera positions spread less than this (rms, metres)", min=0.0, max=100.0
-    )
-    glance_max_rate: float = share(0.5, "... a glance: detected in less than this share of the frames it was looked at")
     bearing_classes: list[str] = param(
         [],
         "classes whose boxes without measured depth (outside the depth camera's narrower view, or none before "
