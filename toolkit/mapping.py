@@ -241,6 +241,22 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
 _UNMEASURED = "depth mostly invented by the repair"
 
 
+def _off_face(face_xy: NDArray[np.float64], xy: NDArray[np.float64], cam_xy: tuple[float, float]) -> NDArray[np.float64]:
+    """How far points ``xy`` lie off the line a measured face's points ``face_xy`` run along (its
+    major axis in the map plane), metres; for a face too short to have one, how far their range
+    from the camera is from its median range. A strip's grid face that continues the measured one
+    lies on that line (a long cabinet seen at a slant too); a desk's strip, whose rays pass under
+    the desk to the wall, lies behind it."""
+    centre = face_xy.mean(0)
+    if len(face_xy) >= 3:
+        evals, evecs = np.linalg.eigh(np.cov((face_xy - centre).T))
+        if evals[1] > 0 and evals[0] < 0.25 * evals[1]:
+            return np.abs((xy - centre) @ evecs[:, 0])
+    cam = np.asarray(cam_xy, np.float64)
+    near = float(np.median(np.hypot(*(face_xy - cam).T)))
+    return np.abs(np.hypot(*(xy - cam).T) - near)
+
+
 def _unmeasured_strip(depth_m: NDArray[np.float32], box: NDArray[np.floating], min_share: float) -> NDArray[np.float64] | None:
     """The widest run of a box's columns with less than ``min_share`` valid depth before repair (the
     strip of it beside the depth camera's narrower view), as a box ``(x0, y0, x1, y1)``; ``None``
@@ -466,11 +482,7 @@ class MapBuilder:
             # The part of the box beside the depth camera's view gets its face by bearing.
             extra = bearing_points(strip, frame.K, frame.T_map_cam, grid, fc.max_range_m, central=False)
             extra = extra[(extra[:, 2] >= mc.floor_m) & (extra[:, 2] <= mc.ceiling_m)]
-            # Only where the grid's face continues the measured one (a desk's strip, whose rays pass
-            # under it to the wall, would put it at the wall).
-            near = float(np.median(np.hypot(obj_map[:, 0] - cam_xy[0], obj_map[:, 1] - cam_xy[1])))
-            far = np.hypot(extra[:, 0] - cam_xy[0], extra[:, 1] - cam_xy[1])
-            obj_map = np.concatenate([obj_map, extra[np.abs(far - near) <= mc.bearing_agree_m]])
+            obj_map = np.concatenate([obj_map, extra[_off_face(obj_map[:, :2], extra[:, :2], cam_xy) <= mc.bearing_agree_m]])
         surface, behind = footprint_cells(obj_map, cam_xy, depth_prior, grid)
         top = quantile(obj_map[:, 2], mc.top_quantile)
         return p_cam, to_map(p_cam, frame.T_map_cam), surface, behind, top

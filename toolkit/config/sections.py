@@ -360,7 +360,7 @@ class MappingConfig:
     bearing_agree_m: float = param(
         0.3,
         "the strip of a box beside the depth camera's view takes the faces its rays meet only within this distance "
-        "of the depth measured in the rest of the box",
+        "of the line the face measured in the rest of the box runs along",
         min=0.0,
         max=50.0,
     )
