@@ -16,7 +16,16 @@ from toolkit.fusion import move_layers, sector_cells, seen_in_depth, visible_cel
 from toolkit.geometry import transform_from_tq
 from toolkit.localise import footprint_cells, segment_object
 from toolkit.map_rules import without_confusions, without_fragments, without_unsupported
-from toolkit.mapping import MapBuilder, _unmeasured_strip, class_view_heights, known_window, min_tops, object_depths, stands_on
+from toolkit.mapping import (
+    MapBuilder,
+    _off_face,
+    _unmeasured_strip,
+    class_view_heights,
+    known_window,
+    min_tops,
+    object_depths,
+    stands_on,
+)
 from toolkit.records import Detections, Frame, OccupancyGrid
 from toolkit.semantic_map import MapObject, ObjectSupport, SemanticMap
 
@@ -299,6 +308,20 @@ def test_the_part_of_a_box_beside_the_depth_view_gets_its_face_by_bearing() -> N
     # The box spans 60 columns at 2 m: 0.6 m of wall; the measured half alone about 0.3 m.
     assert widths["off"] < 0.45 and 0.55 < widths["on"] < 0.8
     assert widths["far"] == widths["off"] == widths["whole boxes only"]
+
+
+def test_a_strip_continues_a_slanted_face_along_its_line_not_at_its_range() -> None:
+    """A long face seen at a slant (a cabinet along y = x + 1, seen from the origin): points further
+    along its line are on it though farther from the camera; points 0.5 m behind it are not."""
+    t = np.linspace(0.0, 1.0, 20)
+    face = np.stack([1.0 + t, 2.0 + t], 1)
+    along = np.stack([2.5 + t, 3.5 + t], 1)  # the same line, 1.4-2.8 m farther away
+    behind = along + np.array([1.0, -1.0]) * 0.5 / math.sqrt(2)  # 0.5 m off the line
+    assert np.all(_off_face(face, along, (0.0, 0.0)) < 1e-9)
+    assert np.allclose(_off_face(face, behind, (0.0, 0.0)), 0.5)
+    # A face too short to have a direction: the range from the camera decides.
+    point = np.array([[2.0, 0.0]])
+    assert _off_face(point, np.array([[0.0, 3.0], [0.0, 2.4]]), (0.0, 0.0)) == pytest.approx([1.0, 0.4])
 
 
 def test_the_unmeasured_strip_of_a_box_is_its_widest_run_of_bare_columns() -> None:
