@@ -213,6 +213,19 @@ def quantile(values: NDArray[np.floating], q: float) -> float:
     return float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
 
 
+def face_normal(xy: NDArray[np.float64], min_length_m: float = 0.0) -> NDArray[np.float64] | None:
+    """The unit normal (either sign) of the line a face's points ``(N, 2)`` run along in the map
+    plane: the minor axis of their spread. ``None`` when the face has no clear direction (fewer than 3
+    points, a minor spread of a quarter of the major one or more) or is shorter than ``min_length_m``
+    (4 standard deviations along its major axis)."""
+    if len(xy) < 3:
+        return None
+    evals, evecs = np.linalg.eigh(np.cov((xy - xy.mean(0)).T))
+    if evals[1] > 0 and 4 * math.sqrt(evals[1]) >= min_length_m and evals[0] < 0.25 * evals[1]:
+        return np.asarray(evecs[:, 0], np.float64)
+    return None
+
+
 def footprint_cells(
     points_map: NDArray[np.float64],
     cam_xy: tuple[float, float],
@@ -247,11 +260,9 @@ def footprint_cells(
         return empty, empty
     view /= np.hypot(*view)
     n = view
-    if len(xy) >= 3:
-        evals, evecs = np.linalg.eigh(np.cov((xy - centre).T))
-        # A face at least two cells long with a clear major axis gives the normal.
-        if evals[1] > 0 and 4 * math.sqrt(evals[1]) >= 2 * grid.resolution_m and evals[0] < 0.25 * evals[1]:
-            n = evecs[:, 0] if float(np.dot(evecs[:, 0], view)) >= 0 else -evecs[:, 0]
+    # A face at least two cells long with a clear major axis gives the normal.
+    if (normal := face_normal(xy, 2 * grid.resolution_m)) is not None:
+        n = normal if float(np.dot(normal, view)) >= 0 else -normal
     r = (xy - centre) @ n  # (N,) metres along the normal
     r_end = quantile(r, 0.05) + depth_m
     step = 0.5 * grid.resolution_m

@@ -66,6 +66,7 @@ from toolkit.localise import (
     OCCLUDER_RELATIVE,
     bearing_points,
     box_pixels,
+    face_normal,
     footprint_cells,
     localise,
     quantile,
@@ -247,11 +248,8 @@ def _off_face(face_xy: NDArray[np.float64], xy: NDArray[np.float64], cam_xy: tup
     from the camera is from its median range. A strip's grid face that continues the measured one
     lies on that line (a long cabinet seen at a slant too); a desk's strip, whose rays pass under
     the desk to the wall, lies behind it."""
-    centre = face_xy.mean(0)
-    if len(face_xy) >= 3:
-        evals, evecs = np.linalg.eigh(np.cov((face_xy - centre).T))
-        if evals[1] > 0 and evals[0] < 0.25 * evals[1]:
-            return np.abs((xy - centre) @ evecs[:, 0])
+    if (normal := face_normal(face_xy)) is not None:
+        return np.abs((xy - face_xy.mean(0)) @ normal)
     cam = np.asarray(cam_xy, np.float64)
     near = float(np.median(np.hypot(*(face_xy - cam).T)))
     return np.abs(np.hypot(*(xy - cam).T) - near)
