@@ -225,11 +225,16 @@ def _box_bearings(frame: Frame, box: NDArray[np.floating]) -> tuple[float, float
     return out[0], out[1]
 
 
+def _box_window(shape: tuple[int, ...], box: NDArray[np.floating]) -> tuple[int, int, int, int]:
+    """The pixel rows and columns ``(c0, r0, c1, r1)`` a box (XYXY, pixel edges) covers in an image
+    of ``shape``, clipped to it (empty when ``c1 <= c0`` or ``r1 <= r0``)."""
+    h, w = shape[:2]
+    return max(0, int(box[0])), max(0, int(box[1])), min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+
+
 def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> float:
     """Share of a box's pixels with a valid depth in the unrepaired image."""
-    h, w = depth_m.shape
-    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
-    c1, r1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+    c0, r0, c1, r1 = _box_window(depth_m.shape, box)
     if c1 <= c0 or r1 <= r0:
         return 0.0
     box = depth_m[r0:r1, c0:c1]
@@ -259,9 +264,7 @@ def _unmeasured_strip(depth_m: NDArray[np.float32], box: NDArray[np.floating], m
     """The widest run of a box's columns with less than ``min_share`` valid depth before repair (the
     strip of it beside the depth camera's narrower view), as a box ``(x0, y0, x1, y1)``; ``None``
     when it is under a quarter of the box's width."""
-    h, w = depth_m.shape
-    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
-    c1, r1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+    c0, r0, c1, r1 = _box_window(depth_m.shape, box)
     if c1 - c0 < 4 or r1 <= r0:
         return None
     bare = (depth_m[r0:r1, c0:c1] > 0).mean(0) < min_share
@@ -478,8 +481,7 @@ class MapBuilder:
         obj_map = obj @ frame.T_map_cam[:3, :3].T + frame.T_map_cam[:3, 3]
         if label in self._bearing_strip and (strip := _unmeasured_strip(frame.depth_m, box, lc.min_raw_fraction)) is not None:
             # The part of the box beside the depth camera's view gets its face by bearing.
-            extra = bearing_points(strip, frame.K, frame.T_map_cam, grid, fc.max_range_m, central=False)
-            extra = extra[(extra[:, 2] >= mc.floor_m) & (extra[:, 2] <= mc.ceiling_m)]
+            extra = self._bearing_points(frame, strip, central=False)
             obj_map = np.concatenate([obj_map, extra[_off_face(obj_map[:, :2], extra[:, :2], cam_xy) <= mc.bearing_agree_m]])
         surface, behind = footprint_cells(obj_map, cam_xy, depth_prior, grid)
         top = quantile(obj_map[:, 2], mc.top_quantile)
@@ -491,18 +493,25 @@ class MapBuilder:
         """:meth:`_place` for a box without measured depth (``mapping.bearing_classes``): its face
         where the rays through it first meet an occupied cell (:func:`toolkit.localise.bearing_points`),
         between the map's floor and ceiling heights, then the same footprint as a measured face."""
-        mc = self.cfg.mapping
-        grid = self.fusion.grid
-        assert grid is not None
         assert frame.T_map_cam is not None
-        pts = bearing_points(box, frame.K, frame.T_map_cam, grid, self.cfg.fusion.max_range_m)
-        pts = pts[(pts[:, 2] >= mc.floor_m) & (pts[:, 2] <= mc.ceiling_m)]
+        assert self.fusion.grid is not None
+        pts = self._bearing_points(frame, box)
         if len(pts) < 3:
             return None
-        surface, behind = footprint_cells(pts, cam_xy, float(self.depths[label]), grid)
+        surface, behind = footprint_cells(pts, cam_xy, float(self.depths[label]), self.fusion.grid)
         p_map = pts.mean(0)
         p_cam = frame.T_map_cam[:3, :3].T @ (p_map - frame.T_map_cam[:3, 3])
-        return p_cam, p_map, surface, behind, quantile(pts[:, 2], mc.top_quantile)
+        return p_cam, p_map, surface, behind, quantile(pts[:, 2], self.cfg.mapping.top_quantile)
+
+    def _bearing_points(self, frame: Frame, box: NDArray[np.floating], central: bool = True) -> NDArray[np.float64]:
+        """:func:`toolkit.localise.bearing_points` of a box (or a strip of one) in the map's grid, up
+        to ``fusion.max_range_m``, between the map's floor and ceiling heights (``mapping.floor_m``,
+        ``mapping.ceiling_m``)."""
+        mc = self.cfg.mapping
+        assert self.fusion.grid is not None
+        assert frame.T_map_cam is not None
+        pts = bearing_points(box, frame.K, frame.T_map_cam, self.fusion.grid, self.cfg.fusion.max_range_m, central=central)
+        return pts[(pts[:, 2] >= mc.floor_m) & (pts[:, 2] <= mc.ceiling_m)]
 
     # ------------------------------------------------------------------------------------------ grid
     def _adopt(self, source: OccupancyGrid) -> None:
