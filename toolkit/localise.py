@@ -326,8 +326,9 @@ def bearing_points(
     columns span the whole box (a strip of a box, the part of it the depth camera did not see)."""
     x0, y0, x1, y1 = (float(v) for v in box)
     qx, qy = ((x1 - x0) / 4 if central else 0.0), (y1 - y0) / 4
-    us = np.linspace(x0 + qx, x1 - qx, columns)
-    vs = np.linspace(y0 + qy, y1 - qy, rows)
+    # A box's coordinates are pixel edges; K maps pixel centres (pixel i spans i .. i + 1).
+    us = np.linspace(x0 + qx, x1 - qx, columns) - 0.5
+    vs = np.linspace(y0 + qy, y1 - qy, rows) - 0.5
     uu, vv = np.meshgrid(us, vs, indexing="ij")  # (columns, rows)
     rays_cam = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], -1)
     rays = rays_cam @ T_map_cam[:3, :3].T  # (columns, rows, 3) in the map frame

@@ -80,7 +80,7 @@ def test_bearing_points_stand_on_the_first_occupied_cells_the_rays_meet(yaw: flo
     assert pts.shape == (25, 3)
     assert np.all(np.abs(pts[:, 0] - 3.5) <= 0.05 + 1e-9)  # the first wall, within a cell
     # Each column's points share one bearing; the heights follow the box's central rows.
-    v = np.linspace(190.0, 290.0, 5)
+    v = np.linspace(190.0, 290.0, 5) - 0.5  # pixel edges to the centres K maps
     dist = pts[:5, 0] - 1.0
     assert pts[:5, 2] == pytest.approx(0.5 - (v - K[1, 2]) / K[1, 1] * dist, abs=1e-6)
     assert np.ptp(pts[:, 1]) > 0.1  # the five columns fan out along the wall
@@ -92,10 +92,10 @@ def test_bearing_points_need_enough_rays_to_stop() -> None:
     T = _level_camera(1.0, 2.0, 0.0)
     box = np.array([220.0, 140.0, 420.0, 340.0])
     assert bearing_points(box, K, T, grid, 4.5).shape == (0, 3)  # free space all the way
-    # A post on the middle bearing (a hair to the right of the optical axis: y just below 2) stops
-    # that ray only.
-    c, r = grid.world_to_cell(np.array([[3.0, 1.975]]))[0]
-    grid.data[r, c] = 100
+    # A post on the middle bearing (the optical axis, y = 2: the cells on both sides of it) stops
+    # that ray only; its neighbours pass 0.1 m to either side.
+    cr = grid.world_to_cell(np.array([[3.0, 1.975], [3.0, 2.025]]))
+    grid.data[cr[:, 1], cr[:, 0]] = 100
     assert bearing_points(box, K, T, grid, 4.5).shape == (0, 3)
     one = bearing_points(box, K, T, grid, 4.5, min_rays=1)
     assert one.shape == (5, 3) and np.all(np.abs(one[:, 0] - 3.0) <= 0.05)
