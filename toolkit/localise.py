@@ -32,6 +32,7 @@ __all__ = [
     "footprint_cells",
     "localise",
     "segment_object",
+    "stands_out",
     "to_cell",
     "to_map",
 ]
@@ -211,6 +212,55 @@ def quantile(values: NDArray[np.floating], q: float) -> float:
     hi = min(lo + 1, len(values) - 1)
     part = np.partition(values, (lo, hi))
     return float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
+
+
+def stands_out(
+    depth_m: NDArray[np.floating], box: NDArray[np.floating], step_m: float, min_lines: int = 5, max_lines: int = 64
+) -> bool | None:
+    """Whether what a box frames stands in front of what surrounds the box, in the measured depth
+    ``depth_m`` (metres, 0 where nothing was measured). Each of the box's left, right and top sides
+    is read line by line (pixel rows for the left and right sides, columns for the top): a band
+    just outside the box (a tenth of the box's shorter side wide, at least 4 pixels) against a band
+    just inside it (twice as wide, at most a quarter of the box). A line steps back when the median
+    of its measured pixels outside lies more than ``step_m`` farther than the nearest of its measured
+    pixels inside (the second nearest, against a stray pixel); a side stands out when more than half
+    of its lines with pixels measured on both sides step back, at least ``min_lines`` of them. An
+    object shows what stands behind it on some side. A box on a bare wall or on the floor finds the
+    same surface all around, and a wall seen at a slant changes little from one band to the next
+    along a line. The bottom side is not asked: an object meets the floor there. ``None`` when no
+    side has ``min_lines`` such lines (the box at the image's edges, or what lies around it beyond
+    the sensor's range). At most ``max_lines`` lines a side are read, evenly spaced."""
+    h, w = depth_m.shape[:2]
+    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
+    c1, r1 = min(w, math.ceil(float(box[2]))), min(h, math.ceil(float(box[3])))
+    bw, bh = c1 - c0, r1 - r0
+    if bw < 4 or bh < 4:
+        return None
+    ring = max(4, int(0.1 * min(bw, bh)))
+    ix, iy = min(max(2, bw // 4), 2 * ring), min(max(2, bh // 4), 2 * ring)
+    rows = np.unique(np.linspace(r0, r1 - 1, min(max_lines, bh)).astype(np.intp))
+    cols = np.unique(np.linspace(c0, c1 - 1, min(max_lines, bw)).astype(np.intp))
+    sides = (  # (outside, inside) bands, one line per row of the array
+        (depth_m[rows, max(0, c0 - ring) : c0], depth_m[rows, c0 : c0 + ix]),
+        (depth_m[rows, c1 : min(w, c1 + ring)], depth_m[rows, c1 - ix : c1]),
+        (depth_m[max(0, r0 - ring) : r0, cols].T, depth_m[r0 : r0 + iy, cols].T),
+    )
+    judged = False
+    for out, inside in sides:
+        if out.shape[1] == 0:
+            continue
+        n_out = np.count_nonzero(out > 0, axis=1)
+        both = (n_out > 0) & (np.count_nonzero(inside > 0, axis=1) >= 2)
+        n = int(both.sum())
+        if n < min_lines:
+            continue
+        judged = True
+        near = np.partition(np.where(inside[both] > 0, inside[both], np.inf), 1, axis=1)[:, 1]
+        o = np.sort(np.where(out[both] > 0, out[both], np.inf), axis=1)  # measured pixels first
+        far = np.take_along_axis(o, ((n_out[both] - 1) // 2)[:, None], axis=1)[:, 0]  # their (lower) median
+        if 2 * int(np.count_nonzero(far > near + step_m)) > n:
+            return True
+    return False if judged else None
 
 
 def face_normal(xy: NDArray[np.float64], min_length_m: float = 0.0) -> NDArray[np.float64] | None:

@@ -71,6 +71,7 @@ from toolkit.localise import (
     localise,
     quantile,
     segment_object,
+    stands_out,
     to_cell,
     to_map,
 )
@@ -83,9 +84,10 @@ __all__ = ["FrameObservations", "MapBuilder", "Observation", "known_window", "mi
 # Columns of the instance table: class, frames, last frame, fresh detections, camera x/y sums and
 # sums of squares (metres), parent (union-find: instances that turned out to be one object), and the
 # frames the detector ran on with the instance's cells in view (looked at), and the sum of its fresh
-# detections' scores, and the tops of the boxes placed by their points (heights, metres) with their count.
-_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED, _SCORE, _TOP, _TOPS = range(13)
-_COLUMNS = 13
+# detections' scores, and the tops of the boxes placed by their points (heights, metres) with their count,
+# and of its fresh detections those judged by toolkit.localise.stands_out and those that stood out.
+_LABEL, _FRAMES, _LAST, _DETECTED, _SX, _SY, _SXX, _SYY, _PARENT, _LOOKED, _SCORE, _TOP, _TOPS, _JUDGED, _OUT = range(15)
+_COLUMNS = 15
 
 
 @dataclass(frozen=True)
@@ -330,6 +332,8 @@ class MapBuilder:
         self._see_through = {self.classes.index(c) for c in m.see_through_classes if c in self.classes}
         self._bearing = {self.classes.index(c) for c in m.bearing_classes if c in self.classes}
         self._bearing_strip = {self.classes.index(c) for c in m.bearing_strip_classes if c in self.classes}
+        judged = m.standing_out_classes or self.classes
+        self._judge_out = {self.classes.index(c) for c in judged if c in self.classes} if m.min_standing_out_share > 0 else set()
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
         self._inst = np.zeros((0, _COLUMNS), np.float64)
         self._n_inst = 0
@@ -425,7 +429,10 @@ class MapBuilder:
             hits.append((k, surface, bool(pr), 1.0))
             if behind.size:
                 hits.append((k, behind, bool(pr), mc.behind_weight))
-            inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc), top)
+            out = None
+            if not pr and k in self._judge_out and skipped is None:
+                out = stands_out(frame.depth_m, b, mc.standing_out_step_m)
+            inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc), top, out)
             if not pr:
                 detected.append(inst)
                 self._record_placed(frame.index, k, cells, grid)
@@ -549,6 +556,7 @@ class MapBuilder:
         propagated: bool,
         score: float = 0.0,
         top: float | None = None,
+        stood_out: bool | None = None,
     ) -> int:
         owner = self._owner[label].reshape(-1)
         ids = owner[cells]
@@ -580,6 +588,9 @@ class MapBuilder:
         if top is not None:
             row[_TOP] += top
             row[_TOPS] += 1
+        if stood_out is not None:
+            row[_JUDGED] += 1
+            row[_OUT] += float(stood_out)
         free = cells[ids == 0]
         owner[free] = inst + 1
         return inst
@@ -755,7 +766,7 @@ class MapBuilder:
     def _union(self, keep: int, other: int) -> None:
         """Fold instance ``other``'s counts into ``keep`` (frames observed by both count twice)."""
         a, b = self._inst[keep], self._inst[other]
-        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED, _SCORE, _TOP, _TOPS):
+        for col in (_FRAMES, _DETECTED, _SX, _SY, _SXX, _SYY, _LOOKED, _SCORE, _TOP, _TOPS, _JUDGED, _OUT):
             a[col] += b[col]
             b[col] = 0.0
         b[_PARENT] = keep
@@ -771,11 +782,12 @@ class MapBuilder:
         n = float(t[:, _FRAMES].sum())
         detected, looked, held = int(t[:, _DETECTED].sum()), int(t[:, _LOOKED].sum()), tuple(int(r) for r in roots)
         scores, tops, n_tops = float(t[:, _SCORE].sum()), float(t[:, _TOP].sum()), int(t[:, _TOPS].sum())
+        judged, out = int(t[:, _JUDGED].sum()), int(t[:, _OUT].sum())
         if n <= 0:
-            return ObjectSupport(0, detected, 0.0, held, looked, scores, tops, n_tops)
+            return ObjectSupport(0, detected, 0.0, held, looked, scores, tops, n_tops, judged, out)
         mx, my = t[:, _SX].sum() / n, t[:, _SY].sum() / n
         var = t[:, _SXX].sum() / n - mx**2 + t[:, _SYY].sum() / n - my**2
-        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked, scores, tops, n_tops)
+        return ObjectSupport(int(n), detected, math.sqrt(max(var, 0.0)), held, looked, scores, tops, n_tops, judged, out)
 
     def _emit(self, label: int, region: NDArray[np.bool_]) -> ObjectSupport | None:
         s = self.support(label, region)
@@ -787,6 +799,11 @@ class MapBuilder:
             and s.detection_rate >= m.min_detection_rate
             and s.mean_score >= m.min_mean_score
             and ((top := s.top_m) is None or top >= self.min_tops[label] or s.mean_score >= m.low_min_score)
+            and (
+                label not in self._judge_out
+                or s.judged < m.standing_out_min_judged
+                or s.stood_out >= m.min_standing_out_share * s.judged
+            )
         ):
             return s
         return None
@@ -839,8 +856,9 @@ class MapBuilder:
         inst = np.asarray(st["instances"], np.float64)
         self._n_inst = len(inst)
         self._inst = np.zeros((max(16, len(inst)), _COLUMNS), np.float64)
-        # States written before _LOOKED / _SCORE / _TOP have 9 / 10 / 11 columns; the missing ones stay 0
-        # (an instance without tops gets no verdict from mapping.min_top_m).
+        # States written before _LOOKED / _SCORE / _TOP / _JUDGED have 9 / 10 / 11 / 13 columns; the missing
+        # ones stay 0 (an instance without tops gets no verdict from mapping.min_top_m, one without judged
+        # detections none from mapping.min_standing_out_share).
         self._inst[: len(inst), : inst.shape[1] if inst.ndim == 2 else 0] = inst
         # States written before the placed boxes were kept have none: no region of them is split.
         placed = np.asarray(st["placed"], np.float64).reshape(-1, 4) if "placed" in st else np.zeros((0, 4))

@@ -96,7 +96,7 @@ def read_semantic_map(path: str | Path) -> dict[str, Any]:
         _numbers(o.get("cell_rect"), 4, f"{where}.cell_rect")
         _numbers(o.get("world_rect_m"), 4, f"{where}.world_rect_m")
         _numbers(o.get("centre_m"), 2, f"{where}.centre_m")
-        for key in ("frames", "detections", "looked_at"):
+        for key in ("frames", "detections", "looked_at", "judged", "stood_out"):
             if key in o:
                 number(o[key], f"{where}.{key}", integer=True)
         if "viewpoint_spread_m" in o:

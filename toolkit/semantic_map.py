@@ -40,6 +40,8 @@ class ObjectSupport:
         top_sum: the tops of its placed boxes' points (each box's ``mapping.top_quantile`` of their
             heights above the map plane, metres), summed.
         top_count: how many boxes ``top_sum`` holds.
+        judged: fresh detections judged by :func:`toolkit.localise.stands_out` (``mapping.min_standing_out_share``).
+        stood_out: how many of those showed the object in front of what surrounds its box.
     """
 
     frames: int
@@ -50,6 +52,13 @@ class ObjectSupport:
     score_sum: float = 0.0
     top_sum: float = 0.0
     top_count: int = 0
+    judged: int = 0
+    stood_out: int = 0
+
+    @property
+    def standing_out_share(self) -> float | None:
+        """Share of the judged fresh detections that stood out (``None`` when none was judged)."""
+        return self.stood_out / self.judged if self.judged > 0 else None
 
     @property
     def top_m(self) -> float | None:
@@ -144,6 +153,7 @@ class SemanticMap:
                                 "looked_at": o.support.looked,
                                 "mean_score": round(o.support.mean_score, 4),
                                 **({"top_m": round(top, 3)} if (top := o.support.top_m) is not None else {}),
+                                **({"judged": o.support.judged, "stood_out": o.support.stood_out} if o.support.judged else {}),
                             }
                             if o.support is not None
                             else {}
@@ -178,6 +188,8 @@ class SemanticMap:
                         float(o.get("mean_score", 0.0)) * int(o.get("detections", 0)),
                         float(o.get("top_m", 0.0)),
                         int("top_m" in o),
+                        int(o.get("judged", 0)),
+                        int(o.get("stood_out", 0)),
                     )
                 objects.append(
                     MapObject(

@@ -8,7 +8,7 @@ import pytest
 
 from toolkit.errors import UsageError
 from toolkit.geometry import quat_from_yaw, transform_from_tq
-from toolkit.localise import bearing_points, box_points, localise, to_cell, to_map
+from toolkit.localise import bearing_points, box_points, localise, stands_out, to_cell, to_map
 from toolkit.records import OccupancyGrid
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
@@ -99,3 +99,34 @@ def test_bearing_points_need_enough_rays_to_stop() -> None:
     assert bearing_points(box, K, T, grid, 4.5).shape == (0, 3)
     one = bearing_points(box, K, T, grid, 4.5, min_rays=1)
     assert one.shape == (5, 3) and np.all(np.abs(one[:, 0] - 3.0) <= 0.05)
+
+
+def test_what_a_box_frames_stands_out_from_a_background_behind_it_and_not_from_a_wall() -> None:
+    d = _scene()  # an object at 2 m in front of a wall at 4 m
+    assert stands_out(d, np.array([250, 200, 400, 300]), 0.25) is True
+    assert stands_out(d, np.array([250, 200, 400, 300]), 2.5) is False  # the wall is only 2 m behind
+    assert stands_out(d, np.array([450, 200, 600, 300]), 0.25) is False  # a patch of the wall
+    # A wall seen at a slant (1 cm deeper per column, 1.5 m across the box) is no object either.
+    slant = np.tile(np.linspace(1.0, 7.4, 640, dtype=np.float32), (480, 1))
+    assert stands_out(slant, np.array([250, 200, 400, 300]), 0.25) is False
+    # Only the floor below the object is farther: the bottom side is not asked.
+    floor = np.full((480, 640), 2.0, np.float32)
+    floor[300:] = 3.0
+    assert stands_out(floor, np.array([250, 200, 400, 300]), 0.25) is False
+    floor[150:200, 250:400] = 3.0  # something farther above it is
+    assert stands_out(floor, np.array([250, 200, 400, 300]), 0.25) is True
+    # A side stands out by most of its lines: a small farther patch above a fifth of the top does not.
+    patch = np.full((480, 640), 2.0, np.float32)
+    patch[150:200, 250:280] = 3.0
+    assert stands_out(patch, np.array([250, 200, 400, 300]), 0.25) is False
+    # A loose box: its left side reaches 12 pixels past the object onto the wall, and the object
+    # runs on beyond its right side and top; the object's near pixels inside still decide the left.
+    loose = np.full((480, 640), 4.0, np.float32)
+    loose[100:400, 262:] = 2.0
+    assert stands_out(loose, np.array([250, 200, 400, 300]), 0.25) is True
+    assert stands_out(loose, np.array([300, 200, 400, 300]), 0.25) is False  # inside the object only
+    # Nothing measured around the box (beyond the sensor's range, or the image's edges): no verdict.
+    bare = np.zeros_like(d)
+    bare[200:300, 250:400] = 2.0
+    assert stands_out(bare, np.array([250, 200, 400, 300]), 0.25) is None
+    assert stands_out(d, np.array([0, 0, 640, 480]), 0.25) is None

@@ -916,3 +916,36 @@ def test_a_class_whose_depth_mode_comes_from_the_top_of_its_box_is_placed_behind
     assert 2.35 < placed_x(_cfg(mode_from_top_classes=[])) < 2.5  # the chair's back
     assert 2.95 < placed_x(_cfg(mode_from_top_classes=["sofa"])) < 3.05  # the monitor
     assert 2.35 < placed_x(_cfg(mode_from_top_classes=["chair"])) < 2.5  # another class: unchanged
+
+
+def test_a_box_on_a_bare_wall_is_not_emitted_under_the_standing_out_rule() -> None:
+    """The same sofa box seen twelve times: in front of a far background it stands out on every
+    side; framing a patch of a wall that runs on around the box it never does."""
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+
+    def build(cfg: PipelineConfig, bare: bool) -> MapBuilder:
+        b = MapBuilder(CLASSES, cfg)
+        for i in range(12):
+            frame, dets = _frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid)
+            if bare:
+                assert frame.T_map_cam is not None
+                frame = dataclasses.replace(frame, depth_m=_wall_depth(frame.T_map_cam, 3.0, (0, 0, W, H)))
+            b.observe(frame, dets)
+        return b
+
+    rule = _cfg(min_standing_out_share=0.5)
+    obj = build(rule, bare=False)
+    (o,) = obj.finish().objects
+    assert o.support is not None and (o.support.judged, o.support.stood_out) == (12, 12)
+    wall = build(rule, bare=True)
+    assert wall.finish().objects == ()
+    s = wall.support(0, wall.fusion.labelled()[0])
+    assert (s.judged, s.stood_out, s.standing_out_share) == (12, 0, 0.0)
+    # Off by default (nothing judged), and only for the classes named when some are.
+    (off,) = build(_cfg(), bare=True).finish().objects
+    assert off.support is not None and off.support.judged == 0 and off.support.standing_out_share is None
+    assert len(build(_cfg(min_standing_out_share=0.5, standing_out_classes=["chair"]), bare=True).finish().objects) == 1
+    # The counts travel with the map's JSON.
+    smap = obj.finish()
+    back = SemanticMap.from_json(json.loads(smap.as_json()))
+    assert back.objects[0].support is not None and back.objects[0].support.standing_out_share == 1.0

@@ -364,6 +364,27 @@ class MappingConfig:
         min=0.0,
         max=50.0,
     )
+    min_standing_out_share: float = share(
+        0.0,
+        "an object is emitted only when at least this share of its fresh detections, of those that could be judged, "
+        "show what the box frames standing in front of what surrounds the box on its left, right or top side (a "
+        "false box on a bare wall or on the floor finds the same surface all around it; see "
+        "toolkit.localise.stands_out; objects without a judged detection stay; 0 = off)",
+    )
+    standing_out_step_m: float = param(
+        0.25,
+        "... standing in front: most of the measured depth just outside that side of the box lies this much farther "
+        "than the near side of the measured depth just inside it (metres)",
+        min=0.01,
+        max=10.0,
+    )
+    standing_out_min_judged: int = param(
+        5, "... judged only when at least this many of its fresh detections could be judged", min=1, max=100000
+    )
+    standing_out_classes: list[str] = param(
+        [],
+        "the classes min_standing_out_share judges (empty: every class)",
+    )
     see_through_classes: list[str] = param(
         ["chair"],
         "classes seen through (a chair's back and legs show the desk behind them): their depth mode is the nearest "
