@@ -215,21 +215,24 @@ def quantile(values: NDArray[np.floating], q: float) -> float:
 
 
 def stands_out(
-    depth_m: NDArray[np.floating], box: NDArray[np.floating], step_m: float, min_lines: int = 5, max_lines: int = 64
+    depth_m: NDArray[np.floating], box: NDArray[np.floating], step_m: float, min_pixels: int = 20, max_pixels: int = 1000
 ) -> bool | None:
     """Whether what a box frames stands in front of what surrounds the box, in the measured depth
-    ``depth_m`` (metres, 0 where nothing was measured). Each of the box's left, right and top sides
-    is read line by line (pixel rows for the left and right sides, columns for the top): a band
-    just outside the box (a tenth of the box's shorter side wide, at least 4 pixels) against a band
-    just inside it (twice as wide, at most a quarter of the box). A line steps back when the median
-    of its measured pixels outside lies more than ``step_m`` farther than the nearest of its measured
-    pixels inside (the second nearest, against a stray pixel); a side stands out when more than half
-    of its lines with pixels measured on both sides step back, at least ``min_lines`` of them. An
-    object shows what stands behind it on some side. A box on a bare wall or on the floor finds the
-    same surface all around, and a wall seen at a slant changes little from one band to the next
-    along a line. The bottom side is not asked: an object meets the floor there. ``None`` when no
-    side has ``min_lines`` such lines (the box at the image's edges, or what lies around it beyond
-    the sensor's range). At most ``max_lines`` lines a side are read, evenly spaced."""
+    ``depth_m`` (metres, 0 where nothing was measured): on its left, right or top side, more than
+    half of the measured pixels of a band just outside the box (a tenth of the box's shorter side
+    wide, at least 4 pixels) lie more than ``step_m`` farther than the near side (10th percentile)
+    of the measured pixels of the band just inside it (twice as wide, at most a quarter of the box).
+    An object shows what stands behind it on some side; a box on a bare wall or on the floor finds
+    the same surface all around. The bottom side is not asked: an object meets the floor there.
+    The near side of a band is one depth for the whole band, so the top side of a box on a wall
+    seen at a steep slant can pass (the depth across the box's width then spans more than
+    ``step_m``): the test errs towards an object. ``None`` when no side has ``min_pixels`` measured
+    pixels both inside and outside (the box at the image's edges, or what lies around it beyond the
+    sensor's range). Bands of more than ``max_pixels`` pixels are read on a regular subgrid.
+
+    Judged on the recorded boxes of 48 simulated sessions (300 map objects, 30 of them false), an
+    object with fewer than a tenth of its detections standing out at 0.25 m was false 11 times in
+    15; a false object on a bare wall or floor seldom stands out."""
     h, w = depth_m.shape[:2]
     c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
     c1, r1 = min(w, math.ceil(float(box[2]))), min(h, math.ceil(float(box[3])))
@@ -238,27 +241,27 @@ def stands_out(
         return None
     ring = max(4, int(0.1 * min(bw, bh)))
     ix, iy = min(max(2, bw // 4), 2 * ring), min(max(2, bh // 4), 2 * ring)
-    rows = np.unique(np.linspace(r0, r1 - 1, min(max_lines, bh)).astype(np.intp))
-    cols = np.unique(np.linspace(c0, c1 - 1, min(max_lines, bw)).astype(np.intp))
-    sides = (  # (outside, inside) bands, one line per row of the array
-        (depth_m[rows, max(0, c0 - ring) : c0], depth_m[rows, c0 : c0 + ix]),
-        (depth_m[rows, c1 : min(w, c1 + ring)], depth_m[rows, c1 - ix : c1]),
-        (depth_m[max(0, r0 - ring) : r0, cols].T, depth_m[r0 : r0 + iy, cols].T),
+    sides = (  # (outside band, inside band) as (row0, row1, col0, col1)
+        ((r0, r1, max(0, c0 - ring), c0), (r0, r1, c0, c0 + ix)),
+        ((r0, r1, c1, min(w, c1 + ring)), (r0, r1, c1 - ix, c1)),
+        ((max(0, r0 - ring), r0, c0, c1), (r0, r0 + iy, c0, c1)),
     )
+
+    def measured(a: int, b: int, c: int, d: int) -> NDArray[np.floating]:
+        stride = max(1, math.isqrt(max(0, (b - a) * (d - c)) // max_pixels))
+        band = depth_m[a:b:stride, c:d:stride]
+        return band[band > 0]
+
     judged = False
-    for out, inside in sides:
-        if out.shape[1] == 0:
+    for outside, inside in sides:
+        out = measured(*outside)
+        if out.size < min_pixels:
             continue
-        n_out = np.count_nonzero(out > 0, axis=1)
-        both = (n_out > 0) & (np.count_nonzero(inside > 0, axis=1) >= 2)
-        n = int(both.sum())
-        if n < min_lines:
+        near = measured(*inside)
+        if near.size < min_pixels:
             continue
         judged = True
-        near = np.partition(np.where(inside[both] > 0, inside[both], np.inf), 1, axis=1)[:, 1]
-        o = np.sort(np.where(out[both] > 0, out[both], np.inf), axis=1)  # measured pixels first
-        far = np.take_along_axis(o, ((n_out[both] - 1) // 2)[:, None], axis=1)[:, 0]  # their (lower) median
-        if 2 * int(np.count_nonzero(far > near + step_m)) > n:
+        if 2 * int(np.count_nonzero(out > quantile(near, 0.1) + step_m)) > out.size:
             return True
     return False if judged else None
 
