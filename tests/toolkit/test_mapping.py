@@ -941,10 +941,13 @@ def test_a_box_on_a_bare_wall_is_not_emitted_under_the_standing_out_rule() -> No
     assert wall.finish().objects == ()
     s = wall.support(0, wall.fusion.labelled()[0])
     assert (s.judged, s.stood_out, s.standing_out_share) == (12, 0, 0.0)
-    # Off by default (nothing judged), and only for the classes named when some are.
-    (off,) = build(_cfg(), bare=True).finish().objects
+    # On by default (a tenth), off at 0 (nothing judged), and only for the classes named.
+    assert build(_cfg(), bare=True).finish().objects == ()
+    (off,) = build(_cfg(min_standing_out_share=0.0), bare=True).finish().objects
     assert off.support is not None and off.support.judged == 0 and off.support.standing_out_share is None
     assert len(build(_cfg(min_standing_out_share=0.5, standing_out_classes=["chair"]), bare=True).finish().objects) == 1
+    # Fewer judged detections than mapping.standing_out_min_judged give no verdict.
+    assert len(build(_cfg(standing_out_min_judged=13), bare=True).finish().objects) == 1
     # The counts travel with the map's JSON.
     smap = obj.finish()
     back = SemanticMap.from_json(json.loads(smap.as_json()))

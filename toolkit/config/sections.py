@@ -365,7 +365,7 @@ class MappingConfig:
         max=50.0,
     )
     min_standing_out_share: float = share(
-        0.0,
+        0.1,
         "an object is emitted only when at least this share of its fresh detections, of those that could be judged, "
         "show what the box frames standing in front of what surrounds the box on its left, right or top side (a "
         "false box on a bare wall or on the floor finds the same surface all around it; see "
@@ -382,8 +382,9 @@ class MappingConfig:
         5, "... judged only when at least this many of its fresh detections could be judged", min=1, max=100000
     )
     standing_out_classes: list[str] = param(
-        [],
-        "the classes min_standing_out_share judges (empty: every class)",
+        ["sofa", "chair", "desk", "cabinet", "bed"],
+        "the classes min_standing_out_share judges (empty: every class); a tv is thin and hangs on or stands against "
+        "a wall, so it seldom stands 0.25 m in front of anything",
     )
     see_through_classes: list[str] = param(
         ["chair"],
