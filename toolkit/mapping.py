@@ -247,6 +247,7 @@ def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> fl
 
 
 _UNMEASURED = "depth mostly invented by the repair"
+_BOTTOM_CUT = "cut by the image's bottom edge (mapping.bottom_cut_classes)"
 
 
 def _off_face(face_xy: NDArray[np.float64], xy: NDArray[np.float64], cam_xy: tuple[float, float]) -> NDArray[np.float64]:
@@ -332,6 +333,7 @@ class MapBuilder:
         self._see_through = {self.classes.index(c) for c in m.see_through_classes if c in self.classes}
         self._bearing = {self.classes.index(c) for c in m.bearing_classes if c in self.classes}
         self._bearing_strip = {self.classes.index(c) for c in m.bearing_strip_classes if c in self.classes}
+        self._bottom_cut = {self.classes.index(c) for c in m.bottom_cut_classes if c in self.classes}
         judged = m.standing_out_classes or self.classes
         self._judge_out = {self.classes.index(c) for c in judged if c in self.classes} if m.min_standing_out_share > 0 else set()
         self._owner: NDArray[np.int32] = np.zeros((len(self.classes), 0, 0), np.int32)  # (C, H, W) instance id + 1, 0 = none
@@ -401,6 +403,8 @@ class MapBuilder:
             skipped = None
             if margin >= 0 and (b[0] <= margin or b[1] <= margin or b[2] >= ww - margin or b[3] >= hh - margin):
                 skipped = "cut by the image edge"
+            elif k in self._bottom_cut and b[3] >= hh - 2:
+                skipped = _BOTTOM_CUT
             elif _raw_fraction(frame.depth_m, b) < lc.min_raw_fraction:
                 skipped = _UNMEASURED
             placed = None if skipped else self._place(frame, depth, b, k, xy)

@@ -952,3 +952,22 @@ def test_a_box_on_a_bare_wall_is_not_emitted_under_the_standing_out_rule() -> No
     smap = obj.finish()
     back = SemanticMap.from_json(json.loads(smap.as_json()))
     assert back.objects[0].support is not None and back.objects[0].support.standing_out_share == 1.0
+
+
+def test_boxes_of_a_class_named_that_reach_the_bottom_edge_are_not_placed() -> None:
+    grid = _grid(0.0, (-1.0, -1.0), size=160)
+    cut = (50, 20, 110, H)  # down to the image's last row
+
+    def build(cfg: PipelineConfig, box: tuple[int, int, int, int]) -> tuple[MapBuilder, list[str | None]]:
+        b, why = MapBuilder(CLASSES, cfg), []
+        for i in range(12):
+            obs = b.observe(*_frame(i, (1.0, 1.0 + 0.05 * i, 0.0), grid, box=box))
+            why.append(obs.observations[0].skipped)
+        return b, why
+
+    named, why = build(_cfg(bottom_cut_classes=["sofa"]), cut)
+    assert named.finish().objects == () and all(w is not None and "bottom edge" in w for w in why)
+    assert len(build(_cfg(), cut)[0].finish().objects) == 1  # off by default
+    assert len(build(_cfg(bottom_cut_classes=["chair"]), cut)[0].finish().objects) == 1  # another class
+    short = (50, 20, 110, H - 3)  # three rows short of the edge
+    assert len(build(_cfg(bottom_cut_classes=["sofa"]), short)[0].finish().objects) == 1

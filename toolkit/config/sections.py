@@ -364,6 +364,11 @@ class MappingConfig:
         min=0.0,
         max=50.0,
     )
+    bottom_cut_classes: list[str] = param(
+        [],
+        "classes whose boxes that reach the image's bottom edge (within 2 pixels) are not placed: the object is too "
+        "close to be seen whole, and the depth mode of its box is often the floor or what stands behind it",
+    )
     min_standing_out_share: float = share(
         0.1,
         "an object is emitted only when at least this share of its fresh detections, of those that could be judged, "
