@@ -29,6 +29,7 @@ __all__ = [
     "bearing_points",
     "box_pixels",
     "box_points",
+    "box_window",
     "footprint_cells",
     "localise",
     "segment_object",
@@ -62,6 +63,13 @@ def box_points(
     return np.stack([x, y, zz], 1)
 
 
+def box_window(shape: tuple[int, ...], box: NDArray[np.floating]) -> tuple[int, int, int, int]:
+    """The pixel columns and rows ``(c0, r0, c1, r1)`` a box (XYXY, pixel edges) covers in an image
+    of ``shape``, clipped to it (empty when ``c1 <= c0`` or ``r1 <= r0``)."""
+    h, w = shape[:2]
+    return max(0, math.floor(box[0])), max(0, math.floor(box[1])), min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+
+
 def box_pixels(
     depth_m: NDArray[np.float32], K: NDArray[np.float64], box: NDArray[np.floating], max_pixels: int = 0
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -69,10 +77,7 @@ def box_pixels(
     ``s``-th row and column, ``s`` the smallest stride that fits; 0 = every pixel), with the pixel
     centres ``u``, ``v`` of the points. A big box near the camera holds 100,000 depth pixels;
     a few thousand describe its depth modes and footprint as well at a fraction of the cost."""
-    h, w = depth_m.shape
-    x0, y0, x1, y1 = (float(v) for v in box)
-    c0, c1 = max(0, int(np.floor(x0))), min(w, int(np.ceil(x1)))
-    r0, r1 = max(0, int(np.floor(y0))), min(h, int(np.ceil(y1)))
+    c0, r0, c1, r1 = box_window(depth_m.shape, box)
     if c1 <= c0 or r1 <= r0:
         return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
     area = (c1 - c0) * (r1 - r0)
@@ -233,9 +238,8 @@ def stands_out(
     Judged on the recorded boxes of 48 simulated sessions (300 map objects, 30 of them false), an
     object with fewer than a tenth of its detections standing out at 0.25 m was false 11 times in
     15; a false object on a bare wall or floor seldom stands out."""
-    h, w = depth_m.shape[:2]
-    c0, r0 = max(0, int(box[0])), max(0, int(box[1]))
-    c1, r1 = min(w, math.ceil(float(box[2]))), min(h, math.ceil(float(box[3])))
+    w = depth_m.shape[1]
+    c0, r0, c1, r1 = box_window(depth_m.shape, box)
     bw, bh = c1 - c0, r1 - r0
     if bw < 4 or bh < 4:
         return None

@@ -66,6 +66,7 @@ from toolkit.localise import (
     OCCLUDER_RELATIVE,
     bearing_points,
     box_pixels,
+    box_window,
     face_normal,
     footprint_cells,
     localise,
@@ -227,16 +228,9 @@ def _box_bearings(frame: Frame, box: NDArray[np.floating]) -> tuple[float, float
     return out[0], out[1]
 
 
-def _box_window(shape: tuple[int, ...], box: NDArray[np.floating]) -> tuple[int, int, int, int]:
-    """The pixel rows and columns ``(c0, r0, c1, r1)`` a box (XYXY, pixel edges) covers in an image
-    of ``shape``, clipped to it (empty when ``c1 <= c0`` or ``r1 <= r0``)."""
-    h, w = shape[:2]
-    return max(0, int(box[0])), max(0, int(box[1])), min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
-
-
 def _raw_fraction(depth_m: NDArray[np.float32], box: NDArray[np.floating]) -> float:
     """Share of a box's pixels with a valid depth in the unrepaired image."""
-    c0, r0, c1, r1 = _box_window(depth_m.shape, box)
+    c0, r0, c1, r1 = box_window(depth_m.shape, box)
     if c1 <= c0 or r1 <= r0:
         return 0.0
     box = depth_m[r0:r1, c0:c1]
@@ -267,7 +261,7 @@ def _unmeasured_strip(depth_m: NDArray[np.float32], box: NDArray[np.floating], m
     """The widest run of a box's columns with less than ``min_share`` valid depth before repair (the
     strip of it beside the depth camera's narrower view), as a box ``(x0, y0, x1, y1)``; ``None``
     when it is under a quarter of the box's width."""
-    c0, r0, c1, r1 = _box_window(depth_m.shape, box)
+    c0, r0, c1, r1 = box_window(depth_m.shape, box)
     if c1 - c0 < 4 or r1 <= r0:
         return None
     bare = (depth_m[r0:r1, c0:c1] > 0).mean(0) < min_share
@@ -434,7 +428,7 @@ class MapBuilder:
             if behind.size:
                 hits.append((k, behind, bool(pr), mc.behind_weight))
             out = None
-            if not pr and k in self._judge_out and skipped is None:
+            if not pr and k in self._judge_out:
                 out = stands_out(frame.depth_m, b, mc.standing_out_step_m)
             inst = self._associate(k, cells, frame.index, xy, bool(pr), float(sc), top, out)
             if not pr:
